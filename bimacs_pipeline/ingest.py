@@ -1,0 +1,230 @@
+"""``bimacs ingest``: sources -> canonical per-take tables and a dataset manifest.
+
+Takes are independent: each is ingested in a worker process (``fork``, so the bytes of a tar
+source read once by the parent are shared, not pickled), written atomically, and reported. A
+bad take is recorded and skipped; ``strict`` stops at the first. A rerun compares each take's
+input fingerprint (zip CRCs, file sizes and mtimes, or the bytes of a tar member) and options
+with its ``take.json`` and skips the take when both are unchanged.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing as mp
+import os
+import traceback
+from collections.abc import Callable, Iterable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import orjson
+
+from bimacs_pipeline.errors import BimacsError, IngestError
+from bimacs_pipeline.layout import Layout, Member, TakeFiles, discover
+from bimacs_pipeline.manifest import write_manifest
+from bimacs_pipeline.parse import loads
+from bimacs_pipeline.profiles import PROFILES, SourceProfile, detect_profile
+from bimacs_pipeline.sources import TAR_SUFFIXES, Source, open_source
+from bimacs_pipeline.take import TakeOptions, ingest_take, take_dir
+
+
+@dataclass
+class TakeResult:
+    take_id: str
+    status: str  # "ingested" | "skipped" | "failed"
+    n_frames: int = 0
+    instances: int = 0
+    fps: float = 0.0
+    notes: list[str] = field(default_factory=list)
+    error: str | None = None
+
+
+@dataclass
+class IngestResult:
+    out: Path
+    results: list[TakeResult]
+    ignored_members: int = 0
+
+    @property
+    def failed(self) -> list[TakeResult]:
+        return [r for r in self.results if r.status == "failed"]
+
+
+# the sources of the running ingest; set before the worker pool forks
+_SOURCES: list[Source] = []
+
+
+def _reset_worker() -> None:
+    for s in _SOURCES:
+        s._zip = None  # never share a zip file handle (and its offset) across processes
+
+
+def _read(m: Member) -> bytes:
+    return _SOURCES[m[0]].read(m[1])
+
+
+def _describe(m: Member) -> str:
+    return _SOURCES[m[0]].describe(m[1])
+
+
+def _run_take(tf: TakeFiles, out: Path, options: TakeOptions, fingerprint: str) -> TakeResult:
+    try:
+        rec = ingest_take(
+            tf, _read, _describe, [str(s.path) for s in _SOURCES], out, options, fingerprint
+        )
+    except IngestError as e:
+        return TakeResult(tf.take_id, "failed", error=str(e))
+    except Exception as e:  # a bug, or input nobody foresaw: report it with the take's name
+        tb = traceback.format_exc(limit=3)
+        return TakeResult(
+            tf.take_id,
+            "failed",
+            error=f"take {tf.take_id}: unexpected {type(e).__name__}: {e}\n{tb}",
+        )
+    return TakeResult(
+        tf.take_id, "ingested", rec["n_frames"], len(rec["instances"]), rec["fps"], rec["quirks"]
+    )
+
+
+def _fingerprint(tf: TakeFiles, options: TakeOptions) -> str:
+    h = hashlib.sha256(f"{options.key()};{tf.profile.name}".encode())
+    for si, name in tf.members():
+        h.update(f"{name}\0{_SOURCES[si].digest_hint(name)}\n".encode())
+    return h.hexdigest()
+
+
+def _done(tf: TakeFiles, out: Path, fingerprint: str) -> dict | None:
+    p = take_dir(out, tf) / "take.json"
+    try:
+        rec = orjson.loads(p.read_bytes())
+    except (OSError, orjson.JSONDecodeError):
+        return None
+    if rec.get("input_fingerprint") != fingerprint:
+        return None
+    if any(not (p.parent / f["path"]).exists() for f in rec.get("files", {}).values()):
+        return None
+    return rec
+
+
+def expand_release_folders(paths: Iterable[str | Path]) -> list[Path]:
+    """A folder holding release archives (and no take folders) stands for those archives."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            archives = sorted(
+                f
+                for f in p.iterdir()
+                if f.is_file()
+                and (f.name.lower().endswith((".zip", *TAR_SUFFIXES)) or f.name.endswith(".json"))
+            )
+            if any(f.name.lower().endswith((".zip", *TAR_SUFFIXES)) for f in archives) and not any(
+                d.is_dir() for d in p.iterdir()
+            ):
+                out.extend(archives)
+                continue
+        out.append(p)
+    return out
+
+
+def resolve_sources(
+    paths: Iterable[str | Path], source: str = "auto"
+) -> tuple[list[Source], list[SourceProfile]]:
+    """Open every source and pick its profile (``auto``: from the folder names)."""
+    sources, profiles = [], []
+    for p in expand_release_folders(paths):
+        src = open_source(p)
+        if source != "auto":
+            if source not in PROFILES:
+                raise BimacsError(f"unknown source profile {source!r}; known: {sorted(PROFILES)}")
+            prof = PROFILES[source]
+        else:
+            prof = detect_profile(src.top_folders())
+            if prof is None:
+                raise IngestError(
+                    src.path,
+                    "cannot tell the source profile from its folder names "
+                    f"{src.top_folders()[:5]}; pass --source kit|zed|optitrack",
+                )
+        sources.append(src)
+        profiles.append(prof)
+    return sources, profiles
+
+
+def ingest(
+    paths: list[str | Path],
+    out: str | Path,
+    source: str = "auto",
+    name: str | None = None,
+    options: TakeOptions = TakeOptions(),
+    strict: bool = False,
+    jobs: int | None = None,
+    on_progress: Callable[[str, int, int], None] | None = None,
+) -> IngestResult:
+    """Ingest ``paths`` into ``out``. ``name`` names the dataset (default: the profile's name).
+
+    ``on_progress(kind, done, total)`` is called with kind ``"total"`` once, then ``"take"``.
+    """
+    global _SOURCES
+    out = Path(out)
+    sources, profiles = resolve_sources(paths, source)
+    _SOURCES = sources
+    names = [s.names() for s in sources]  # reads tar sources once, in the parent
+    datasets = [name or p.name for p in profiles]
+    layout: Layout = discover(names, profiles, datasets)
+    if not layout.takes:
+        raise IngestError(
+            ", ".join(str(s.path) for s in sources),
+            "no takes found (expected <subject>/<task>/<take>/3d_objects/frame_<i>.json)",
+        )
+    results: dict[str, TakeResult] = {}
+    todo: list[tuple[TakeFiles, str]] = []
+    for tf in layout.takes.values():
+        fp = _fingerprint(tf, options)
+        rec = _done(tf, out, fp)
+        if rec is not None:
+            results[tf.take_id] = TakeResult(
+                tf.take_id, "skipped", rec["n_frames"], len(rec["instances"]), rec["fps"]
+            )
+        else:
+            todo.append((tf, fp))
+    total = len(layout.takes)
+    if on_progress:
+        on_progress("total", len(results), total)
+    jobs = max(1, min(jobs or os.cpu_count() or 1, len(todo) or 1))
+    if jobs == 1:
+        for tf, fp in todo:
+            r = _run_take(tf, out, options, fp)
+            results[tf.take_id] = r
+            if on_progress:
+                on_progress("take", len(results), total)
+            if strict and r.status == "failed":
+                break
+    else:
+        ctx = mp.get_context("fork")
+        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_reset_worker) as pool:
+            pending: dict[Future, str] = {
+                pool.submit(_run_take, tf, out, options, fp): tf.take_id for tf, fp in todo
+            }
+            stop = False
+            while pending and not stop:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    r = fut.result()
+                    results[pending.pop(fut)] = r
+                    if on_progress:
+                        on_progress("take", len(results), total)
+                    if strict and r.status == "failed":
+                        stop = True
+            for fut in pending:
+                fut.cancel()
+    ordered = [results[k] for k in layout.takes if k in results]
+    write_manifest(
+        out,
+        [r for r in ordered if r.status == "failed"],
+        cam_norm=[
+            (sources[si].describe(n), loads(sources[si].read(n), sources[si].describe(n)))
+            for si, n in layout.cam_norm
+        ],
+    )
+    return IngestResult(out, ordered, layout.ignored)

@@ -1,0 +1,223 @@
+"""Vectorised spatial and dynamic relations between axis-aligned 3D boxes.
+
+The engine evaluates the heuristic that wrote the Bimacs ``spatial_relations`` files
+(``../shared/docs/bimacs-formats.md`` section 3) for all frames x ordered pairs at once, as numpy
+arrays of shape (T, N, N) (frame, subject i, object j). The result is a bit mask per pair: bit r
+is set when relation id r of :data:`bimacs_pipeline.vocab.RELATIONS` holds for (i, j).
+
+Rules (s = subject box i, o = object box j; bounds as in :data:`BOX_AXES`):
+
+- contact: the boxes overlap on all three axes, bounds inclusive (``s.x0 <= o.x1`` and
+  ``o.x0 <= s.x1``, same for y and z). Symmetric.
+- left of: ``s.x1 < o.x0``; right of: ``s.x0 > o.x1``; below/above use y
+  (``s.y1 < o.y0``: s below o), behind/in front use z (``s.z1 < o.z0``: s behind o). Strict.
+- inside: ``o.x0 < s.x0``, ``s.x1 < o.x1``, ``o.z0 < s.z0``, ``s.z1 < o.z1``,
+  ``o.y0 < s.y0 <= o.y1``; then o surrounds s. ``compatible`` mode evaluates only s = the lower
+  list index (the published writer's "s surrounds o" branch never fires, so "o inside s" is
+  missed when the container comes first); ``corrected`` mode evaluates both orders.
+- dynamic relations need finite, valid past boxes of both members (the given past boxes, or
+  with ``past_offset`` k the boxes k frames earlier, clamped at frame 0). Contact in the past
+  is the contact rule on the past boxes. With centres c, ``still`` means
+  ``|c(now) - c(past)| < zeta / 2`` and d is the Euclidean distance between the two centres:
+
+  - in contact now and in the past boxes: ``compatible``: both still -> moving together,
+    neither still -> halting together (the files' meaning); ``corrected``: both still ->
+    halting together, neither still -> moving together (the manual's meaning); exactly one
+    still -> fixed moving together in both modes.
+  - in contact in neither: ``d(now) - d(past) < -zeta`` -> getting close, ``> zeta`` -> moving
+    apart, otherwise stable.
+  - contact changed: no dynamic relation.
+- temporal (id 15) is never produced. The diagonal and every pair with an invalid or
+  non-finite member are 0. Index i is the i-th box as given (the files' list order).
+
+All arithmetic is float64. ``zeta`` is in the boxes' own unit (the published files used 0.5
+metres for ZED and 0.5 millimetres for OptiTrack).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from bimacs_pipeline.vocab import RELATION_ID, RELATIONS
+
+#: Layout of the last axis of a box array.
+BOX_AXES: tuple[str, ...] = ("x0", "x1", "y0", "y1", "z0", "z1")
+
+N_RELATIONS = len(RELATIONS)
+_R = RELATION_ID
+_LEFT, _RIGHT = _R["left of"], _R["right of"]
+#: Per axis x, y, z: (relation of s when s.hi < o.lo, relation of s when o.hi < s.lo).
+_AXIS_RELATIONS = (("left of", "right of"), ("below", "above"), ("behind of", "in front of"))
+
+
+@dataclass(frozen=True)
+class RelationConfig:
+    """Parameters of the relation heuristic; the defaults reproduce the published files."""
+
+    zeta: float = 0.5  # distance-equality threshold, in the boxes' own unit
+    mode: Literal["compatible", "corrected"] = "compatible"
+    # None: use the past boxes given; k: the boxes k frames earlier (clamped at frame 0), which
+    # then replace any past boxes / past validity passed to compute_relations.
+    past_offset: int | None = None
+
+
+def _finite_valid(boxes: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
+    ok = np.isfinite(boxes).all(axis=-1)  # (T, N)
+    return ok if valid is None else ok & np.asarray(valid, dtype=bool)
+
+
+def _axes_first(boxes: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(np.moveaxis(boxes, -1, 0))  # (6, T, N)
+
+
+def _separated(a: np.ndarray) -> np.ndarray:
+    """``s.hi < o.lo`` per axis: (3, T, N, N), s left of / below / behind o."""
+    return a[1::2, :, :, None] < a[0::2, :, None, :]
+
+
+def _contact(sep: np.ndarray) -> np.ndarray:
+    """Inclusive overlap on all three axes = separated on none, in either direction."""
+    apart = sep[0] | sep[1] | sep[2]  # (T, N, N)
+    return ~(apart | apart.transpose(0, 2, 1))
+
+
+def _norm3(v: np.ndarray) -> np.ndarray:
+    return np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
+def shift_past(boxes: np.ndarray, valid: np.ndarray, offset: int) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes and validity ``offset`` frames earlier, clamped at frame 0: (T, N, 6), (T, N).
+
+    Index i must denote the same object in every frame (track-ordered arrays).
+    """
+    if offset < 0:
+        raise ValueError(f"past_offset must be >= 0, got {offset}")
+    idx = np.maximum(np.arange(boxes.shape[0]) - offset, 0)
+    return np.asarray(boxes)[idx], np.asarray(valid, dtype=bool)[idx]
+
+
+def compute_relations(
+    boxes: np.ndarray,
+    past_boxes: np.ndarray | None,
+    valid: np.ndarray,
+    config: RelationConfig = RelationConfig(),
+    past_valid: np.ndarray | None = None,
+) -> np.ndarray:
+    """Relation bit masks for every frame and ordered pair.
+
+    boxes (T, N, 6) float, past_boxes (T, N, 6) or None (then ``config.past_offset`` must be
+    set), valid (T, N) bool, past_valid (T, N) bool or None (all past boxes valid when finite)
+    -> masks (T, N, N) uint16, bit r set where relation id r holds with subject i, object j.
+    With ``config.past_offset`` set, the past is ``shift_past(boxes, valid, offset)``.
+    """
+    if config.mode not in ("compatible", "corrected"):
+        raise ValueError(f"unknown relation mode {config.mode!r}")
+    b = np.asarray(boxes, dtype=np.float64)
+    if b.ndim != 3 or b.shape[-1] != len(BOX_AXES):
+        raise ValueError(f"boxes must have shape (T, N, 6), got {b.shape}")
+    T, N, _ = b.shape
+    valid = np.asarray(valid, dtype=bool)
+    if config.past_offset is not None:
+        pb, past_valid = shift_past(b, valid, config.past_offset)
+    elif past_boxes is None:
+        raise ValueError("past_boxes is None and config.past_offset is not set")
+    else:
+        pb = np.asarray(past_boxes, dtype=np.float64)
+        if pb.shape != b.shape:
+            raise ValueError(f"past_boxes shape {pb.shape} != boxes shape {b.shape}")
+    ok = _finite_valid(b, valid)  # (T, N)
+    past_ok = ok & _finite_valid(pb, past_valid)
+    off_diag = ~np.eye(N, dtype=bool)
+    pair_ok = ok[:, :, None] & ok[:, None, :] & off_diag  # (T, N, N)
+    dyn_ok = past_ok[:, :, None] & past_ok[:, None, :] & off_diag
+    # NaN-free copies so that comparisons never warn; masked out by pair_ok / dyn_ok anyway.
+    b = np.where(ok[..., None], b, 0.0)
+    pb = np.where(past_ok[..., None], pb, 0.0)
+
+    a, pa = _axes_first(b), _axes_first(pb)  # (6, T, N)
+    masks = np.zeros((T, N, N), dtype=np.uint16)
+
+    def put(name: str, cond: np.ndarray) -> None:  # set bit RELATION_ID[name] where cond
+        masks[...] |= cond.view(np.uint8) << np.uint16(_R[name])
+
+    sep = _separated(a)  # (3, T, N, N)
+    contact = _contact(sep)
+    put("contact", contact)
+    for k, (lower, upper) in enumerate(_AXIS_RELATIONS):
+        put(lower, sep[k])  # s.hi < o.lo
+        put(upper, sep[k].transpose(0, 2, 1))  # o.hi < s.lo
+
+    s, o = a[:, :, :, None], a[:, :, None, :]  # subject i, object j: (6, T, N, 1), (6, T, 1, N)
+    inside = (
+        (o[0] < s[0]) & (s[1] < o[1])
+        & (o[4] < s[4]) & (s[5] < o[5])
+        & (o[2] < s[2]) & (s[2] <= o[3])
+    )  # fmt: skip
+    if config.mode == "compatible":
+        inside &= np.triu(np.ones((N, N), dtype=bool), k=1)  # s must be the lower index
+    put("inside", inside)
+    put("surround", inside.transpose(0, 2, 1))
+
+    # Dynamic relations.
+    past_contact = _contact(_separated(pa))
+    c, pc = 0.5 * (a[0::2] + a[1::2]), 0.5 * (pa[0::2] + pa[1::2])  # centres (3, T, N)
+    still = _norm3(c - pc) < config.zeta / 2  # (T, N)
+    n_still = still[:, :, None].astype(np.int8) + still[:, None, :]  # (T, N, N)
+    touching = contact & past_contact & dyn_ok
+    both, neither = ("moving together", "halting together")
+    if config.mode == "corrected":
+        both, neither = neither, both
+    put(both, touching & (n_still == 2))
+    put(neither, touching & (n_still == 0))
+    put("fixed moving together", touching & (n_still == 1))
+    apart = ~contact & ~past_contact & dyn_ok
+    d_now = _norm3(c[:, :, :, None] - c[:, :, None, :])  # (T, N, N)
+    delta = d_now - _norm3(pc[:, :, :, None] - pc[:, :, None, :])
+    put("getting close", apart & (delta < -config.zeta))
+    put("moving apart", apart & (delta > config.zeta))
+    put("stable", apart & (np.abs(delta) <= config.zeta))
+
+    masks *= pair_ok  # diagonal and pairs with an invalid member
+    return masks
+
+
+def masks_to_triples(
+    masks: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(T, N, N) bit masks -> (frame, subject, object, relation) int64 arrays, sorted in that
+    lexicographic order."""
+    m = np.asarray(masks, dtype=np.uint16)
+    bits = (m[..., None] >> np.arange(N_RELATIONS, dtype=np.uint16)) & np.uint16(1)
+    f, s, o, r = np.nonzero(bits)  # C order: sorted by (frame, subject, object, relation)
+    return f.astype(np.int64), s.astype(np.int64), o.astype(np.int64), r.astype(np.int64)
+
+
+def triples_to_masks(
+    frame: np.ndarray,
+    subject: np.ndarray,
+    object_: np.ndarray,
+    relation: np.ndarray,
+    shape: tuple[int, int],
+) -> np.ndarray:
+    """Inverse of :func:`masks_to_triples`; ``shape`` = (T, N) -> masks (T, N, N) uint16."""
+    T, N = shape
+    rel = np.asarray(relation, dtype=np.int64)
+    if rel.size and (rel.min() < 0 or rel.max() >= N_RELATIONS):
+        raise ValueError(f"relation ids must lie in [0, {N_RELATIONS})")
+    masks = np.zeros((T, N, N), dtype=np.uint16)
+    bits = (np.uint16(1) << rel.astype(np.uint16)).astype(np.uint16)
+    np.bitwise_or.at(masks, (np.asarray(frame), np.asarray(subject), np.asarray(object_)), bits)
+    return masks
+
+
+def mirror_masks(masks: np.ndarray) -> np.ndarray:
+    """Swap the 'left of' and 'right of' bits (negating the lateral x axis)."""
+    m = np.asarray(masks, dtype=np.uint16)
+    left, right = np.uint16(1 << _LEFT), np.uint16(1 << _RIGHT)
+    out = m & ~(left | right)
+    out |= np.where(m & left, right, 0).astype(np.uint16)
+    out |= np.where(m & right, left, 0).astype(np.uint16)
+    return out

@@ -1,0 +1,290 @@
+"""Ingest of one take: read its members, parse, canonicalise, write its tables and take.json.
+
+Runs in a worker process. Every table is written atomically; ``take.json`` is written last and
+marks the take as complete, carrying its report and the fingerprint a rerun compares against.
+"""
+
+from __future__ import annotations
+
+import csv
+import gc
+import io
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from bimacs_pipeline.canonical import DuplicatePolicy, canonicalise, instance_of, relations_table
+from bimacs_pipeline.errors import IngestError
+from bimacs_pipeline.io import atomic_write_json, atomic_write_parquet, sha256_file
+from bimacs_pipeline.labels import NO_LABEL, GroundTruth, frame_labels, parse_ground_truth
+from bimacs_pipeline.layout import Member, TakeFiles
+from bimacs_pipeline.parse import loads, parse_objects, parse_relations
+from bimacs_pipeline.schema import INGEST_FORMAT_VERSION, LABELS
+from bimacs_pipeline.vocab import HANDS, OBJECTS, RELATION_ID
+
+TABLE_FILES = ("objects", "detections", "relations", "labels")
+
+
+@dataclass(frozen=True)
+class TakeOptions:
+    duplicates: DuplicatePolicy = "last"
+    allow_missing_labels: bool = False
+
+    def key(self) -> str:
+        return f"v{INGEST_FORMAT_VERSION};dup={self.duplicates};nolab={self.allow_missing_labels}"
+
+
+def take_dir(out: Path, tf: TakeFiles) -> Path:
+    return out / "takes" / tf.dataset / tf.subject / tf.task / tf.take
+
+
+def _contiguous(frames: dict[int, Member], where: str, what: str) -> int:
+    if not frames:
+        raise IngestError(where, f"no {what} frame files")
+    n = max(frames) + 1
+    if len(frames) != n:
+        missing = sorted(set(range(n)) - set(frames))
+        more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
+        raise IngestError(
+            where,
+            f"{what} frames are not contiguous: frame_{missing[0]}.json"
+            f"{more} missing of 0..{n - 1}",
+        )
+    return n
+
+
+def _read_fps(data: bytes, where: str) -> tuple[float, int | None]:
+    rows = {
+        r["name"]: r["value"]
+        for r in csv.DictReader(io.StringIO(data.decode("utf-8")))
+        if r.get("name")
+    }
+    try:
+        fps = float(rows["fps"])
+        count = int(rows["frameCount"]) if "frameCount" in rows else None
+    except (KeyError, ValueError) as e:
+        raise IngestError(where, f"metadata.csv lacks a numeric fps ({e})") from None
+    return fps, count
+
+
+def _choose_gt(gts: list[GroundTruth], notes: list[str]) -> GroundTruth:
+    """Prefer object-labelled ground truth; check that every file agrees on the actions."""
+    gts = sorted(gts, key=lambda g: not g.has_objects)
+    best = gts[0]
+    for other in gts[1:]:
+        for hand in HANDS:
+            a, b = best.hands[hand], other.hands[hand]
+            same = np.array_equal(a.keys, b.keys) and np.array_equal(a.action, b.action)
+            if not same:
+                notes.append(
+                    f"{hand}: {other.where} disagrees with {best.where} on actions; "
+                    f"using the latter"
+                )
+    return best
+
+
+def _resolve_targets(
+    gt: GroundTruth, instances: list[str], instance_object: np.ndarray, notes: list[str]
+) -> None:
+    """Map a target instance that is never detected onto the take's only instance of its class.
+
+    The OptiTrack ground truth sometimes numbers an instance differently from the 3d_objects
+    files (``whisk_4`` for the detected ``whisk_2``); the object id is right, the number is not.
+    """
+    known = set(instances)
+    for seg in gt.hands.values():
+        for i, (t, o) in enumerate(zip(seg.target, seg.object_id)):
+            if t is None or t in known:
+                continue
+            same = [n for n, oid in zip(instances, instance_object) if oid == o]
+            if len(same) == 1:
+                seg.target[i] = same[0]
+                note = f"ground-truth target {t} is never detected; mapped to {same[0]}"
+                if note not in notes:
+                    notes.append(note)
+
+
+def quirks(report: dict, labels: dict) -> list[str]:
+    """One line per real-data quirk found in a take, for the summary table."""
+    out = []
+    if report["duplicate_frames"]:
+        out.append(
+            f"{report['duplicate_frames']} frames list instances twice "
+            f"({report['duplicate_entries']} extra entries, kept: {report['duplicate_policy']})"
+        )
+    if report["dropouts"]:
+        out.append("dropouts " + ", ".join(f"{k} x{v}" for k, v in report["dropouts"].items()))
+    if report["non_finite_boxes"]:
+        out.append(f"{report['non_finite_boxes']} non-finite boxes")
+    if report["order_changes"]:
+        out.append(f"object order changes in {report['order_changes']} frames")
+    if report["class_changes"]:
+        out.append(f"class changes: {report['class_changes']}")
+    if labels.get("unused_instances"):
+        out.append(f"never a target: {', '.join(labels['unused_instances'])}")
+    return out + list(report["notes"])
+
+
+def ingest_take(*args: object, **kwargs: object) -> dict:
+    """Ingest one take (see :func:`_ingest_take`) with the cyclic GC paused: parsing makes
+    millions of small objects, none cyclic, and each GC pass would walk them all."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        return _ingest_take(*args, **kwargs)  # type: ignore[arg-type]
+    finally:
+        if was:
+            gc.enable()
+
+
+def _ingest_take(
+    tf: TakeFiles,
+    read: Callable[[Member], bytes],
+    describe: Callable[[Member], str],
+    source_paths: list[str],
+    out: Path,
+    options: TakeOptions,
+    fingerprint: str,
+) -> dict:
+    """Ingest one take; returns its take.json record. Raises :class:`IngestError` on bad input."""
+    profile = tf.profile
+    take_where = f"take {tf.take_id}"
+    T = _contiguous(tf.objects, take_where, "3d_objects")
+    blobs = [read(tf.objects[t]) for t in range(T)]
+    raw = parse_objects(blobs, lambda t: describe(tf.objects[t]))
+    del blobs
+    obj_where = describe(tf.objects[0]).replace("frame_0.json", "frame_{frame}.json")
+    ct = canonicalise(raw, profile, obj_where, options.duplicates)
+    notes: list[str] = []
+
+    rel_frames = {t: m for t, m in tf.relations.items() if t < T}
+    if len(tf.relations) > len(rel_frames):
+        notes.append(
+            f"{len(tf.relations) - len(rel_frames)} relation files beyond the last frame ignored"
+        )
+    if tf.relations and len(rel_frames) < T:
+        notes.append(f"relation files for {len(rel_frames)} of {T} frames")
+    rel_raw = parse_relations(
+        {t: read(m) for t, m in sorted(rel_frames.items())},
+        raw.counts,
+        RELATION_ID,
+        lambda t: describe(tf.relations[t]),
+    )
+    relations, rel_stats = relations_table(rel_raw, raw, ct.det_instance, ct.instances, profile)
+
+    fps, fps_source = profile.default_fps, "profile default"
+    if tf.metadata is not None:
+        fps, count = _read_fps(read(tf.metadata), describe(tf.metadata))
+        fps_source = "metadata.csv"
+        if count is not None and count != T:
+            notes.append(f"metadata.csv frameCount {count} but {T} frame files")
+
+    gts = [
+        parse_ground_truth(
+            loads(read(m), describe(m)), describe(m), lambda s: instance_of(s, profile) or s
+        )
+        for m in sorted(tf.ground_truth)
+    ]
+    if not gts and not options.allow_missing_labels:
+        raise IngestError(
+            take_where,
+            "missing ground truth: no <take>.json for this take in any "
+            "source (pass --allow-missing-labels to ingest it unlabelled)",
+        )
+    labels_info: dict[str, object] = {"files": [describe(m) for m in sorted(tf.ground_truth)]}
+    if gts:
+        gt = _choose_gt(gts, notes)
+        notes.extend(gt.notes)
+        _resolve_targets(gt, ct.instances, ct.instance_object, notes)
+        fl = frame_labels(gt, T)
+        notes.extend(fl.notes)
+        labels_info.update(
+            format="objects" if gt.has_objects else "kit",
+            used=gt.where,
+            end_frames={h: int(gt.hands[h].keys[-1]) for h in HANDS},
+        )
+        unknown = sorted(set(fl.target_names) - set(ct.instances))
+        if unknown:
+            notes.append(f"ground-truth targets not among the detected instances: {unknown}")
+        targets = set(fl.target_names)
+        if gt.has_objects:
+            labels_info["unused_instances"] = [
+                i
+                for i, oid in zip(ct.instances, ct.instance_object)
+                if OBJECTS[oid] not in HANDS and i not in targets
+            ]
+        # (2, T) -> rows sorted by frame, hand
+        hand_col = np.tile(np.arange(2), T)
+        sel = (hand_col, np.repeat(np.arange(T), 2))
+        tcode = fl.target[sel]
+        names = fl.target_names
+        target = pa.DictionaryArray.from_arrays(
+            pa.array(np.where(tcode < 0, 0, tcode), pa.int32(), mask=tcode < 0),
+            pa.array(names if names else [""], pa.string()),
+        )
+        labels = pa.table(
+            {
+                "frame": pa.array(np.repeat(np.arange(T, dtype=np.int32), 2)),
+                "hand": pa.DictionaryArray.from_arrays(
+                    pa.array(hand_col, pa.int32()), pa.array(list(HANDS))
+                ),
+                "action": pa.array(fl.action[sel].astype(np.int8)),
+                "object_id": pa.array(fl.object_id[sel].astype(np.int8)),
+                "target": target,
+                "segment": pa.array(fl.segment[sel].astype(np.int16)),
+                "segment_start": pa.array(fl.segment_start[sel].astype(np.int32)),
+                "segment_end": pa.array(fl.segment_end[sel].astype(np.int32)),
+            },
+            schema=LABELS,
+        )
+        labels_info["labelled_frames"] = {
+            h: int(np.sum(fl.action[i] != NO_LABEL)) for i, h in enumerate(HANDS)
+        }
+    else:
+        labels = LABELS.empty_table()
+        labels_info["format"] = None
+
+    folder = take_dir(out, tf)
+    files: dict[str, dict] = {}
+    for name, table in (
+        ("objects", ct.objects),
+        ("detections", ct.detections),
+        ("relations", relations),
+        ("labels", labels),
+    ):
+        path = folder / f"{name}.parquet"
+        atomic_write_parquet(path, table)
+        files[name] = {
+            "path": f"{name}.parquet",
+            "rows": table.num_rows,
+            "bytes": path.stat().st_size,
+            "sha256": sha256_file(path),
+        }
+    record = {
+        "format_version": INGEST_FORMAT_VERSION,
+        "take_id": tf.take_id,
+        "dataset": tf.dataset,
+        "source_profile": profile.name,
+        "subject": tf.subject,
+        "task": tf.task,
+        "take": tf.take,
+        "n_frames": T,
+        "fps": fps,
+        "fps_source": fps_source,
+        "instances": ct.instances,
+        "instance_object_ids": ct.instance_object.tolist(),
+        "conversion": profile.conversion(),
+        "past_box": profile.past_box,
+        "inputs": [source_paths[si] for si in sorted({si for si, _ in tf.members()})],
+        "input_fingerprint": fingerprint,
+        "options": options.key(),
+        "files": files,
+        "labels": labels_info,
+        "report": {**ct.stats, **rel_stats, "notes": notes},
+    }
+    record["quirks"] = quirks(record["report"], labels_info)
+    atomic_write_json(folder / "take.json", record)
+    return record

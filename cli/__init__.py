@@ -1,0 +1,1 @@
+"""Command-line entry points: ``bimacs`` (dataset pipeline) and ``taskgraph`` (models)."""

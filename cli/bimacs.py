@@ -1,0 +1,138 @@
+"""``bimacs``: the dataset pipeline's command line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from bimacs_pipeline.errors import BimacsError
+
+app = typer.Typer(
+    help="KIT Bimanual Actions dataset pipeline.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+console = Console(stderr=True)
+
+
+@app.command()
+def ingest(
+    sources: Annotated[list[Path], typer.Argument(help="folders, release zips, .tar.xz archives")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="dataset folder to write")],
+    source: Annotated[str, typer.Option(help="source profile: kit|zed|optitrack|auto")] = "auto",
+    name: Annotated[str | None, typer.Option(help="dataset name (default: the profile)")] = None,
+    duplicates: Annotated[str, typer.Option(help="duplicate entries: last|first|mean")] = "last",
+    strict: Annotated[bool, typer.Option(help="stop at the first bad take")] = False,
+    allow_missing_labels: Annotated[
+        bool, typer.Option(help="ingest takes without ground truth")
+    ] = False,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="worker processes (0: all cores)")] = 0,
+) -> None:
+    """Read recordings into canonical per-take Parquet tables and a manifest."""
+    from bimacs_pipeline.ingest import ingest as run
+    from bimacs_pipeline.take import TakeOptions
+
+    if duplicates not in ("last", "first", "mean"):
+        raise typer.BadParameter("--duplicates must be last, first or mean")
+    with Progress(
+        TextColumn("[bold]ingest"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    ) as progress:
+        task = progress.add_task("takes", total=None)
+
+        def on_progress(kind: str, done: int, total: int) -> None:
+            progress.update(task, total=total, completed=done)
+
+        try:
+            result = run(
+                sources,
+                out,
+                source=source,
+                name=name,
+                options=TakeOptions(
+                    duplicates=duplicates,  # type: ignore[arg-type]
+                    allow_missing_labels=allow_missing_labels,
+                ),
+                strict=strict,
+                jobs=jobs or None,
+                on_progress=on_progress,
+            )
+        except BimacsError as e:
+            console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+            raise typer.Exit(2) from None
+    table = Table(title=f"ingest -> {out}")
+    table.add_column("take", no_wrap=True)
+    for col in ("status", "frames", "instances", "fps"):
+        table.add_column(col, no_wrap=True)
+    table.add_column("quirks / error", overflow="fold")
+    for r in result.results:
+        style = {"failed": "red", "skipped": "dim"}.get(r.status, "")
+        table.add_row(
+            r.take_id,
+            r.status,
+            str(r.n_frames or ""),
+            str(r.instances or ""),
+            f"{r.fps:g}" if r.fps else "",
+            r.error or "; ".join(r.notes),
+            style=style,
+        )
+    Console(width=max(Console().width, 140)).print(table)
+    counts = {
+        s: sum(r.status == s for r in result.results) for s in ("ingested", "skipped", "failed")
+    }
+    console.print(
+        ", ".join(f"{v} {k}" for k, v in counts.items()) + f"; manifest: {out / 'manifest.json'}"
+    )
+    if result.failed:
+        raise typer.Exit(1)
+
+
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Argument(help="folder to write the release files into")],
+    subjects: Annotated[int, typer.Option(help="subjects")] = 3,
+    takes: Annotated[int, typer.Option(help="takes per subject and task")] = 4,
+    tasks: Annotated[
+        str, typer.Option(help="comma-separated tasks (full or short names)")
+    ] = "cooking,clear_up",
+    seed: Annotated[int, typer.Option(help="random seed")] = 0,
+    fmt: Annotated[str, typer.Option("--format", help="zip (the KIT release) or dir")] = "zip",
+    object_labels: Annotated[
+        bool, typer.Option(help="also write object-labelled ground truth")
+    ] = True,
+) -> None:
+    """Generate a synthetic dataset in the KIT release format (the embedded default)."""
+    from bimacs_pipeline.synth import SynthConfig, generate
+    from bimacs_pipeline.vocab import resolve_task
+
+    try:
+        cfg = SynthConfig(
+            tasks=tuple(resolve_task(t.strip()) for t in tasks.split(",")),
+            subjects=subjects,
+            takes=takes,
+            seed=seed,
+            format=fmt,  # type: ignore[arg-type]
+            object_labels=object_labels,
+        )
+    except KeyError as e:
+        raise typer.BadParameter(str(e)) from None
+    paths = generate(out, cfg, progress=True)
+    for p in paths:
+        console.print(str(p))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
