@@ -20,6 +20,7 @@ install: $(PY)
 demo: install
 	$(VENV)/bin/bimacs synth $(DEMO)/release
 	$(VENV)/bin/bimacs ingest $(DEMO)/release --out $(DEMO)/dataset --name synth
+	$(VENV)/bin/bimacs build-graphs $(DEMO)/dataset --out $(DEMO)/shards
 
 test: install
 	$(PY) -m pytest -q -n 2

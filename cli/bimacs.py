@@ -130,6 +130,101 @@ def synth(
         console.print(str(p))
 
 
+@app.command("build-graphs")
+def build_graphs_cmd(
+    dataset: Annotated[Path, typer.Argument(help="an ingested dataset folder")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="shard folder to write")],
+    config: Annotated[
+        Path | None, typer.Option(help="GraphConfig as JSON (partial is fine)")
+    ] = None,
+    H: Annotated[int | None, typer.Option("--H", help="history frames")] = None,
+    S: Annotated[int | None, typer.Option("--S", help="history sample rate")] = None,
+    P: Annotated[int | None, typer.Option("--P", help="prediction horizon")] = None,
+    n_past: Annotated[int | None, typer.Option(help="history action-object pairs")] = None,
+    mirror: Annotated[bool | None, typer.Option(help="add mirrored copies")] = None,
+    speeds: Annotated[str | None, typer.Option(help="speed factors, e.g. 0.8,1.25")] = None,
+    relations: Annotated[str | None, typer.Option(help="files|recompute")] = None,
+    formats: Annotated[str, typer.Option(help="parquet,hdf5")] = "parquet,hdf5",
+    force: Annotated[bool, typer.Option(help="rebuild even when up to date")] = False,
+) -> None:
+    """Preprocess, augment and write the per-frame graphs as Parquet and HDF5 shards."""
+    import orjson
+
+    from bimacs_pipeline.graphs import GraphConfig, build_graphs
+
+    d = GraphConfig().to_dict()
+    if config is not None:
+        d.update(orjson.loads(config.read_bytes()))
+    for key, val in (
+        ("H", H),
+        ("S", S),
+        ("P", P),
+        ("n_past", n_past),
+        ("mirror", mirror),
+        ("relations", relations),
+    ):
+        if val is not None:
+            d[key] = val
+    if speeds is not None:
+        d["speeds"] = [float(x) for x in speeds.split(",") if x.strip()]
+    try:
+        cfg = GraphConfig.from_dict(d)
+    except (TypeError, ValueError) as e:
+        raise typer.BadParameter(str(e)) from None
+    with Progress(
+        TextColumn("[bold]build-graphs"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.description}"),
+        TimeElapsedColumn(),
+        console=console,
+    ) as prog:
+        task = prog.add_task("", total=None)
+
+        def on_progress(done: int, total: int, take_id: str) -> None:
+            prog.update(task, total=total, completed=done, description=take_id)
+
+        try:
+            res = build_graphs(
+                dataset,
+                out,
+                cfg,
+                formats=tuple(formats.split(",")),
+                force=force,
+                on_progress=on_progress,
+            )
+        except BimacsError as e:
+            console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+            raise typer.Exit(2) from None
+    rep = res.meta.report
+    if res.skipped:
+        console.print(f"up to date: {out} (use --force to rebuild)")
+    table = Table(title=f"build-graphs -> {out}")
+    for col in ("take", "nodes kept", "frames", "fps", "targets", "dropped / changed"):
+        table.add_column(col, overflow="fold")
+    for t in rep["takes"]:
+        table.add_row(
+            t["take_id"],
+            f"{t['nodes_kept']}/{t['nodes_in']}",
+            str(t["frames"]),
+            f"{t['fps']:g}",
+            "inferred" if t["targets_inferred"] else "ground truth",
+            "; ".join(t["history"]),
+        )
+    Console(width=max(Console().width, 140)).print(table)
+    sizes = ", ".join(
+        f"{k} {v / 1e6:.2f} MB ({rep['bytes_per_sample'][k]:.0f} B/sample)"
+        for k, v in rep["bytes"].items()
+    )
+    console.print(
+        f"{rep['take_graphs']} take graphs ({len(rep['takes'])} recordings), "
+        f"{rep['frames']} frames, {rep['samples']} samples "
+        f"({rep['samples_unaugmented']} unaugmented); {sizes}; "
+        f"{rep['seconds']:.1f} s",
+        soft_wrap=True,
+    )
+
+
 def main() -> None:
     app()
 

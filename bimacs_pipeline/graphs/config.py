@@ -1,0 +1,77 @@
+"""Configuration of the graph build: window sizes, relations, augmentation.
+
+Defaults reproduce the paper (section IV-A and V: H = S = P = 10, n_past = 20). Where the paper
+is silent the choice is commented and explained in ``docs/graphs.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from bimacs_pipeline.config_io import from_dict, to_dict
+from bimacs_pipeline.preprocess import PreprocessConfig
+from bimacs_pipeline.targets import TargetConfig
+
+
+@dataclass(frozen=True)
+class RelationSettings:
+    """How relations are computed where they are recomputed (canonical metres).
+
+    The per-profile defaults reproduce the published files: ZED zeta 0.5 m and OptiTrack
+    0.5 mm with the previous frame as the past, and KIT-style sources (including the synthetic
+    release) 5 mm with the box a third of a second earlier.
+    """
+
+    mode: Literal["compatible", "corrected"] = "compatible"
+    zeta_m: dict[str, float] = field(
+        default_factory=lambda: {"kit": 0.005, "zed": 0.5, "optitrack": 0.0005}
+    )
+    past_s: dict[str, float] = field(
+        default_factory=lambda: {"kit": 1 / 3, "zed": 1 / 30, "optitrack": 1 / 30}
+    )
+    default_zeta_m: float = 0.005
+    default_past_s: float = 1 / 3
+
+    def zeta(self, profile: str) -> float:
+        return self.zeta_m.get(profile, self.default_zeta_m)
+
+    def past_offset(self, profile: str, fps: float) -> int:
+        return max(1, round(self.past_s.get(profile, self.default_past_s) * fps))
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Everything that decides the content of a graph shard."""
+
+    H: int = 10  # history frames
+    S: int = 10  # history sample rate: every S-th frame
+    P: int = 10  # prediction horizon (steps)
+    n_past: int = 20  # most recent action-object pairs per hand in the decoder queries
+    #: frames between prediction steps; None = S (the paper samples history every S-th frame
+    #: and is silent about the future; the same rate keeps past and future on one time grid)
+    future_stride: int | None = None
+    #: "files": use the relations read from the files where the geometry is unchanged;
+    #: "recompute": always recompute. Speed-augmented copies are always recomputed (their
+    #: dynamics change); mirrored copies map the masks exactly (left of <-> right of).
+    relations: Literal["files", "recompute"] = "files"
+    relation_settings: RelationSettings = field(default_factory=RelationSettings)
+    #: augmentation, applied to copies of the takes (training folds use them, tests never)
+    mirror: bool = True
+    speeds: tuple[float, ...] = ()
+    #: preprocessing stages and their order (docs/preprocessing.md)
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    #: infer target objects where the ground truth names none (KIT): see docs/targets.md
+    infer_targets: bool = True
+    targets: TargetConfig = field(default_factory=TargetConfig)
+
+    @property
+    def stride(self) -> int:
+        return self.S if self.future_stride is None else self.future_stride
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GraphConfig:
+        return from_dict(cls, d)

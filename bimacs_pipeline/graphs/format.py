@@ -1,0 +1,109 @@
+"""The graph shard format, declared once: file names, table schemas, the metadata file.
+
+A shard folder holds the same content twice, for different readers:
+
+* ``graphs.parquet/`` with five tables (``takes``, ``frames``, ``nodes``, ``edges``,
+  ``segments``), one row group per take: pandas, pyarrow, polars, duckdb;
+* ``graphs.h5``: one HDF5 group per take (``/takes/<dataset>/<subject>/<task>/<take>[#aug]``)
+  with dense arrays: h5py;
+* ``shards.json``: :class:`ShardMeta` (format version, vocabularies, config, split,
+  normalisation statistics per fold, report).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import orjson
+import pyarrow as pa
+
+from bimacs_pipeline.errors import FormatVersionError
+
+SHARD_FORMAT_VERSION = 1
+META_FILE = "shards.json"
+PARQUET_DIR = "graphs.parquet"
+HDF5_FILE = "graphs.h5"
+
+_STR = pa.string()
+TAKES = pa.schema([
+    ("take_idx", pa.int32()), ("take_id", _STR), ("source_take", _STR), ("augmentation", _STR),
+    ("dataset", _STR), ("subject", _STR), ("task", _STR), ("task_id", pa.int16()),
+    ("fps", pa.float32()), ("n_frames", pa.int32()), ("n_nodes", pa.int16()),
+    ("instances", pa.list_(_STR)), ("object_ids", pa.list_(pa.int16())),
+])  # fmt: skip
+_HANDED = ("action", "object", "target", "segment", "future_action", "future_object")
+FRAMES = pa.schema(
+    [("take_idx", pa.int32()), ("frame", pa.int32())]
+    + [(f"{c}_{h}", pa.int32() if c == "segment" else pa.int16())
+       for c in _HANDED for h in ("left", "right")]
+)  # fmt: skip
+NODES = pa.schema([
+    ("take_idx", pa.int32()), ("frame", pa.int32()), ("node", pa.int16()),
+    ("x", pa.float32()), ("y", pa.float32()), ("z", pa.float32()), ("valid", pa.bool_()),
+])  # fmt: skip
+EDGES = pa.schema([
+    ("take_idx", pa.int32()), ("frame", pa.int32()), ("subject", pa.int16()),
+    ("object", pa.int16()), ("relations", pa.uint16()),
+])  # fmt: skip
+SEGMENTS = pa.schema([
+    ("take_idx", pa.int32()), ("segment", pa.int32()), ("hand", pa.int8()),
+    ("start", pa.int32()), ("end", pa.int32()), ("action", pa.int16()), ("object", pa.int16()),
+])  # fmt: skip
+TABLES = {"takes": TAKES, "frames": FRAMES, "nodes": NODES, "edges": EDGES,
+          "segments": SEGMENTS}  # fmt: skip
+
+TABLE_DOCS = {
+    "takes": "one row per (possibly augmented) take; take_idx is the key of every other table",
+    "frames": "one row per take and frame: per-hand labels (-1 = none/unlabelled), segment = "
+    "row in the take's segments, future_* = a_F, o_F",
+    "nodes": "one row per take, frame and node: box centre (canonical metres, not "
+    "standardised) and validity",
+    "edges": "one row per take, frame and ordered node pair with a non-zero relation mask "
+    "(bit r = vocabulary relations[r]); absent pairs have mask 0",
+    "segments": "per take, both hands' action segments [start, end), left hand first",
+}
+
+
+@dataclass
+class ShardMeta:
+    """``shards.json``: what a consumer needs besides the arrays."""
+
+    format_version: int
+    vocabulary: dict[str, list[str]]
+    config: dict
+    takes: list[dict]  # take_idx order: take_id, source_take, augmentation, subject_key, ...
+    #: leave-one-subject-out: subject keys ("<dataset>/<subject>") and per fold its train keys
+    split: dict
+    #: {"all": {"mean": [3], "std": [3]}, "folds": {subject_key: {...}}}: box-centre stats
+    #: over the training takes (augmented copies included) of each fold
+    normalisation: dict
+    source: dict = field(default_factory=dict)  # the ingest manifest it was built from
+    report: dict = field(default_factory=dict)
+    formats: list[str] = field(default_factory=lambda: ["parquet", "hdf5"])
+
+    def write(self, folder: Path) -> None:
+        from bimacs_pipeline.io import atomic_write_bytes
+
+        atomic_write_bytes(
+            folder / META_FILE, orjson.dumps(dataclasses.asdict(self), option=orjson.OPT_INDENT_2)
+        )
+
+    @classmethod
+    def read(cls, folder: str | Path) -> ShardMeta:
+        path = Path(folder) / META_FILE
+        try:
+            d = orjson.loads(path.read_bytes())
+        except FileNotFoundError:
+            raise FormatVersionError(
+                f"{path}: no shard metadata; run `bimacs build-graphs`"
+            ) from None
+        v = d.get("format_version")
+        if v != SHARD_FORMAT_VERSION:
+            raise FormatVersionError(
+                f"{path}: graph shard format version {v}, this toolkit "
+                f"reads {SHARD_FORMAT_VERSION}; rebuild with "
+                "`bimacs build-graphs`"
+            )
+        return cls(**d)

@@ -1,0 +1,163 @@
+"""Reading a shard folder into flat arrays: every frame of every take stored once.
+
+:class:`GraphStore` concatenates the takes along one global frame axis (``F`` frames in all)
+and pads nodes to the largest take (``N`` = max nodes); a window is then a set of indices into
+these arrays, so memory per training sample does not grow with H or P.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import h5py
+import numpy as np
+import pyarrow.parquet as pq
+
+from bimacs_pipeline.graphs.format import HDF5_FILE, PARQUET_DIR, ShardMeta
+
+
+@dataclass
+class GraphStore:
+    """All frames of a shard folder. K takes, F frames, N padded nodes, G segments."""
+
+    meta: ShardMeta
+    take_offset: np.ndarray  # (K + 1,) first global frame of each take
+    n_nodes: np.ndarray  # (K,)
+    object_ids: np.ndarray  # (K, N) int64, -1 for padding nodes
+    task_id: np.ndarray  # (K,)
+    pos: np.ndarray  # (F, N, 3) float32, canonical metres
+    valid: np.ndarray  # (F, N) bool
+    edges: np.ndarray  # (F, N, N) uint16
+    action: np.ndarray  # (F, 2) int64
+    object_: np.ndarray  # (F, 2) int64
+    target: np.ndarray  # (F, 2) int64
+    future_action: np.ndarray  # (F, 2) int64
+    future_object: np.ndarray  # (F, 2) int64
+    segment: np.ndarray  # (F, 2) int64, global index into the seg_* arrays
+    seg_offset: np.ndarray  # (K + 1,) first global segment of each take
+    seg_hand: np.ndarray  # (G,)
+    seg_start: np.ndarray  # (G,) frame within the take
+    seg_action: np.ndarray  # (G,)
+    seg_object: np.ndarray  # (G,)
+
+    @property
+    def n_takes(self) -> int:
+        return len(self.n_nodes)
+
+    @property
+    def take_of_frame(self) -> np.ndarray:
+        """(F,) take index of every global frame."""
+        return np.repeat(np.arange(self.n_takes), np.diff(self.take_offset))
+
+    def nbytes(self) -> int:
+        return sum(v.nbytes for v in self.__dict__.values() if isinstance(v, np.ndarray))
+
+
+def _assemble(meta: ShardMeta, per_take: list[dict[str, np.ndarray]]) -> GraphStore:
+    K = len(per_take)
+    T = np.array([len(d["action"]) for d in per_take])
+    Nk = np.array([len(d["object_ids"]) for d in per_take])
+    N = int(Nk.max()) if K else 0
+    off = np.r_[0, np.cumsum(T)]
+    F = int(off[-1])
+    pos = np.zeros((F, N, 3), np.float32)
+    valid = np.zeros((F, N), bool)
+    edges = np.zeros((F, N, N), np.uint16)
+    obj = np.full((K, N), -1, np.int64)
+    for k, d in enumerate(per_take):  # a loop over takes, each a block copy
+        a, b, n = off[k], off[k + 1], Nk[k]
+        pos[a:b, :n] = d["pos"]
+        valid[a:b, :n] = d["valid"]
+        edges[a:b, :n, :n] = d["edges"]
+        obj[k, :n] = d["object_ids"]
+    G = np.array([len(d["seg_start"]) for d in per_take])
+    seg_off = np.r_[0, np.cumsum(G)]
+
+    def cat(key: str) -> np.ndarray:
+        return np.concatenate([d[key] for d in per_take]).astype(np.int64)
+
+    segment = cat("segment") + np.repeat(seg_off[:-1], T)[:, None]
+    return GraphStore(
+        meta=meta,
+        take_offset=off,
+        n_nodes=Nk,
+        object_ids=obj,
+        task_id=np.array([t["task_id"] for t in meta.takes], np.int64),
+        pos=pos,
+        valid=valid,
+        edges=edges,
+        action=cat("action"),
+        object_=cat("object"),
+        target=cat("target"),
+        future_action=cat("future_action"),
+        future_object=cat("future_object"),
+        segment=segment,
+        seg_offset=seg_off,
+        seg_hand=cat("seg_hand"),
+        seg_start=cat("seg_start"),
+        seg_action=cat("seg_action"),
+        seg_object=cat("seg_object"),
+    )
+
+
+def _read_hdf5(folder: Path, meta: ShardMeta) -> list[dict[str, np.ndarray]]:
+    out = []
+    with h5py.File(folder / HDF5_FILE, "r") as f:
+        for t in meta.takes:
+            g = f["takes"][t["take_id"]]
+            out.append({k: g[k][()] for k in g if k != "instances"})
+    return out
+
+
+def _read_parquet(folder: Path, meta: ShardMeta) -> list[dict[str, np.ndarray]]:
+    base = folder / PARQUET_DIR
+    takes = pq.read_table(base / "takes.parquet").to_pandas()
+    frames = pq.read_table(base / "frames.parquet")
+    nodes = pq.read_table(base / "nodes.parquet")
+    edges = pq.read_table(base / "edges.parquet")
+    segs = pq.read_table(base / "segments.parquet")
+
+    def split(table, key="take_idx"):  # rows are sorted by take_idx: cut by counts
+        col = table.column(key).to_numpy()
+        cuts = np.searchsorted(col, np.arange(len(takes) + 1))
+        return {name: table.column(name).to_numpy() for name in table.column_names}, cuts
+
+    fr, fcut = split(frames)
+    nd, ncut = split(nodes)
+    ed, ecut = split(edges)
+    sg, scut = split(segs)
+    out = []
+    for k, row in takes.iterrows():
+        T, N = int(row["n_frames"]), int(row["n_nodes"])
+        a, b = ncut[k], ncut[k + 1]
+        pos = np.stack([nd["x"][a:b], nd["y"][a:b], nd["z"][a:b]], -1).reshape(T, N, 3)
+        e = np.zeros((T, N, N), np.uint16)
+        a2, b2 = ecut[k], ecut[k + 1]
+        e[ed["frame"][a2:b2], ed["subject"][a2:b2], ed["object"][a2:b2]] = ed["relations"][a2:b2]
+        f0, f1 = fcut[k], fcut[k + 1]
+        s0, s1 = scut[k], scut[k + 1]
+        d = {
+            "pos": pos,
+            "valid": nd["valid"][a:b].reshape(T, N),
+            "edges": e,
+            "object_ids": np.asarray(row["object_ids"], np.int16),
+            "seg_hand": sg["hand"][s0:s1],
+            "seg_start": sg["start"][s0:s1],
+            "seg_end": sg["end"][s0:s1],
+            "seg_action": sg["action"][s0:s1],
+            "seg_object": sg["object"][s0:s1],
+        }
+        for name in ("action", "object", "target", "segment", "future_action", "future_object"):
+            d[name] = np.stack([fr[f"{name}_left"][f0:f1], fr[f"{name}_right"][f0:f1]], -1)
+        out.append(d)
+    return out
+
+
+def read_store(folder: str | Path, fmt: Literal["hdf5", "parquet"] = "hdf5") -> GraphStore:
+    """Load a shard folder (either format: same content) into a :class:`GraphStore`."""
+    folder = Path(folder)
+    meta = ShardMeta.read(folder)
+    per_take = _read_hdf5(folder, meta) if fmt == "hdf5" else _read_parquet(folder, meta)
+    return _assemble(meta, per_take)

@@ -1,0 +1,170 @@
+"""The model inputs: H-frame graph windows and their P-step targets, sliced from a shard store.
+
+A sample is a (take, frame t) pair. Its window is gathered by index from the per-frame arrays
+of :class:`bimacs_pipeline.graphs.store.GraphStore` (nothing is materialised per sample), for a
+whole batch at once with numpy fancy indexing:
+
+* history frames ``t - (H-1)S, ..., t - S, t``; frames before the take's start are clamped to
+  frame 0 and flagged in ``hist_mask``;
+* prediction steps ``t + s, ..., t + Ps`` with ``s`` the config's future stride (default S);
+  steps past the take's end are masked (``horizon_mask``);
+* per hand the ``n_past`` most recent action segments up to and including the current one.
+
+Coordinates are standardised with the statistics of the fold's training split
+(``shards.json["normalisation"]``); :meth:`GraphWindows.destandardise` undoes it (RMSE in metres).
+Object targets use class ``n_objects`` for "no object" (idle); -1 marks unlabelled (ignored).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from bimacs_pipeline.graphs.store import GraphStore
+
+IGNORE = -1
+
+
+@dataclass(frozen=True)
+class WindowSpec:
+    H: int
+    S: int
+    P: int
+    n_past: int
+    stride: int
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> WindowSpec:
+        stride = cfg.get("future_stride") or cfg["S"]
+        return cls(cfg["H"], cfg["S"], cfg["P"], cfg["n_past"], stride)
+
+
+def loso_takes(store: GraphStore, test_subject: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """Leave-one-subject-out: (train take indices incl. augmented copies, test take indices of
+    the held-out subject's recordings only). ``None``: every take trains, none tests."""
+    keys = np.array([t["subject_key"] for t in store.meta.takes])
+    aug = np.array([bool(t["augmentation"]) for t in store.meta.takes])
+    if test_subject is None:
+        return np.arange(store.n_takes), np.zeros(0, dtype=np.int64)
+    if test_subject not in set(keys):
+        raise KeyError(f"unknown subject {test_subject!r}; shards have {sorted(set(keys))}")
+    return np.flatnonzero(keys != test_subject), np.flatnonzero((keys == test_subject) & ~aug)
+
+
+class GraphWindows(torch.utils.data.Dataset):
+    """Samples of the given takes. ``normalisation``: {"mean": [3], "std": [3]}."""
+
+    def __init__(
+        self,
+        store: GraphStore,
+        takes: np.ndarray,
+        normalisation: dict,
+        min_history: int = 0,
+        labelled_only: bool = True,
+    ) -> None:
+        self.store = store
+        self.spec = WindowSpec.from_config(store.meta.config)
+        self.n_objects = len(store.meta.vocabulary["objects"])
+        self.mean = np.asarray(normalisation["mean"], np.float32)
+        self.std = np.asarray(normalisation["std"], np.float32)
+        self.pos = np.where(store.valid[..., None], (store.pos - self.mean) / self.std, 0.0).astype(
+            np.float32
+        )  # (F, N, 3) standardised once
+        take_of = store.take_of_frame
+        local = np.arange(len(take_of)) - store.take_offset[take_of]
+        keep = np.isin(take_of, takes) & (local >= min_history)
+        if labelled_only:
+            keep &= (store.action >= 0).any(axis=1)
+        self.frames = np.flatnonzero(keep)  # (M,) global frame of each sample
+        n_left = np.bincount(
+            np.repeat(np.arange(store.n_takes), np.diff(store.seg_offset)),
+            weights=(store.seg_hand == 0),
+            minlength=store.n_takes,
+        ).astype(int)
+        self.seg_first = np.stack([store.seg_offset[:-1], store.seg_offset[:-1] + n_left], 1)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict[str, Tensor]:
+        return {k: v[0] for k, v in self.batch(np.array([i])).items()}
+
+    def __getitems__(self, idx: list[int]) -> dict[str, Tensor]:
+        return self.batch(np.asarray(idx))
+
+    def destandardise(self, xyz: Tensor) -> Tensor:
+        """(..., 3) standardised coordinates -> canonical metres."""
+        return xyz * torch.as_tensor(self.std, device=xyz.device) + torch.as_tensor(
+            self.mean, device=xyz.device
+        )
+
+    def _object_class(self, obj: np.ndarray, act: np.ndarray) -> np.ndarray:
+        return np.where(act < 0, IGNORE, np.where(obj >= 0, obj, self.n_objects))
+
+    def batch(self, idx: np.ndarray) -> dict[str, Tensor]:
+        """Samples ``idx`` (B,) -> the model's input and target tensors (see module docstring)."""
+        st, sp = self.store, self.spec
+        g = self.frames[idx]  # (B,) global frame
+        k = st.take_of_frame[g]  # (B,) take
+        off = st.take_offset[k]  # (B,)
+        t = g - off  # (B,) frame within the take
+        T = st.take_offset[k + 1] - off  # (B,)
+        th = t[:, None] + (np.arange(sp.H) - (sp.H - 1)) * sp.S  # (B, H)
+        hist_mask = th >= 0
+        gh = off[:, None] + np.maximum(th, 0)  # (B, H)
+        tf = t[:, None] + sp.stride * np.arange(1, sp.P + 1)  # (B, P)
+        horizon_mask = tf < T[:, None]
+        gf = off[:, None] + np.minimum(tf, T[:, None] - 1)  # (B, P)
+        gn = off + np.minimum(t + sp.stride, T - 1)  # (B,) the next step
+
+        pos_h = self.pos[gh].transpose(0, 2, 1, 3)  # (B, H, N, 3) -> (B, N, H, 3)
+        valid_h = (st.valid[gh] & hist_mask[..., None]).transpose(0, 2, 1)  # (B, N, H)
+        edges_h = (
+            st.edges[gh].transpose(0, 2, 3, 1).astype(np.int32)
+        )  # (B, H, N, N) -> (B, N, N, H)
+        motion = self.pos[gf].transpose(0, 2, 1, 3)  # (B, P, N, 3) -> (B, N, P, 3)
+        motion_mask = (st.valid[gf] & horizon_mask[..., None]).transpose(0, 2, 1)  # (B, N, P)
+
+        act_f = np.where(horizon_mask[..., None], st.action[gf], IGNORE)  # (B, P, 2)
+        obj_f = self._object_class(st.object_[gf], act_f)
+        seg = st.segment[g]  # (B, 2) global segment of the current frame
+        hidx = seg[:, :, None] - np.arange(sp.n_past)[::-1]  # (B, 2, n_past), oldest first
+        past_mask = hidx >= self.seg_first[k][:, :, None]
+        hidx = np.maximum(hidx, 0)
+        past_act = np.where(past_mask, st.seg_action[hidx], IGNORE)
+        node_obj = st.object_ids[k]  # (B, N)
+        out = {
+            "node_object": node_obj, "node_mask": node_obj >= 0, "task": st.task_id[k],
+            "pos": pos_h, "pos_valid": valid_h, "edges": edges_h,
+            "hist_frames": np.maximum(th, 0), "hist_mask": hist_mask, "t": t,
+            "action": st.action[g], "object": self._object_class(st.object_[g], st.action[g]),
+            "next_action": st.action[gn],
+            "next_object": self._object_class(st.object_[gn], st.action[gn]),
+            "future_action": np.where(st.action[g] >= 0, st.future_action[g], IGNORE),
+            "future_object": self._object_class(st.future_object[g], st.action[g]),
+            "horizon_action": act_f.transpose(0, 2, 1),  # (B, 2, P)
+            "horizon_object": obj_f.transpose(0, 2, 1),
+            "horizon_mask": horizon_mask, "motion": motion, "motion_mask": motion_mask,
+            "past_action": past_act,
+            "past_object": self._object_class(np.where(past_mask, st.seg_object[hidx], -1),
+                                              past_act),
+            "past_start": np.where(past_mask, st.seg_start[hidx], 0),
+            "past_mask": past_mask,
+        }  # fmt: skip
+        return {k_: torch.from_numpy(np.ascontiguousarray(v)) for k_, v in out.items()}
+
+    def iter_batches(
+        self, batch_size: int, shuffle: bool = True, generator: np.random.Generator | None = None
+    ) -> Iterator[dict[str, Tensor]]:
+        """Batches over the whole dataset (a permutation when ``shuffle``)."""
+        order = (
+            (generator or np.random.default_rng()).permutation(len(self))
+            if shuffle
+            else np.arange(len(self))
+        )
+        for a in range(0, len(order), batch_size):
+            yield self.batch(order[a : a + batch_size])
