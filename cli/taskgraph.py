@@ -2,13 +2,48 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+from pathlib import Path
+from typing import Annotated
+
 import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from bimacs_pipeline.errors import BimacsError
+from taskgraph_models.training.trainer import TrainConfig
 
 app = typer.Typer(
-    help="Task-graph models: training, cross-validation, export.",
+    help="Task-graph models: training, cross-validation, finetuning, export.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
 )
+console = Console(stderr=True)
+
+ShardsOpt = Annotated[Path, typer.Option("--shards", "-s", help="graph shard folder")]
+OutOpt = Annotated[Path, typer.Option("--out", "-o", help="output folder")]
+EpochsOpt = Annotated[int, typer.Option(help="epochs (every model compared at the same one)")]
+
+
+def _train_cfg(epochs: int, batch: int, lr: float, seed: int, max_steps: int | None) -> TrainConfig:
+    return TrainConfig(
+        epochs=epochs, batch_size=batch, lr=lr, seed=seed, max_steps_per_epoch=max_steps
+    )
+
+
+def _models(spec: str) -> list[str]:
+    from taskgraph_models.models import MODELS
+
+    names = list(MODELS) if spec == "all" else [m.strip() for m in spec.split(",")]
+    unknown = [m for m in names if m not in MODELS]
+    if unknown:
+        raise typer.BadParameter(f"unknown model(s) {unknown}; known: {', '.join(MODELS)}")
+    return names
+
+
+def _print_summary(path: Path) -> None:
+    console.print(path.read_text(), soft_wrap=True, markup=False)
 
 
 @app.command()
@@ -17,6 +52,178 @@ def version() -> None:
     from taskgraph_models import __version__
 
     typer.echo(__version__)
+
+
+@app.command()
+def models() -> None:
+    """The registered models: parameters (KIT vocabulary, paper settings) and what they encode."""
+    from taskgraph_models.models import parameter_table
+
+    table = Table(title="model zoo (KIT vocabulary, paper settings)")
+    for col in ("name", "parameters", "paper", "difference", "encodes"):
+        table.add_column(
+            col, justify="right" if col in ("parameters", "paper", "difference") else "left"
+        )
+    for r in parameter_table():
+        table.add_row(
+            r["name"],
+            f"{r['parameters']:,}",
+            f"{r['paper']:,}",
+            f"{100 * r['difference']:+.1f}%",
+            r["encodes"],
+        )
+    Console(width=max(Console().width, 120)).print(table)
+
+
+@app.command()
+def cv(
+    shards: ShardsOpt,
+    out: OutOpt,
+    model: Annotated[str, typer.Option(help="model name, comma list, or 'all'")] = "mpnn",
+    task: Annotated[
+        list[str] | None, typer.Option(help="restrict to task(s) (single-task)")
+    ] = None,
+    seeds: Annotated[int, typer.Option(help="seeds per fold")] = 4,
+    epochs: EpochsOpt = 20,
+    batch: Annotated[int, typer.Option(help="batch size")] = 128,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate")] = 1e-3,
+    max_steps: Annotated[int | None, typer.Option(help="cap steps per epoch (smoke runs)")] = None,
+    subject: Annotated[list[str] | None, typer.Option(help="only these held-out subjects")] = None,
+) -> None:
+    """Leave-one-subject-out cross-validation over subjects and seeds; tables and a plot."""
+    from bimacs_pipeline.graphs import read_store
+    from taskgraph_models.training.cv import cross_validate
+
+    names = _models(model)
+    try:
+        store = read_store(shards)
+        with Progress(
+            TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), console=console
+        ) as prog:
+            bar = prog.add_task("cv", total=None)
+
+            def on_run(m: str, s: str, seed: int, what: str) -> None:
+                prog.update(bar, description=f"{m} | held out {s} | seed {seed}: {what}")
+
+            def on_step(epoch: int, step: int, loss: float) -> None:
+                prog.update(
+                    bar,
+                    description=f"{prog.tasks[0].description.split(' [')[0]} "
+                    f"[epoch {epoch} step {step} loss {loss:.3g}]",
+                )
+
+            df = cross_validate(
+                store,
+                names,
+                out,
+                seeds=tuple(range(seeds)),
+                cfg=_train_cfg(epochs, batch, lr, 0, max_steps),
+                tasks=task,
+                subjects=subject,
+                on_run=on_run,
+                on_step=on_step,
+            )
+    except (BimacsError, ValueError, KeyError) as e:
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        raise typer.Exit(2) from None
+    if not len(df):
+        console.print("[red]error:[/red] no fold has both training and test takes")
+        raise typer.Exit(2)
+    _print_summary(out / "summary.md")
+    console.print(f"tables: {out}/results.csv, results.json, summary.md; plot: {out}/results.png")
+
+
+@app.command()
+def train(
+    shards: ShardsOpt,
+    out: OutOpt,
+    model: Annotated[str, typer.Option(help="model name")] = "mpnn",
+    test_subject: Annotated[str | None, typer.Option(help="hold out this subject")] = None,
+    epochs: EpochsOpt = 20,
+    batch: Annotated[int, typer.Option(help="batch size")] = 128,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate")] = 1e-3,
+    seed: Annotated[int, typer.Option(help="seed")] = 0,
+    max_steps: Annotated[int | None, typer.Option(help="cap steps per epoch")] = None,
+) -> None:
+    """Train one model (resumes from OUT/last when present)."""
+    from bimacs_pipeline.graphs import read_store
+    from taskgraph_models.data import loso_takes
+    from taskgraph_models.training.trainer import train_run
+
+    (name,) = _models(model)
+    store = read_store(shards)
+    tr, te = loso_takes(store, test_subject)
+    norm = (
+        store.meta.normalisation["folds"][test_subject]
+        if test_subject
+        else store.meta.normalisation["all"]
+    )
+    res = train_run(
+        store,
+        tr,
+        te,
+        name,
+        out,
+        _train_cfg(epochs, batch, lr, seed, max_steps),
+        norm,
+        on_step=lambda e, s, loss: (
+            console.print(f"epoch {e} step {s} loss {loss:.4g}") if s % 50 == 0 else None
+        ),
+    )
+    if res.resumed_from is not None:
+        console.print(f"resumed from epoch {res.resumed_from}")
+    console.print(f"checkpoint: {out}/final; test metrics: {res.metrics}", soft_wrap=True)
+
+
+@app.command()
+def finetune(
+    checkpoint: Annotated[Path, typer.Option(help="pretrained checkpoint folder")],
+    shards: ShardsOpt,
+    out: OutOpt,
+    protocol: Annotated[bool, typer.Option(help="run the Table I protocol (3 rows)")] = True,
+    epochs: EpochsOpt = 20,
+    batch: Annotated[int, typer.Option(help="batch size")] = 128,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate")] = 1e-3,
+    seeds: Annotated[int, typer.Option(help="seeds")] = 1,
+    max_steps: Annotated[int | None, typer.Option(help="cap steps per epoch")] = None,
+) -> None:
+    """Decoder-only finetuning (encoder frozen) on a small target dataset; with --protocol the
+    paper's Table I: target only / pretrained not finetuned / finetuned."""
+    from bimacs_pipeline.graphs import read_store
+    from taskgraph_models.training.finetune import finetune as run_finetune
+    from taskgraph_models.training.finetune import table_one, target_split
+
+    store = read_store(shards)
+    cfg = _train_cfg(epochs, batch, lr, 0, max_steps)
+    try:
+        if protocol:
+            table_one(checkpoint, store, out, cfg, seeds=tuple(range(seeds)))
+            _print_summary(out / "summary.md")
+        else:
+            tr, te, how = target_split(store)
+            res = run_finetune(checkpoint, store, tr, te, out, replace(cfg, seed=0))
+            console.print(
+                f"{how}; finetuned checkpoint: {out}/final; metrics {res.metrics}", soft_wrap=True
+            )
+    except BimacsError as e:
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        raise typer.Exit(2) from None
+
+
+@app.command()
+def export(
+    checkpoint: Annotated[Path, typer.Option(help="checkpoint folder (e.g. RUN/final)")],
+    out: OutOpt,
+) -> None:
+    """Write the deployable bundle the planner loads (weights + config, no optimizer state)."""
+    from taskgraph_models.training.export import export_bundle
+
+    try:
+        path = export_bundle(checkpoint, out)
+    except BimacsError as e:
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        raise typer.Exit(2) from None
+    console.print(f"bundle: {path}")
 
 
 def main() -> None:

@@ -1,0 +1,114 @@
+"""Configuration dataclasses, one per model (lerobot style).
+
+Every default reproduces the paper (section V-A: H = S = P = 10, d_MP = 64, 2-layer Leaky-ReLU
+MLP classifiers, 2-layer transformer decoders with 4 heads, n_past = 20; MPNN: K = 3 with 2
+temporal attention heads; Dreher: one shared block for 10 iterations; Lagamtzis: 20 RGCN
+blocks; Transformer: 8 layers with 16 heads). Where the paper is silent the default is marked
+``# silent:`` and the free widths were tuned so that the parameter counts match the paper's
+(docs/models.md lists the counts).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal, Self
+
+from bimacs_pipeline.config_io import from_dict, to_dict
+from bimacs_pipeline.vocab import ACTIONS, OBJECTS, RELATIONS, TASKS, Vocabulary
+
+
+@dataclass(frozen=True)
+class VocabSizes:
+    """Class counts. Object targets have ``n_objects + 1`` classes (the last is "no object")."""
+
+    n_actions: int = len(ACTIONS)
+    n_objects: int = len(OBJECTS)
+    n_relations: int = len(RELATIONS)
+    n_tasks: int = len(TASKS)
+
+    @property
+    def n_object_classes(self) -> int:
+        return self.n_objects + 1
+
+    @classmethod
+    def from_vocabulary(cls, vocab: Vocabulary) -> VocabSizes:
+        return cls(len(vocab.actions), len(vocab.objects), len(vocab.relations), len(vocab.tasks))
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """The shared multi-stage decoder (section IV-C), identical for every encoder. Its width
+    is the model's ``d_mp``, its RoPE base the model's ``rope_base``."""
+
+    n_layers: int = 2
+    n_heads: int = 4
+    d_ff: int = 64  # silent: feed-forward width of the decoder layers (tuned for the counts)
+    mlp_hidden: int = 32  # silent: hidden width of the 2-layer classifier MLPs (tuned)
+    motion_hidden: int = 32  # silent: hidden width of the per-object motion head (tuned)
+    n_past: int = 20  # metadata: the decoder accepts any n_past
+    P: int = 10  # prediction horizon (steps)
+    #: frames between prediction steps, = S (the data's future stride); RoPE positions of the
+    #: horizon slots and of the predicted next (t + stride) and future (t + 2 stride) pairs
+    stride: int = 10
+    #: silent: what stage 2 and the queries receive of the stage-1 prediction
+    stage2_input: Literal["softmax", "argmax"] = "softmax"
+    #: silent: in training, feed the ground-truth a_{t+1}, o_{t+1}, a_F, o_F (where labelled)
+    #: to stage 2 and to the queries instead of the predictions
+    teacher_forcing: bool = False
+    #: silent: predict motion as an offset from each object's current position. Off by default:
+    #: it would hand geometry to encoders that must not see it (Dreher)
+    motion_residual: bool = False
+    dropout: float = 0.0  # silent
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """What every model shares: window sizes, vocabulary, width, decoder."""
+
+    d_mp: int = 64
+    H: int = 10  # history frames (metadata: the models accept any H)
+    S: int = 10  # history sample rate (metadata)
+    vocab: VocabSizes = field(default_factory=VocabSizes)
+    rope_base: float = 10000.0  # silent: the RoFormer default
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able (checkpoint metadata); :meth:`from_dict` inverts it."""
+        return to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Self:
+        return from_dict(cls, d)
+
+
+@dataclass(frozen=True)
+class MPNNConfig(ModelConfig):
+    K: int = 3  # message-passing iterations, separate weights per iteration
+    temporal_heads: int = 2
+    block_hidden: int = 48  # silent: width of alpha(W2 .) and alpha(W3 .) in the updates (tuned)
+    aggregation: Literal["mean", "sum"] = "mean"  # silent: incoming edges -> node
+
+
+@dataclass(frozen=True)
+class DreherConfig(ModelConfig):
+    iterations: int = 10  # one block, weights shared across the iterations
+    block_hidden: int = 64  # silent: as for the MPNN (tuned)
+    aggregation: Literal["mean", "sum"] = "mean"  # silent
+    use_task: bool = True  # silent: the task id as the global input, as for the MPNN
+
+
+@dataclass(frozen=True)
+class LagamtzisConfig(ModelConfig):
+    n_blocks: int = 20  # 36 in the original; 20 in the paper for parameter comparability
+
+
+@dataclass(frozen=True)
+class TransformerConfig(ModelConfig):
+    n_layers: int = 8
+    n_heads: int = 16
+    d_ff: int = 64  # silent: feed-forward width (tuned)
+
+
+@dataclass(frozen=True)
+class DecoderOnlyConfig(ModelConfig):
+    pass

@@ -1,0 +1,128 @@
+"""The shared multi-stage decoder (section IV-C), identical behind every encoder.
+
+1. stage 1: MLP([a_t; o_t; mean_H g_u]) -> a_{t+1}, o_{t+1}
+2. stage 2: MLP([predicted a_{t+1}, o_{t+1}; mean_H g_u]) -> a_F, o_F
+3. per hand the query ``[n_past history pairs | next | future]`` is embedded linearly and
+   rotated (RoPE) at the pairs' start frames; both hands are concatenated feature-wise and
+   merged into Q^A (B, n_past + 2, D). P learned horizon slots, rotated at frames t + pS, are
+   appended; the decoders' outputs at the slots are the P prediction steps.
+4. the action-object decoder attends to g_u (B, H, D) -> a_{t+1:t+P}, o_{t+1:t+P};
+   the motion decoder attends to h_v (B, N * H, D); each slot output is combined with every
+   object's current embedding h_v[:, :, -1] into its xyz at that step (B, N, P, 3).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from taskgraph_models.models.attention import TransformerDecoder
+from taskgraph_models.models.base import Encoded
+from taskgraph_models.models.configuration import DecoderConfig, VocabSizes
+from taskgraph_models.models.features import one_hot, pool_time
+from taskgraph_models.models.mlp import MLP, ConcatLinear, alpha
+from taskgraph_models.models.rope import RotaryEmbedding
+
+
+class MultiStageDecoder(nn.Module):
+    def __init__(self, cfg: DecoderConfig, vocab: VocabSizes, d_model: int = 64,
+                 rope_base: float = 10000.0) -> None:  # fmt: skip
+        super().__init__()
+        self.cfg = cfg
+        A, O1, D, hid = vocab.n_actions, vocab.n_object_classes, d_model, cfg.mlp_hidden
+        self.A, self.O1 = A, O1
+        d_pairs = 2 * (A + O1)  # both hands' one-hot (or probability) action and object
+        self.next_action = MLP(d_pairs + D, hid, 2 * A)
+        self.next_object = MLP(d_pairs + D, hid, 2 * O1)
+        self.future_action = MLP(d_pairs + D, hid, 2 * A)
+        self.future_object = MLP(d_pairs + D, hid, 2 * O1)
+        self.pair_embed = nn.Linear(A + O1, D)  # one hand's pair -> embedding (shared by hands)
+        self.hand_merge = ConcatLinear([D, D], D)  # [left; right] -> Q^A
+        self.slots = nn.Parameter(torch.randn(cfg.P, D) * 0.02)  # horizon steps 1..P
+        self.rope = RotaryEmbedding(D, rope_base)
+        args = (D, cfg.n_layers, cfg.n_heads, cfg.d_ff, cfg.dropout)
+        self.action_decoder = TransformerDecoder(*args)
+        self.motion_decoder = TransformerDecoder(*args)
+        self.horizon_action = MLP(D, hid, 2 * A)
+        self.horizon_object = MLP(D, hid, 2 * O1)
+        self.motion_mix = ConcatLinear([D, D], cfg.motion_hidden)  # [slot out; h_v] per object
+        self.motion_out = nn.Linear(cfg.motion_hidden, 3)
+
+    def _pair(self, a: Tensor, o: Tensor, gt_a: Tensor | None, gt_o: Tensor | None) -> Tensor:
+        """Stage-1/2 logits (B, 2, A), (B, 2, O1) -> what the next stage sees (B, 2, A + O1)."""
+        if self.cfg.stage2_input == "softmax":
+            pa, po = a.softmax(-1), o.softmax(-1)
+        else:
+            pa, po = one_hot(a.argmax(-1), self.A), one_hot(o.argmax(-1), self.O1)
+        if self.training and self.cfg.teacher_forcing and gt_a is not None and gt_o is not None:
+            pa = torch.where((gt_a >= 0)[..., None], one_hot(gt_a, self.A), pa)
+            po = torch.where((gt_o >= 0)[..., None], one_hot(gt_o, self.O1), po)
+        return torch.cat([pa, po], dim=-1)
+
+    def forward(self, enc: Encoded, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        if "horizon_mask" in batch and batch["horizon_mask"].shape[1] != self.cfg.P:
+            raise ValueError(f"batch horizon {batch['horizon_mask'].shape[1]} != P {self.cfg.P}")
+        out, nxt, fut = self.stages(pool_time(enc.g_u, enc.hist_mask), batch)
+        q, q_mask = self.queries(nxt, fut, batch)
+        return out | self.horizon(q, q_mask, enc) | {"motion": self.motion(q, q_mask, enc, batch)}
+
+    def stages(
+        self, g_bar: Tensor, batch: dict[str, Tensor]
+    ) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+        """Stages 1 and 2 from ``g_bar`` (B, D): their logits, and the next and future pairs
+        as the queries see them (B, 2, A + O1)."""
+        A, O1, B = self.A, self.O1, g_bar.shape[0]
+        cur = torch.cat([one_hot(batch["action"], A), one_hot(batch["object"], O1)], -1)
+        x1 = torch.cat([cur.flatten(1), g_bar], -1)  # (B, 2 (A + O1) + D)
+        next_a = self.next_action(x1).view(B, 2, A)  # (B, 2 A) -> (B, 2, A)
+        next_o = self.next_object(x1).view(B, 2, O1)  # (B, 2, O1)
+        nxt = self._pair(next_a, next_o, batch.get("next_action"), batch.get("next_object"))
+        x2 = torch.cat([nxt.flatten(1), g_bar], -1)  # (B, 2 (A + O1) + D)
+        fut_a = self.future_action(x2).view(B, 2, A)  # (B, 2, A)
+        fut_o = self.future_object(x2).view(B, 2, O1)  # (B, 2, O1)
+        fut = self._pair(fut_a, fut_o, batch.get("future_action"), batch.get("future_object"))
+        out = {"next_action": next_a, "next_object": next_o,
+               "future_action": fut_a, "future_object": fut_o}  # fmt: skip
+        return out, nxt, fut
+
+    def queries(self, nxt: Tensor, fut: Tensor, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """``[Q^A | slots]`` (B, L0 + P, D) with L0 = n_past + 2, and its key mask (B, L0 + P)."""
+        cfg, A, O1 = self.cfg, self.A, self.O1
+        pm = batch["past_mask"]  # (B, 2, n_past)
+        B = pm.shape[0]
+        hist = torch.cat([one_hot(batch["past_action"], A), one_hot(batch["past_object"], O1)], -1)
+        tokens = torch.cat([hist, nxt[:, :, None], fut[:, :, None]], dim=2)  # (B, 2, L0, A + O1)
+        valid = torch.cat([pm, pm.new_ones(B, 2, 2)], dim=2)  # (B, 2, L0)
+        t = batch["t"].long()[:, None, None]  # (B, 1, 1)
+        start = torch.where(pm, batch["past_start"].long() - t, 0)  # (B, 2, n_past) relative
+        ahead = torch.tensor([1, 2], device=t.device).expand(B, 2, 2) * cfg.stride  # next, fut
+        pos = torch.cat([start, ahead], dim=2)  # (B, 2, L0)
+        emb = self.rope(self.pair_embed(tokens), pos) * valid[..., None]  # (B, 2, L0, D)
+        q_a = self.hand_merge(emb[:, 0], emb[:, 1])  # (B, L0, D) = Q^A
+        steps = torch.arange(1, cfg.P + 1, device=t.device) * cfg.stride  # (P,)
+        slots = self.rope(self.slots, steps).expand(B, -1, -1)  # (B, P, D)
+        q = torch.cat([q_a, slots], dim=1)  # (B, L0 + P, D)
+        return q, torch.cat([valid.any(1), valid.new_ones(B, cfg.P)], dim=1)  # (B, L0 + P)
+
+    def horizon(self, q: Tensor, q_mask: Tensor, enc: Encoded) -> dict[str, Tensor]:
+        """The action-object decoder attends to g_u (B, H, D); its slot outputs are the steps."""
+        B, P = q.shape[0], self.cfg.P
+        out = self.action_decoder(q, enc.g_u, q_mask, enc.hist_mask)[:, -P:]  # (B, P, D)
+        act = self.horizon_action(out).view(B, P, 2, self.A).transpose(1, 2)  # (B, 2, P, A)
+        obj = self.horizon_object(out).view(B, P, 2, self.O1).transpose(1, 2)  # (B, 2, P, O1)
+        return {"horizon_action": act, "horizon_object": obj}
+
+    def motion(self, q: Tensor, q_mask: Tensor, enc: Encoded, batch: dict[str, Tensor]) -> Tensor:
+        """The motion decoder attends to h_v (B, N * H, D); each slot output is combined with
+        every object's current h_v into its xyz (B, N, P, 3), zero for padding nodes."""
+        B, N, H, D = enc.h_v.shape
+        mem = enc.h_v.reshape(B, N * H, D)  # (B, N * H, D)
+        mem_mask = enc.node_mask[:, :, None] & enc.hist_mask[:, None, :]  # (B, N, H)
+        mem_mask = mem_mask.reshape(B, N * H)  # (B, N * H)
+        out = self.motion_decoder(q, mem, q_mask, mem_mask)[:, -self.cfg.P :]  # (B, P, D)
+        h_now = enc.h_v[:, :, -1]  # (B, N, D) at the current frame
+        mix = alpha(self.motion_mix(out[:, None], h_now[:, :, None]))  # (B, N, P, hidden)
+        xyz = self.motion_out(mix)  # (B, N, P, 3)
+        if self.cfg.motion_residual:
+            xyz = xyz + batch["pos"][:, :, -1, None].to(xyz.dtype)  # (B, N, 1, 3) current xyz
+        return xyz * enc.node_mask[:, :, None, None].to(xyz.dtype)

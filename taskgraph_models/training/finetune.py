@@ -1,0 +1,111 @@
+"""Decoder-only finetuning and the paper's Table I protocol (section V-C).
+
+Finetuning starts from a pretrained checkpoint, freezes the encoder (no gradient, unchanged
+weights: a test checks it) and trains the decoder on a small target dataset, keeping the
+checkpoint's normalisation statistics (the encoder was trained on them).
+
+The protocol compares, on the same held-out target takes:
+
+1. ``target only``: the model trained from scratch on the target training takes;
+2. ``pretrained``: the pretrained checkpoint, not finetuned;
+3. ``finetuned``: the pretrained checkpoint after decoder-only finetuning.
+
+Target takes are split leave-one-subject-out when the target has two or more subjects (the
+first held-out subject), else by holding out a seeded fraction of its recordings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from bimacs_pipeline.graphs.store import GraphStore
+from taskgraph_models.data import GraphWindows
+from taskgraph_models.models.base import TaskGraphModel
+from taskgraph_models.training.checkpoint import load_checkpoint
+from taskgraph_models.training.report import write_results
+from taskgraph_models.training.trainer import RunResult, TrainConfig, evaluate, train_run
+
+
+def decoder_only(model: TaskGraphModel) -> list[torch.nn.Parameter]:
+    """The trainer's ``trainable`` hook for decoder-only finetuning: freeze the encoder."""
+    model.freeze_encoder()
+    return list(model.decoder_parameters())
+
+
+def target_split(
+    store: GraphStore, test_fraction: float = 0.3, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """(train takes incl. augmented copies, test recordings, description)."""
+    subjects = store.meta.split["subjects"]
+    keys = np.array([t["subject_key"] for t in store.meta.takes])
+    aug = np.array([bool(t["augmentation"]) for t in store.meta.takes])
+    source = np.array([t["source_take"] for t in store.meta.takes])
+    if len(subjects) >= 2:
+        s = subjects[0]
+        return np.flatnonzero(keys != s), np.flatnonzero((keys == s) & ~aug), f"held out {s}"
+    recs = np.unique(source[~aug])
+    rng = np.random.default_rng(seed)
+    n_test = max(1, round(test_fraction * len(recs)))
+    test_recs = set(rng.choice(recs, n_test, replace=False))
+    is_test = np.array([s in test_recs for s in source])
+    return (
+        np.flatnonzero(~is_test),
+        np.flatnonzero(is_test & ~aug),
+        f"held out {n_test} of {len(recs)} recordings",
+    )
+
+
+def finetune(
+    checkpoint: Path,
+    store: GraphStore,
+    train_takes: np.ndarray,
+    test_takes: np.ndarray,
+    run_dir: Path,
+    cfg: TrainConfig = TrainConfig(),
+) -> RunResult:
+    """Decoder-only finetuning of ``checkpoint`` on ``train_takes``; returns the RunResult."""
+    ck = load_checkpoint(checkpoint, expect_vocabulary=store.meta.vocabulary)
+    return train_run(
+        store,
+        train_takes,
+        test_takes,
+        ck.meta["model"],
+        run_dir,
+        cfg,
+        normalisation=ck.meta["normalisation"],
+        trainable=decoder_only,
+        init_from=checkpoint,
+    )
+
+
+def table_one(
+    checkpoint: Path,
+    store: GraphStore,
+    out: Path,
+    cfg: TrainConfig = TrainConfig(),
+    seeds: tuple[int, ...] = (0,),
+    test_fraction: float = 0.3,
+) -> pd.DataFrame:
+    """The three rows of Table I on the target shards; writes the tables and the plot."""
+    train, test, how = target_split(store, test_fraction)
+    ck = load_checkpoint(checkpoint, expect_vocabulary=store.meta.vocabulary)
+    name = ck.meta["model"]
+    rows = []
+    pre = evaluate(ck.model, GraphWindows(store, test, ck.meta["normalisation"]))
+    for seed in seeds:
+        c = replace(cfg, seed=seed)
+        scratch = train_run(store, train, test, name, out / "target_only" / f"seed{seed}", c)
+        fine = finetune(checkpoint, store, train, test, out / "finetuned" / f"seed{seed}", c)
+        rows += [
+            {"model": "target only", "seed": seed, **scratch.metrics},
+            {"model": "pretrained", "seed": seed, **pre},
+            {"model": "finetuned", "seed": seed, **fine.metrics},
+        ]
+    df = pd.DataFrame(rows)
+    write_results(df, out, f"Table I protocol: {name} ({how})")
+    return df
