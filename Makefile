@@ -21,6 +21,8 @@ demo: install
 	$(VENV)/bin/bimacs synth $(DEMO)/release
 	$(VENV)/bin/bimacs ingest $(DEMO)/release --out $(DEMO)/dataset --name synth
 	$(VENV)/bin/bimacs build-graphs $(DEMO)/dataset --out $(DEMO)/shards
+	$(VENV)/bin/taskgraph cv --shards $(DEMO)/shards --out $(DEMO)/cv --model mpnn \
+	  --seeds 1 --epochs 1 --max-steps 20
 
 test: install
 	$(PY) -m pytest -q -n 2

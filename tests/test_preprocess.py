@@ -423,13 +423,14 @@ def test_standardiser_on_real_takes(real) -> None:
 
 def test_pipeline_order_enabled_and_augment(synth) -> None:
     cfg = PreprocessConfig()
-    assert cfg.order == STAGES == ("background", "gaps", "smooth", "resample")
+    assert cfg.order == STAGES == ("background", "outliers", "gaps", "smooth", "resample")
+    assert cfg.enabled == set(STAGES) - {"outliers"}  # opt-in in this release
     assert json.dumps(cfg.to_dict())
     slow = next(t for t in synth if t.fps == 15.0)
     before = snapshot(slow)
     out = preprocess(slow, cfg)
     assert_same(slow, before)
-    assert [h.split(":")[0] for h in out.history] == list(STAGES)
+    assert [h.split(":")[0] for h in out.history] == [s for s in STAGES if s != "outliers"]
     assert out.fps == 30.0 and out.n_frames == 2 * slow.n_frames and out.relations is None
     partial = preprocess(slow, cfg.without("smooth", "resample"))
     assert [h.split(":")[0] for h in partial.history] == ["background", "gaps"]
@@ -441,3 +442,34 @@ def test_pipeline_order_enabled_and_augment(synth) -> None:
     assert aug.n_frames == half_up(out.n_frames / 1.25)
     plain = augment(out)
     assert plain.boxes is out.boxes and plain.history == out.history
+
+
+# --- outliers ------------------------------------------------------------------------------------
+
+
+def test_outliers_catch_the_zed_depth_spikes_and_spare_mocap(real) -> None:
+    from bimacs_pipeline.preprocess.outliers import OutlierConfig, reject_outliers
+
+    flagged = {}
+    for take in real:
+        out = reject_outliers(take, OutlierConfig())
+        n = int((take.valid & ~out.valid).sum())
+        flagged[take.take_id] = n
+        if n:
+            assert out.relations is None and np.isnan(out.boxes[take.valid & ~out.valid]).all()
+    zed2 = sum(v for k, v in flagged.items() if k.startswith("zed/subject_2"))
+    assert zed2 >= 40  # the left-hand spikes of about 1.1 m
+    assert sum(v for k, v in flagged.items() if k.startswith("optitrack")) == 0
+
+
+def test_outlier_literal_spike_is_removed_then_filled() -> None:
+    from bimacs_pipeline.preprocess.outliers import reject_outliers
+
+    centres = np.zeros((20, 1, 3)) + np.linspace(0, 0.1, 20)[:, None, None]
+    take = make_take(centres, ["cup_1"])
+    take.boxes[5, 0, 4:] -= 1.0  # one frame 1 m away in z
+    out = reject_outliers(take)
+    assert not out.valid[5, 0] and out.valid[4, 0] and out.valid[6, 0]
+    filled = fill_gaps(out)
+    assert filled.valid[5, 0]
+    np.testing.assert_allclose(filled.boxes[5, 0], (take.boxes[4, 0] + take.boxes[6, 0]) / 2)

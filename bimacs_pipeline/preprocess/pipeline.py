@@ -15,12 +15,15 @@ from typing import Any
 from bimacs_pipeline.preprocess.background import BackgroundConfig, background
 from bimacs_pipeline.preprocess.gaps import GapConfig, fill_gaps
 from bimacs_pipeline.preprocess.mirror import mirror as mirror_take
+from bimacs_pipeline.preprocess.outliers import OutlierConfig, reject_outliers
 from bimacs_pipeline.preprocess.resample import ResampleConfig, resample, resample_speed
 from bimacs_pipeline.preprocess.smooth import SmoothConfig, smooth
 from bimacs_pipeline.takearrays import TakeArrays
 
 #: Stage names, in the default order.
-STAGES: tuple[str, ...] = ("background", "gaps", "smooth", "resample")
+STAGES: tuple[str, ...] = ("background", "outliers", "gaps", "smooth", "resample")
+#: Enabled by default: every stage but ``outliers`` (opt-in in this release, see its module).
+DEFAULT_ENABLED: frozenset[str] = frozenset(STAGES) - {"outliers"}
 
 
 @dataclass(frozen=True)
@@ -28,11 +31,12 @@ class PreprocessConfig:
     """Every stage's config, the order the stages run in and which of them are enabled."""
 
     background: BackgroundConfig = field(default_factory=BackgroundConfig)
+    outliers: OutlierConfig = field(default_factory=OutlierConfig)
     gaps: GapConfig = field(default_factory=GapConfig)
     smooth: SmoothConfig = field(default_factory=SmoothConfig)
     resample: ResampleConfig = field(default_factory=ResampleConfig)
     order: tuple[str, ...] = STAGES
-    enabled: frozenset[str] = frozenset(STAGES)
+    enabled: frozenset[str] = DEFAULT_ENABLED
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "order", tuple(self.order))
@@ -46,7 +50,8 @@ class PreprocessConfig:
     def without(self, *stages: str) -> PreprocessConfig:
         """The same config with ``stages`` disabled."""
         return PreprocessConfig(
-            background=self.background, gaps=self.gaps, smooth=self.smooth,
+            background=self.background, outliers=self.outliers, gaps=self.gaps,
+            smooth=self.smooth,
             resample=self.resample, order=self.order, enabled=self.enabled - set(stages),
         )  # fmt: skip
 
@@ -59,6 +64,8 @@ class PreprocessConfig:
 def _runner(name: str, cfg: PreprocessConfig) -> Callable[[TakeArrays], TakeArrays]:
     if name == "background":
         return lambda t: background(t, cfg.background)
+    if name == "outliers":
+        return lambda t: reject_outliers(t, cfg.outliers)
     if name == "gaps":
         return lambda t: fill_gaps(t, cfg.gaps)
     if name == "smooth":

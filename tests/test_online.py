@@ -1,0 +1,86 @@
+"""The online graph builder reproduces the offline windows frame by frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
+from bimacs_pipeline.ingest import ingest
+from bimacs_pipeline.manifest import read_manifest
+from bimacs_pipeline.preprocess import PreprocessConfig
+from bimacs_pipeline.relations import RelationConfig
+from bimacs_pipeline.synth import SynthConfig, generate
+from bimacs_pipeline.takearrays import load_take
+from taskgraph_models.data import GraphWindows
+from taskgraph_models.planning.online import ActionHistory, OnlineGraphBuilder
+
+MODEL_KEYS = ("node_object", "node_mask", "task", "pos", "pos_valid", "edges", "hist_frames",
+              "hist_mask", "t", "action", "object", "past_action", "past_object",
+              "past_start", "past_mask")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def offline(tmp_path_factory):
+    root = tmp_path_factory.mktemp("online")
+    generate(
+        root / "rel",
+        SynthConfig(
+            subjects=1,
+            takes=1,
+            tasks=("task_10_s_clear_up",),
+            fps_15_fraction=0.0,
+            seed=11,
+            nan_rate=0.005,
+        ),
+    )
+    ingest([root / "rel"], root / "ds", jobs=1)
+    cfg = GraphConfig(
+        H=5,
+        S=4,
+        P=3,
+        n_past=6,
+        mirror=False,
+        relations="recompute",
+        preprocess=PreprocessConfig(enabled=frozenset()),
+    )
+    build_graphs(root / "ds", root / "sh", cfg)
+    return root, cfg
+
+
+def test_online_batches_equal_offline_windows(offline):
+    root, cfg = offline
+    st = read_store(root / "sh")
+    norm = st.meta.normalisation["all"]
+    ds = GraphWindows(st, np.array([0]), norm, labelled_only=False)
+    m = read_manifest(root / "ds")
+    take = load_take(m, m.takes[0])
+    rs = cfg.relation_settings
+    rc = RelationConfig(
+        zeta=rs.zeta("kit"), mode=rs.mode, past_offset=rs.past_offset("kit", take.fps)
+    )
+    b = OnlineGraphBuilder(
+        take.object_ids,
+        st.meta.takes[0]["task_id"],
+        ds.spec,
+        norm,
+        rc,
+        n_objects=ds.n_objects,
+        n_nodes=st.pos.shape[1],
+    )
+    hist = ActionHistory()
+    checked = 0
+    for t in range(take.n_frames):
+        b.push(take.boxes[t], take.valid[t])
+        for h in range(2):
+            hist.start(
+                h, int(take.action[t, h]), int(take.object_[t, h]), t, int(take.target[t, h])
+            )
+        if t in (0, 3, 17, 40, take.n_frames // 2, take.n_frames - 1):
+            online, ref = b.batch(hist), ds.batch(np.array([t]))
+            for key in MODEL_KEYS:
+                np.testing.assert_allclose(
+                    online[key].numpy(), ref[key].numpy(), atol=1e-6, err_msg=f"frame {t}: {key}"
+                )
+            checked += 1
+    assert checked == 6
