@@ -87,6 +87,10 @@ class OnlineGraphBuilder:
         self.edges[s] = masks
         return masks
 
+    def batch_node_valid(self) -> np.ndarray:
+        """(N,) validity of the newest frame's nodes."""
+        return self.valid[self._slot(self.t)].copy()
+
     def _object_class(self, obj: np.ndarray, act: np.ndarray) -> np.ndarray:
         return np.where(act < 0, IGNORE, np.where(obj >= 0, obj, self.n_objects))
 

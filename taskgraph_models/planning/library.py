@@ -1,0 +1,197 @@
+"""A library of ProMPs, one per action type (paper section IV-D).
+
+Each action of the toolkit's vocabulary (:data:`bimacs_pipeline.vocab.ACTIONS`) gets one ProMP
+over the task-space state (default 7 = xyz + rotation vector + gripper opening). Before
+execution the planner specialises it with :meth:`ProMPLibrary.condition_on_target`, following a
+small per-action table (:data:`DEFAULT_CONDITIONING`):
+
+* start (z = 0): every action starts from the current state, all dims observed;
+* end (z = 1): ``approach`` and ``place`` end at the target object's position (xyz dims
+  0..2): the hand reaches the object, or puts the held object down at the target location.
+  ``retreat`` and ``lift`` move away from the object, ``hold`` stays, the tool actions
+  (``pour``, ``cut``, ...) act near the target at an offset the demonstrations encode, so their
+  end is not pinned to the target position.
+
+A library is saved as ONE JSON file with a format version; loading another version fails with
+:class:`~bimacs_pipeline.errors.FormatVersionError` naming both versions.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bimacs_pipeline.errors import FormatVersionError
+from bimacs_pipeline.io import atomic_write_bytes
+from bimacs_pipeline.vocab import ACTIONS
+from taskgraph_models.planning.promp import ProMP
+
+LIBRARY_FORMAT = "promp_library"
+LIBRARY_FORMAT_VERSION = 1
+XYZ: tuple[int, ...] = (0, 1, 2)
+#: The library's default weight-covariance regulariser (variance per weight, m^2).
+LIBRARY_SIGMA_W = 1e-3
+
+
+@dataclass(frozen=True)
+class Conditioning:
+    """Which phases of an action's ProMP are conditioned, and on which dims.
+
+    Attributes:
+        start: condition on the current state at z = 0.
+        end: condition on the target object's position at z = 1.
+        start_dims: dims of the start state (None: all n_dims).
+        end_dims: dims the target position is observed in (xyz by default).
+    """
+
+    start: bool = True
+    end: bool = False
+    start_dims: tuple[int, ...] | None = None
+    end_dims: tuple[int, ...] = field(default=XYZ)
+
+
+_REACH = Conditioning(start=True, end=True)
+#: The default per-action table: approach/place end at the target, every action starts at
+#: the current state.
+DEFAULT_CONDITIONING: dict[str, Conditioning] = {
+    a: (_REACH if a in ("approach", "place") else Conditioning()) for a in ACTIONS
+}
+
+
+class ProMPLibrary:
+    """One :class:`ProMP` per action name.
+
+    Args:
+        n_dims: dims of every ProMP (7: xyz + rotation vector + gripper).
+        n_weights_per_dim: K of every ProMP.
+        conditioning: per-action :class:`Conditioning`; missing actions use
+            :data:`DEFAULT_CONDITIONING`, then ``Conditioning()`` (start only).
+        vocabulary: the admissible action names (the toolkit's ``ACTIONS``).
+        **promp_kwargs: forwarded to every :class:`ProMP` (basis_width, ridge, sigma_y, ...);
+            ``sigma_w`` defaults to :data:`LIBRARY_SIGMA_W` here, not the ProMP's 1e-6.
+    """
+
+    def __init__(
+        self,
+        n_dims: int = 7,
+        n_weights_per_dim: int = 10,
+        conditioning: dict[str, Conditioning] | None = None,
+        vocabulary: Sequence[str] = ACTIONS,
+        **promp_kwargs: Any,
+    ) -> None:
+        self.n_dims, self.n_weights_per_dim = int(n_dims), int(n_weights_per_dim)
+        self.vocabulary = tuple(vocabulary)
+        self.conditioning = {**DEFAULT_CONDITIONING, **(conditioning or {})}
+        # silent: the paper gives no weight prior. With fewer demonstrations than weights the
+        # ML covariance is rank-deficient and conditioning could only move inside the demos'
+        # span; sigma_w = 1e-3 (about 3 cm std per weight) lets a target outside it be reached.
+        self.promp_kwargs = {"sigma_w": LIBRARY_SIGMA_W, **promp_kwargs}
+        self.promps: dict[str, ProMP] = {}
+
+    def _check_name(self, action: str) -> None:
+        if action not in self.vocabulary:
+            raise KeyError(f"unknown action {action!r}; the vocabulary is {self.vocabulary}")
+
+    def fit(self, demos: dict[str, list[tuple[np.ndarray, np.ndarray]]]) -> ProMPLibrary:
+        """Fit one ProMP per action from ``{action: [(T, Y), ...]}``, Y (len(T), n_dims)."""
+        for action, pairs in demos.items():
+            self._check_name(action)
+            if not pairs:
+                raise ValueError(f"action {action!r}: no demonstrations")
+            Ts, Ys = zip(*pairs)
+            promp = ProMP(self.n_dims, self.n_weights_per_dim, **self.promp_kwargs)
+            self.promps[action] = promp.imitate(list(Ts), list(Ys))
+        return self
+
+    def __getitem__(self, action: str) -> ProMP:
+        if action not in self.promps:
+            raise KeyError(f"no ProMP for action {action!r}; the library has {sorted(self.promps)}")
+        return self.promps[action]
+
+    def __contains__(self, action: object) -> bool:
+        return action in self.promps
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.actions())
+
+    def __len__(self) -> int:
+        return len(self.promps)
+
+    def actions(self) -> list[str]:
+        """The actions with a ProMP, in vocabulary order."""
+        return [a for a in self.vocabulary if a in self.promps]
+
+    def condition_on_target(
+        self,
+        action: str,
+        target_xyz: np.ndarray | None = None,
+        start_state: np.ndarray | None = None,
+        target_cov: float | np.ndarray | None = None,
+        start_cov: float | np.ndarray | None = None,
+    ) -> ProMP:
+        """The action's ProMP conditioned as its :class:`Conditioning` row says.
+
+        ``start_state`` is used at z = 0 if the row's ``start`` is set, ``target_xyz`` at
+        z = 1 if its ``end`` is set; a value the row does not use is ignored, so a planner can
+        pass both for every candidate. Covariances default to the ProMP's sigma_y.
+        Returns a NEW ProMP; the library's stays unchanged.
+        """
+        promp, rule = self[action], self.conditioning.get(action, Conditioning())
+        if rule.start and start_state is not None:
+            promp = promp.condition_position(start_state, 0.0, rule.start_dims, start_cov)
+        if rule.end and target_xyz is not None:
+            promp = promp.condition_position(target_xyz, 1.0, rule.end_dims, target_cov)
+        return promp
+
+    # ---------------------------------------------------------------- persistence
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": LIBRARY_FORMAT,
+            "format_version": LIBRARY_FORMAT_VERSION,
+            "n_dims": self.n_dims,
+            "n_weights_per_dim": self.n_weights_per_dim,
+            "vocabulary": list(self.vocabulary),
+            "promp_kwargs": {
+                k: (np.asarray(v).tolist() if isinstance(v, np.ndarray | list | tuple) else v)
+                for k, v in self.promp_kwargs.items()
+            },
+            "conditioning": {a: asdict(c) for a, c in self.conditioning.items()},
+            "promps": {a: p.to_dict() for a, p in self.promps.items()},
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str = "<dict>") -> ProMPLibrary:
+        if d.get("format") != LIBRARY_FORMAT:
+            raise FormatVersionError(f"{where}: not a ProMP library (format {d.get('format')!r})")
+        if d.get("format_version") != LIBRARY_FORMAT_VERSION:
+            raise FormatVersionError(
+                f"{where}: ProMP library format version {d.get('format_version')!r}, this code "
+                f"reads {LIBRARY_FORMAT_VERSION}"
+            )
+        rules = {
+            a: Conditioning(
+                start=c["start"], end=c["end"],
+                start_dims=None if c["start_dims"] is None else tuple(c["start_dims"]),
+                end_dims=tuple(c["end_dims"]),
+            )
+            for a, c in d["conditioning"].items()
+        }  # fmt: skip
+        lib = cls(d["n_dims"], d["n_weights_per_dim"], rules, d["vocabulary"], **d["promp_kwargs"])
+        lib.promps = {a: ProMP.from_dict(p) for a, p in d["promps"].items()}
+        return lib
+
+    def save(self, path: str | Path) -> Path:
+        """Write the library as one JSON file; returns the path."""
+        path = Path(path)
+        atomic_write_bytes(path, json.dumps(self.to_dict()).encode())
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> ProMPLibrary:
+        """Read a library written by :meth:`save`; a format-version mismatch raises."""
+        return cls.from_dict(json.loads(Path(path).read_text()), where=str(path))

@@ -1,0 +1,250 @@
+"""The coupled online action planner (paper section IV-D).
+
+After each executed primitive, per hand independently (bimanual boundaries are asynchronous):
+
+1. the temporally ensembled action and object probabilities of the next step, combined into
+   pair probabilities p(a, o) = p(a) p(o) (the decoder predicts them with separate heads);
+2. a symbolic precondition mask zeroes infeasible pairs (the scene's
+   ``precondition_mask``: no grasping what is held, no placing what is not held, ...);
+3. the top-k pairs (k = 4, paper) are scored: the model's motion prediction for the hand,
+   conditioned on the candidate (the candidate replaces the hand's current pair in the decoder
+   input, all k candidates in one batched forward) and bootstrapped over ``rollout_steps``
+   windows (the predicted window becomes the next window's history; relations are held at the
+   last observed frame, an approximation), is compared with the candidate's ProMP conditioned
+   on the current state (and the target's position). The motion score is
+   ``exp(-d_M^2 / (2 n))`` for the Mahalanobis distance d_M over n rollout points, times
+   ``exp(-max(0, jump - tol) / scale)`` for a rollout whose first point jumps away from the
+   hand;
+4. score = probability x motion score; the best candidate's conditioned ProMP mean is checked by
+   the scene's ``feasible`` (workspace, reach, hand side, missing primitive); a rejected
+   candidate is excluded and the planner re-queried; ``max_rejections`` (10) rejections in a row
+   fail the query.
+
+The scene protocol (:class:`Scene`) is what a real robot loop implements too; the simulated
+tabletop implements it in ``taskgraph_models.planning.evaluate``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from bimacs_pipeline.relations import RelationConfig
+from bimacs_pipeline.vocab import ACTIONS
+from taskgraph_models.data import WindowSpec
+from taskgraph_models.planning.ensemble import TemporalEnsemble
+from taskgraph_models.planning.library import ProMPLibrary
+from taskgraph_models.planning.online import ActionHistory, OnlineGraphBuilder
+
+
+class Scene(Protocol):
+    """What the planner needs from the world (simulated or real)."""
+
+    def instances(self) -> list[str]: ...
+    def object_ids(self) -> np.ndarray: ...
+    def hand_state(self, hand: int) -> np.ndarray: ...  # (7,) pose xyz + rotvec + gripper
+    def target_xyz(self, instance: str) -> np.ndarray: ...  # (3,)
+    def precondition_mask(self, hand: int) -> np.ndarray: ...  # (A, O + 1) bool
+    def feasible(self, hand: int, action: str, target: str | None, trajectory: np.ndarray
+                 ) -> tuple[bool, str]: ...  # fmt: skip
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    k: int = 4  # top-k candidates (paper)
+    ensemble_k: float = 0.01  # ACT's exponential decay
+    rollout_steps: int = 1  # bootstrapped model windows per candidate (each P steps)
+    jump_tol_m: float = 0.05  # no penalty for a first rollout point this close to the hand
+    jump_scale_m: float = 0.05  # exp(-(jump - tol) / scale)
+    max_rejections: int = 10  # paper: a trial fails after 10 rejections of the same query
+    duration_s: float = 1.5  # length of a primitive's ProMP trajectory
+    fps: float = 30.0
+
+
+@dataclass
+class Candidate:
+    action: int
+    object_class: int  # n_objects = no object
+    target: str | None
+    probability: float
+    motion_score: float = 1.0
+    score: float = 0.0
+    trajectory: np.ndarray | None = None  # (T, 7) conditioned ProMP mean
+
+
+@dataclass
+class QueryResult:
+    hand: int
+    decision: Candidate | None
+    candidates: list[Candidate] = field(default_factory=list)
+    rejected: list[tuple[Candidate, str]] = field(default_factory=list)
+    failed: bool = False
+
+
+class Planner:
+    """Online planning for one scene: feed frames with :meth:`observe`, ask :meth:`query`."""
+
+    def __init__(self, model: torch.nn.Module, meta: dict, library: ProMPLibrary,
+                 object_ids: np.ndarray, task_id: int, relation_config: RelationConfig,
+                 cfg: PlannerConfig = PlannerConfig()) -> None:  # fmt: skip
+        self.model, self.library, self.cfg = model.eval(), library, cfg
+        self.spec = WindowSpec(**meta["window"])
+        self.n_objects = len(meta["vocabulary"]["objects"])
+        self.norm = meta["normalisation"]
+        self.builder = OnlineGraphBuilder(
+            object_ids, task_id, self.spec, self.norm, relation_config, self.n_objects
+        )
+        self.history = ActionHistory()
+        P = self.spec.P
+        self.act_ens = [TemporalEnsemble(P, cfg.ensemble_k, probabilities=True) for _ in range(2)]
+        self.obj_ens = [TemporalEnsemble(P, cfg.ensemble_k, probabilities=True) for _ in range(2)]
+        self.motion_ens = TemporalEnsemble(P, cfg.ensemble_k)
+        self.std = np.asarray(self.norm["std"])
+        self.mean = np.asarray(self.norm["mean"])
+        self.frame = -1
+        self.forwards = 0
+
+    # ------------------------------------------------------------------ observation
+    @torch.no_grad()
+    def observe(self, boxes: np.ndarray, valid: np.ndarray | None = None) -> None:
+        """One camera frame; every S-th frame the model runs and feeds the ensembles."""
+        self.frame += 1
+        self.builder.push(boxes, valid)
+        if self.frame % self.spec.S:
+            return
+        out = self.model(self.builder.batch(self.history))
+        self.forwards += 1
+        step = self.frame // self.spec.S
+        for h in range(2):
+            self.act_ens[h].add(step, out["horizon_action"][0, h].softmax(-1).numpy())
+            self.obj_ens[h].add(step, out["horizon_object"][0, h].softmax(-1).numpy())
+        motion = out["motion"][0].permute(1, 0, 2).numpy() * self.std + self.mean  # (P, N, 3)
+        self.motion_ens.add(
+            step, motion, self.builder.batch_node_valid()[None].repeat(self.spec.P, 0)
+        )
+
+    def predicted_motion(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """Ensembled predicted centres (N, 3) for ``frame`` (on the S grid) and their validity."""
+        value, valid = self.motion_ens.get(frame // self.spec.S)
+        return value, np.asarray(valid)
+
+    def executed(self, hand: int, action: int, object_id: int, target: int = -1) -> None:
+        """Record that ``hand`` started a primitive now (the decoder's history input)."""
+        self.history.start(hand, action, object_id, max(self.frame, 0), target)
+
+    # ------------------------------------------------------------------ decision
+    def pair_probabilities(self, hand: int) -> np.ndarray:
+        """(A, O + 1) ensembled p(a) p(o) for the next step."""
+        step = self.frame // self.spec.S + 1
+        pa, ok_a = self.act_ens[hand].get(step)
+        po, ok_o = self.obj_ens[hand].get(step)
+        if not (ok_a and ok_o):
+            A = len(ACTIONS)
+            return np.full((A, self.n_objects + 1), 1.0 / (A * (self.n_objects + 1)))
+        return pa[:, None] * po[None, :]
+
+    def _instance_for(self, scene: Scene, hand: int, object_class: int) -> str | None:
+        if object_class >= self.n_objects:
+            return None
+        names = [n for n, o in zip(scene.instances(), scene.object_ids()) if o == object_class]
+        if not names:
+            return None
+        hand_xyz = scene.hand_state(hand)[:3]
+        return min(names, key=lambda n: float(np.linalg.norm(scene.target_xyz(n) - hand_xyz)))
+
+    @torch.no_grad()
+    def _rollouts(self, hand: int, cands: list[Candidate], hand_node: int) -> np.ndarray:
+        """Predicted hand centres (len(cands), L, 3) in metres, one batched forward per window."""
+        base = self.builder.batch(self.history)
+        B = len(cands)
+        batch = {k: v.expand(B, *v.shape[1:]).clone() for k, v in base.items()}
+        batch["action"][:, hand] = torch.tensor([c.action for c in cands])
+        batch["object"][:, hand] = torch.tensor([c.object_class for c in cands])
+        out = self.model(batch)
+        self.forwards += 1
+        xyz = out["motion"][:, hand_node].numpy() * self.std + self.mean  # (B, P, 3)
+        H, P, stride = self.spec.H, self.spec.P, self.spec.stride
+        for _ in range(self.cfg.rollout_steps - 1):
+            # bootstrap: the predicted window becomes the newest history (positions valid,
+            # frame ids advanced by P strides); relations are held at the last observed frame
+            pred = out["motion"]  # (B, N, P, 3) standardised
+            pos = torch.cat([batch["pos"], pred], dim=2)[:, :, -H:]  # (B, N, H, 3)
+            seen = torch.cat(
+                [batch["pos_valid"], batch["node_mask"][:, :, None].expand(-1, -1, P)], dim=2
+            )[:, :, -H:]  # (B, N, H)
+            edges = torch.cat(
+                [batch["edges"], batch["edges"][..., -1:].expand(-1, -1, -1, P)], dim=3
+            )[..., -H:]  # (B, N, N, H)
+            shift = P * stride
+            batch |= {
+                "pos": pos,
+                "pos_valid": seen,
+                "edges": edges,
+                "t": batch["t"] + shift,
+                "hist_frames": batch["hist_frames"] + shift,
+                "hist_mask": torch.ones_like(batch["hist_mask"]),
+            }
+            out = self.model(batch)
+            self.forwards += 1
+            more = out["motion"][:, hand_node].numpy() * self.std + self.mean  # (B, P, 3)
+            xyz = np.concatenate([xyz, more], axis=1)  # (B, L, 3)
+        return xyz
+
+    def _motion_scores(self, scene: Scene, hand: int, cands: list[Candidate],
+                       rollouts: np.ndarray) -> None:  # fmt: skip
+        cfg = self.cfg
+        n_frames = max(round(cfg.duration_s * cfg.fps), 2)
+        T = np.linspace(0.0, 1.0, n_frames)
+        state = scene.hand_state(hand)
+        for c, roll in zip(cands, rollouts):
+            name = ACTIONS[c.action]
+            if name not in self.library:
+                c.motion_score, c.trajectory = 0.0, None  # missing primitive
+                continue
+            target = None if c.target is None else scene.target_xyz(c.target)
+            promp = self.library.condition_on_target(name, target, state)
+            c.trajectory = promp.mean_trajectory(T)
+            # the rollout covers steps 1..L of the model grid: its phase within the primitive
+            z = np.arange(1, len(roll) + 1) * self.spec.stride / n_frames
+            keep = z <= 1.0
+            if keep.sum() >= 1:
+                d = promp.mahalanobis(roll[keep], z[keep], dims=[0, 1, 2], normalize=False)
+                c.motion_score = float(np.exp(-d * d / (2 * keep.sum())))
+            jump = float(np.linalg.norm(roll[0] - state[:3]))
+            c.motion_score *= float(np.exp(-max(0.0, jump - cfg.jump_tol_m) / cfg.jump_scale_m))
+            c.score = c.probability * c.motion_score
+
+    def query(self, scene: Scene, hand: int, hand_node: int) -> QueryResult:
+        """Choose the next primitive of ``hand`` (see the module docstring)."""
+        cfg = self.cfg
+        joint = self.pair_probabilities(hand) * scene.precondition_mask(hand)  # (A, O1)
+        res = QueryResult(hand, None)
+        for _ in range(cfg.max_rejections):
+            flat = np.argsort(joint, axis=None)[::-1][: cfg.k]
+            flat = flat[joint.flat[flat] > 0]
+            if not len(flat):
+                break
+            a, o = np.unravel_index(flat, joint.shape)
+            cands = [
+                Candidate(
+                    int(ai), int(oi), self._instance_for(scene, hand, int(oi)), float(joint[ai, oi])
+                )
+                for ai, oi in zip(a, o)
+            ]
+            self._motion_scores(scene, hand, cands, self._rollouts(hand, cands, hand_node))
+            res.candidates = cands
+            best = max(cands, key=lambda c: c.score)
+            if best.trajectory is None:
+                ok, why = False, "missing primitive"
+            else:
+                ok, why = scene.feasible(hand, ACTIONS[best.action], best.target, best.trajectory)
+            if ok:
+                res.decision = best
+                return res
+            res.rejected.append((best, why))
+            joint[best.action, best.object_class] = 0.0  # requery without it
+        res.failed = len(res.rejected) >= cfg.max_rejections or res.decision is None
+        return res

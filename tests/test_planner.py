@@ -1,0 +1,160 @@
+"""The planner's decision logic on a scripted scene: masks, scoring, requery, failure rule."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bimacs_pipeline.relations import RelationConfig
+from bimacs_pipeline.vocab import ACTION_ID, ACTIONS, DEFAULT_VOCABULARY, OBJECT_ID
+from taskgraph_models.models import build_model
+from taskgraph_models.planning.library import ProMPLibrary
+from taskgraph_models.planning.planner import Planner, PlannerConfig
+
+WINDOW = {"H": 4, "S": 3, "P": 3, "n_past": 4, "stride": 3}
+NAMES = ["bowl_1", "cup_1", "left_hand_1", "right_hand_1"]
+IDS = np.array([OBJECT_ID[n.rsplit("_", 1)[0]] for n in NAMES])
+
+
+class FakeScene:
+    """Four objects on a line; ``reject`` lists (action, target) the feasibility check refuses."""
+
+    def __init__(self, reject=(), allow_all=True):
+        self.reject = set(reject)
+        self.allow_all = allow_all
+        self.centres = np.array(
+            [[0.0, 0.0, -1.0], [0.2, 0.0, -1.0], [0.3, 0.1, -0.9], [-0.3, 0.1, -0.9]]
+        )
+        self.checked = []
+
+    def instances(self):
+        return NAMES
+
+    def object_ids(self):
+        return IDS
+
+    def boxes(self):
+        c = self.centres
+        return np.stack(
+            [
+                c[:, 0] - 0.03,
+                c[:, 0] + 0.03,
+                c[:, 1] - 0.03,
+                c[:, 1] + 0.03,
+                c[:, 2] - 0.03,
+                c[:, 2] + 0.03,
+            ],
+            axis=1,
+        )
+
+    def hand_state(self, hand):
+        return np.r_[self.centres[2 + hand], 0, 0, 0, 1.0]
+
+    def target_xyz(self, instance):
+        return self.centres[NAMES.index(instance)]
+
+    def precondition_mask(self, hand):
+        m = np.zeros((len(ACTIONS), len(DEFAULT_VOCABULARY.objects) + 1), bool)
+        if self.allow_all:
+            m[:, [OBJECT_ID["bowl"], OBJECT_ID["cup"]]] = True
+        else:
+            m[ACTION_ID["approach"], OBJECT_ID["cup"]] = True
+        return m
+
+    def feasible(self, hand, action, target, trajectory):
+        self.checked.append((action, target))
+        if (action, target) in self.reject or ("*", "*") in self.reject:
+            return False, "out of reach"
+        assert trajectory.shape[1] == 7
+        return True, ""
+
+
+@pytest.fixture(scope="module")
+def library():
+    rng = np.random.default_rng(0)
+    demos = {}
+    for a in ACTIONS:
+        demos[a] = []
+        for _ in range(4):
+            T = np.linspace(0, 1.5, 45)
+            start, end = rng.normal(size=3) * 0.05, rng.normal(size=3) * 0.05 + [0, 0, -1]
+            xyz = start + (end - start) * (T / T[-1])[:, None]
+            demos[a].append((T, np.c_[xyz, np.zeros((45, 3)), np.ones(45)]))
+    return ProMPLibrary(n_dims=7, n_weights_per_dim=5).fit(demos)
+
+
+def _planner(library, cfg=PlannerConfig()):
+    model = build_model(
+        "mpnn", d_mp=16, H=4, S=3, decoder={"P": 3, "n_past": 4, "stride": 3, "d_ff": 16}
+    )
+    meta = {
+        "window": WINDOW,
+        "vocabulary": DEFAULT_VOCABULARY.to_dict(),
+        "normalisation": {"mean": [0.0, 0.0, -1.0], "std": [0.3, 0.3, 0.3]},
+    }
+    return Planner(model, meta, library, IDS, 0, RelationConfig(zeta=0.005, past_offset=3), cfg)
+
+
+def _run(planner, scene, frames=7):
+    for _ in range(frames):
+        planner.observe(scene.boxes())
+
+
+def test_mask_topk_and_decision(library):
+    scene = FakeScene(allow_all=False)
+    p = _planner(library)
+    _run(p, scene)
+    res = p.query(scene, hand=1, hand_node=3)
+    assert res.decision is not None and not res.failed
+    assert (res.decision.action, res.decision.target) == (ACTION_ID["approach"], "cup_1")
+    assert len(res.candidates) == 1  # only one pair passes the mask
+    assert res.decision.trajectory.shape == (45, 7)
+    assert 0.0 < res.decision.score <= res.decision.probability
+
+
+def test_scores_rank_candidates_and_requery_skips_the_rejected(library):
+    scene = FakeScene()
+    p = _planner(library)
+    _run(p, scene)
+    first = p.query(scene, hand=0, hand_node=2)
+    assert len(first.candidates) == 4  # k = 4
+    scores = sorted((c.score for c in first.candidates), reverse=True)
+    assert first.decision.score == scores[0]
+    best = (ACTIONS[first.decision.action], first.decision.target)
+    scene2 = FakeScene(reject={best})
+    again = p.query(scene2, hand=0, hand_node=2)
+    assert again.rejected and again.rejected[0][0].target == best[1]
+    assert (ACTIONS[again.decision.action], again.decision.target) != best
+    assert again.rejected[0][1] == "out of reach"
+
+
+def test_ten_rejections_in_a_row_fail_the_query(library):
+    scene = FakeScene(reject={("*", "*")})
+    p = _planner(library)
+    _run(p, scene)
+    res = p.query(scene, hand=1, hand_node=3)
+    assert res.failed and res.decision is None
+    assert len(res.rejected) == 10 == len(scene.checked)
+    assert len({(c.action, c.object_class) for c, _ in res.rejected}) == 10  # each requery new
+
+
+def test_ensembled_probabilities_are_normalised(library):
+    scene = FakeScene()
+    p = _planner(library)
+    _run(p, scene, frames=10)
+    probs = p.pair_probabilities(0)
+    assert probs.shape == (len(ACTIONS), 18)
+    assert probs.sum() == pytest.approx(1.0, abs=1e-6)
+    assert p.forwards == 4  # frames 0, 3, 6, 9
+
+
+def test_bootstrapped_rollouts_extend_the_horizon(library):
+    scene = FakeScene()
+    p = _planner(library, PlannerConfig(rollout_steps=2))
+    _run(p, scene)
+    res = p.query(scene, hand=0, hand_node=2)
+    assert res.decision is not None
+    from taskgraph_models.planning.planner import Candidate
+
+    roll = p._rollouts(0, [Candidate(1, 0, "bowl_1", 1.0)], hand_node=2)
+    assert roll.shape == (1, 6, 3)  # 2 windows x P = 3 steps
