@@ -226,6 +226,74 @@ def export(
     console.print(f"bundle: {path}")
 
 
+@app.command()
+def promps(
+    out: OutOpt,
+    task: Annotated[
+        str, typer.Option(help="tasks whose robot demos to learn from")
+    ] = "cooking,clear_up",
+    demos: Annotated[int, typer.Option(help="robot demonstrations per task")] = 15,
+    seed: Annotated[int, typer.Option(help="seed")] = 0,
+) -> None:
+    """Learn the ProMP library (one per action) from scripted robot demos in the simulation."""
+    from taskgraph_models.planning.evaluate import build_library
+
+    lib = build_library([t.strip() for t in task.split(",")], demos, seed)
+    path = lib.save(out if out.suffix == ".json" else out / "promps.json")
+    console.print(f"{len(lib)} ProMPs ({', '.join(lib.actions())}) -> {path}")
+
+
+@app.command("plan-eval")
+def plan_eval_cmd(
+    out: OutOpt,
+    checkpoint: Annotated[Path | None, typer.Option(help="bundle from `taskgraph export`")] = None,
+    task: Annotated[str, typer.Option(help="cooking or clear_up")] = "clear_up",
+    trials: Annotated[int, typer.Option(help="trials")] = 10,
+    library: Annotated[Path | None, typer.Option(help="ProMP library (default: learn one)")] = None,
+    policy: Annotated[
+        str, typer.Option(help="model (the planner) or expert (reference)")
+    ] = "model",
+    k: Annotated[int, typer.Option(help="top-k candidates")] = 4,
+    seed: Annotated[int, typer.Option(help="seed of the scenes")] = 0,
+    max_seconds: Annotated[float, typer.Option(help="trial time limit (simulated s)")] = 60.0,
+) -> None:
+    """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE)."""
+    from taskgraph_models.planning.evaluate import build_library, plan_eval
+    from taskgraph_models.planning.library import ProMPLibrary
+    from taskgraph_models.planning.planner import PlannerConfig
+    from taskgraph_models.training.export import load_bundle
+
+    if policy not in ("model", "expert"):
+        raise typer.BadParameter("--policy must be model or expert")
+    try:
+        lib = ProMPLibrary.load(library) if library else build_library(["cooking", "clear_up"], 15)
+        model = meta = None
+        label = "expert"
+        if policy == "model":
+            if checkpoint is None:
+                raise typer.BadParameter("--checkpoint is required with --policy model")
+            ck = load_bundle(checkpoint)
+            model, meta, label = ck.model, ck.meta, ck.meta["model"]
+        plan_eval(
+            task,
+            trials,
+            lib,
+            out,
+            model,
+            meta,
+            label,
+            PlannerConfig(k=k),
+            seed,
+            policy,
+            max_seconds,
+        )
+    except BimacsError as e:
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        raise typer.Exit(2) from None
+    _print_summary(out / "summary.md")
+    console.print(f"trials: {out}/trials.csv; one trial: {out}/trial0.png")
+
+
 def main() -> None:
     app()
 

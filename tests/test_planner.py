@@ -53,6 +53,9 @@ class FakeScene:
     def target_xyz(self, instance):
         return self.centres[NAMES.index(instance)]
 
+    def goal_xyz(self, hand, action, instance):
+        return None if instance is None else self.target_xyz(instance)
+
     def precondition_mask(self, hand):
         m = np.zeros((len(ACTIONS), len(DEFAULT_VOCABULARY.objects) + 1), bool)
         if self.allow_all:
@@ -156,5 +159,19 @@ def test_bootstrapped_rollouts_extend_the_horizon(library):
     assert res.decision is not None
     from taskgraph_models.planning.planner import Candidate
 
-    roll = p._rollouts(0, [Candidate(1, 0, "bowl_1", 1.0)], hand_node=2)
+    (roll,) = p._rollouts([(0, 2, [Candidate(1, 0, "bowl_1", 1.0)])])
     assert roll.shape == (1, 6, 3)  # 2 windows x P = 3 steps
+
+
+def test_both_hands_in_one_query_match_separate_queries(library):
+    scene = FakeScene()
+    p = _planner(library)
+    _run(p, scene)
+    left, right = p.query_hands(scene, [(0, 2), (1, 3)])
+    a, b = p.query(scene, 0, 2), p.query(scene, 1, 3)
+    for joint, single in ((left, a), (right, b)):
+        assert (joint.decision.action, joint.decision.target) == (
+            single.decision.action,
+            single.decision.target,
+        )
+        assert joint.decision.score == pytest.approx(single.decision.score, rel=1e-5)

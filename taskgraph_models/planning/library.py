@@ -92,6 +92,8 @@ class ProMPLibrary:
         # span; sigma_w = 1e-3 (about 3 cm std per weight) lets a target outside it be reached.
         self.promp_kwargs = {"sigma_w": LIBRARY_SIGMA_W, **promp_kwargs}
         self.promps: dict[str, ProMP] = {}
+        #: median demonstration duration per action (s): the length of a planned trajectory
+        self.durations: dict[str, float] = {}
 
     def _check_name(self, action: str) -> None:
         if action not in self.vocabulary:
@@ -106,7 +108,12 @@ class ProMPLibrary:
             Ts, Ys = zip(*pairs)
             promp = ProMP(self.n_dims, self.n_weights_per_dim, **self.promp_kwargs)
             self.promps[action] = promp.imitate(list(Ts), list(Ys))
+            self.durations[action] = float(np.median([t[-1] - t[0] for t in Ts]))
         return self
+
+    def duration(self, action: str, default: float = 1.5) -> float:
+        """Median demonstration duration of ``action`` in seconds (``default`` if unknown)."""
+        return self.durations.get(action, default)
 
     def __getitem__(self, action: str) -> ProMP:
         if action not in self.promps:
@@ -162,6 +169,7 @@ class ProMPLibrary:
             },
             "conditioning": {a: asdict(c) for a, c in self.conditioning.items()},
             "promps": {a: p.to_dict() for a, p in self.promps.items()},
+            "durations": dict(self.durations),
         }
 
     @classmethod
@@ -183,6 +191,7 @@ class ProMPLibrary:
         }  # fmt: skip
         lib = cls(d["n_dims"], d["n_weights_per_dim"], rules, d["vocabulary"], **d["promp_kwargs"])
         lib.promps = {a: ProMP.from_dict(p) for a, p in d["promps"].items()}
+        lib.durations = {a: float(v) for a, v in d.get("durations", {}).items()}
         return lib
 
     def save(self, path: str | Path) -> Path:

@@ -46,7 +46,9 @@ class Scene(Protocol):
     def instances(self) -> list[str]: ...
     def object_ids(self) -> np.ndarray: ...
     def hand_state(self, hand: int) -> np.ndarray: ...  # (7,) pose xyz + rotvec + gripper
-    def target_xyz(self, instance: str) -> np.ndarray: ...  # (3,)
+    def target_xyz(self, instance: str) -> np.ndarray: ...  # (3,) object centre
+    def goal_xyz(self, hand: int, action: str, instance: str | None
+                 ) -> np.ndarray | None: ...  # (3,) where the primitive should end  # fmt: skip
     def precondition_mask(self, hand: int) -> np.ndarray: ...  # (A, O + 1) bool
     def feasible(self, hand: int, action: str, target: str | None, trajectory: np.ndarray
                  ) -> tuple[bool, str]: ...  # fmt: skip
@@ -60,7 +62,7 @@ class PlannerConfig:
     jump_tol_m: float = 0.05  # no penalty for a first rollout point this close to the hand
     jump_scale_m: float = 0.05  # exp(-(jump - tol) / scale)
     max_rejections: int = 10  # paper: a trial fails after 10 rejections of the same query
-    duration_s: float = 1.5  # length of a primitive's ProMP trajectory
+    duration_s: float = 1.5  # trajectory length of an action without demonstrations
     fps: float = 30.0
 
 
@@ -156,16 +158,25 @@ class Planner:
         return min(names, key=lambda n: float(np.linalg.norm(scene.target_xyz(n) - hand_xyz)))
 
     @torch.no_grad()
-    def _rollouts(self, hand: int, cands: list[Candidate], hand_node: int) -> np.ndarray:
-        """Predicted hand centres (len(cands), L, 3) in metres, one batched forward per window."""
+    def _rollouts(self, requests: list[tuple[int, int, list[Candidate]]]) -> list[np.ndarray]:
+        """Predicted hand centres (len(cands), L, 3) in metres per (hand, hand node, candidates).
+
+        The candidates change only the decoder's input (the hand's current pair), so the scene
+        is encoded once and the decoder runs on every candidate of every hand in one batch;
+        bootstrapped windows re-encode the predicted history.
+        """
         base = self.builder.batch(self.history)
-        B = len(cands)
+        rows = [(h, node, c) for h, node, cands in requests for c in cands]
+        B = len(rows)
         batch = {k: v.expand(B, *v.shape[1:]).clone() for k, v in base.items()}
-        batch["action"][:, hand] = torch.tensor([c.action for c in cands])
-        batch["object"][:, hand] = torch.tensor([c.object_class for c in cands])
-        out = self.model(batch)
+        for i, (h, _, c) in enumerate(rows):
+            batch["action"][i, h], batch["object"][i, h] = c.action, c.object_class
+        enc = self.model.encode(base)
+        enc = type(enc)(**{k: v.expand(B, *v.shape[1:]) for k, v in enc.__dict__.items()})
+        out = self.model.decoder(enc, batch)
         self.forwards += 1
-        xyz = out["motion"][:, hand_node].numpy() * self.std + self.mean  # (B, P, 3)
+        nodes = torch.tensor([node for _, node, _ in rows])
+        xyz = out["motion"][torch.arange(B), nodes].numpy() * self.std + self.mean  # (B, P, 3)
         H, P, stride = self.spec.H, self.spec.P, self.spec.stride
         for _ in range(self.cfg.rollout_steps - 1):
             # bootstrap: the predicted window becomes the newest history (positions valid,
@@ -189,23 +200,24 @@ class Planner:
             }
             out = self.model(batch)
             self.forwards += 1
-            more = out["motion"][:, hand_node].numpy() * self.std + self.mean  # (B, P, 3)
+            more = out["motion"][torch.arange(B), nodes].numpy() * self.std + self.mean
             xyz = np.concatenate([xyz, more], axis=1)  # (B, L, 3)
-        return xyz
+        split = np.cumsum([len(c) for _, _, c in requests])[:-1]
+        return np.split(xyz, split)
 
     def _motion_scores(self, scene: Scene, hand: int, cands: list[Candidate],
                        rollouts: np.ndarray) -> None:  # fmt: skip
         cfg = self.cfg
-        n_frames = max(round(cfg.duration_s * cfg.fps), 2)
-        T = np.linspace(0.0, 1.0, n_frames)
         state = scene.hand_state(hand)
         for c, roll in zip(cands, rollouts):
             name = ACTIONS[c.action]
             if name not in self.library:
                 c.motion_score, c.trajectory = 0.0, None  # missing primitive
                 continue
-            target = None if c.target is None else scene.target_xyz(c.target)
-            promp = self.library.condition_on_target(name, target, state)
+            n_frames = max(round(self.library.duration(name, cfg.duration_s) * cfg.fps), 2)
+            T = np.linspace(0.0, 1.0, n_frames)
+            goal = scene.goal_xyz(hand, name, c.target)
+            promp = self.library.condition_on_target(name, goal, state)
             c.trajectory = promp.mean_trajectory(T)
             # the rollout covers steps 1..L of the model grid: its phase within the primitive
             z = np.arange(1, len(roll) + 1) * self.spec.stride / n_frames
@@ -217,34 +229,48 @@ class Planner:
             c.motion_score *= float(np.exp(-max(0.0, jump - cfg.jump_tol_m) / cfg.jump_scale_m))
             c.score = c.probability * c.motion_score
 
+    def _candidates(self, scene: Scene, hand: int, joint: np.ndarray) -> list[Candidate]:
+        flat = np.argsort(joint, axis=None)[::-1][: self.cfg.k]
+        flat = flat[joint.flat[flat] > 0]
+        a, o = np.unravel_index(flat, joint.shape)
+        return [Candidate(int(ai), int(oi), self._instance_for(scene, hand, int(oi)),
+                          float(joint[ai, oi])) for ai, oi in zip(a, o)]  # fmt: skip
+
     def query(self, scene: Scene, hand: int, hand_node: int) -> QueryResult:
         """Choose the next primitive of ``hand`` (see the module docstring)."""
-        cfg = self.cfg
-        joint = self.pair_probabilities(hand) * scene.precondition_mask(hand)  # (A, O1)
-        res = QueryResult(hand, None)
-        for _ in range(cfg.max_rejections):
-            flat = np.argsort(joint, axis=None)[::-1][: cfg.k]
-            flat = flat[joint.flat[flat] > 0]
-            if not len(flat):
+        return self.query_hands(scene, [(hand, hand_node)])[0]
+
+    def query_hands(self, scene: Scene, hands: list[tuple[int, int]]) -> list[QueryResult]:
+        """Query several free hands at once, each independently; their candidates share one
+        encoder and one decoder forward per (re)query round."""
+        joint = {h: self.pair_probabilities(h) * scene.precondition_mask(h) for h, _ in hands}
+        res = {h: QueryResult(h, None) for h, _ in hands}
+        open_ = dict(hands)  # hand -> node, still to decide
+        for _ in range(self.cfg.max_rejections):
+            requests = [(h, node, self._candidates(scene, h, joint[h]))
+                        for h, node in open_.items()]  # fmt: skip
+            for h, _, cands in requests:
+                if not cands:
+                    del open_[h]
+            requests = [r for r in requests if r[2]]
+            if not requests:
                 break
-            a, o = np.unravel_index(flat, joint.shape)
-            cands = [
-                Candidate(
-                    int(ai), int(oi), self._instance_for(scene, hand, int(oi)), float(joint[ai, oi])
-                )
-                for ai, oi in zip(a, o)
-            ]
-            self._motion_scores(scene, hand, cands, self._rollouts(hand, cands, hand_node))
-            res.candidates = cands
-            best = max(cands, key=lambda c: c.score)
-            if best.trajectory is None:
-                ok, why = False, "missing primitive"
-            else:
-                ok, why = scene.feasible(hand, ACTIONS[best.action], best.target, best.trajectory)
-            if ok:
-                res.decision = best
-                return res
-            res.rejected.append((best, why))
-            joint[best.action, best.object_class] = 0.0  # requery without it
-        res.failed = len(res.rejected) >= cfg.max_rejections or res.decision is None
-        return res
+            for (h, _, cands), roll in zip(requests, self._rollouts(requests)):
+                self._motion_scores(scene, h, cands, roll)
+                res[h].candidates = cands
+                best = max(cands, key=lambda c: c.score)
+                if best.trajectory is None:
+                    ok, why = False, "missing primitive"
+                else:
+                    ok, why = scene.feasible(h, ACTIONS[best.action], best.target, best.trajectory)
+                if ok:
+                    res[h].decision = best
+                    del open_[h]
+                else:
+                    res[h].rejected.append((best, why))
+                    joint[h][best.action, best.object_class] = 0.0  # requery without it
+            if not open_:
+                break
+        for r in res.values():
+            r.failed = r.decision is None
+        return [res[h] for h, _ in hands]

@@ -1,0 +1,266 @@
+"""``taskgraph plan-eval``: planner trials in the simulated tabletop (the paper's Table II).
+
+A trial: a fresh randomised scene of the task; the planner observes every simulated frame
+(boxes in the canonical format, as from a camera), and whenever an arm is free it is queried
+for that hand and the chosen primitive runs along the conditioned ProMP mean (both arms
+asynchronously). A trial ends when every sub-task is complete, when a query fails (10
+rejections in a row), or after ``max_seconds``. Columns, as in Table II:
+
+* success rate: the fraction of the task's sub-tasks completed (checked from what physically
+  happened in the simulation);
+* infeasibility rate: top-scored candidates that passed the precondition mask but were rejected
+  by the feasibility check, per query;
+* motion RMSE (m): the ensembled predicted box centres against the simulated ones, over the
+  valid nodes of every frame on the model's S-frame grid.
+
+``policy="expert"`` runs the task's scripted expert instead of the planner: a reference row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bimacs_pipeline.io import atomic_write_bytes
+from bimacs_pipeline.relations import RelationConfig
+from bimacs_pipeline.vocab import ACTIONS, OBJECT_ID, TASK_ID
+from taskgraph_models.planning.library import ProMPLibrary
+from taskgraph_models.planning.planner import Planner, PlannerConfig
+from taskgraph_models.planning.sim import (
+    TableTask,
+    TabletopState,
+    advance,
+    default_trajectory,
+    feasible,
+    get_task,
+    precondition_mask,
+    promp_demos,
+    robot_demonstrations,
+    start,
+)
+from taskgraph_models.planning.sim.motion import PrimitiveError
+
+COLUMNS = ("success_rate", "infeasibility_rate", "motion_rmse_m")
+
+
+class SimScene:
+    """:class:`taskgraph_models.planning.planner.Scene` over a simulated state."""
+
+    def __init__(self, state: TabletopState) -> None:
+        self.state = state
+
+    def instances(self) -> list[str]:
+        return self.state.instances
+
+    def object_ids(self) -> np.ndarray:
+        return self.state.object_ids()
+
+    def hand_state(self, hand: int) -> np.ndarray:
+        return self.state.arms[hand].state7()
+
+    def target_xyz(self, instance: str) -> np.ndarray:
+        i = self.state.node_index(instance)
+        b = self.state.boxes()[i]
+        return 0.5 * (b[0::2] + b[1::2])
+
+    def goal_xyz(self, hand: int, action: str, instance: str | None) -> np.ndarray | None:
+        """Where the robot's own primitive would end (the scripted trajectory's last point)."""
+        try:
+            return default_trajectory(self.state, hand, ACTIONS.index(action), instance)[-1, :3]
+        except PrimitiveError:
+            return None if instance is None else self.target_xyz(instance)
+
+    def precondition_mask(self, hand: int) -> np.ndarray:
+        return precondition_mask(self.state, hand)
+
+    def feasible(self, hand: int, action: str, target: str | None, trajectory: np.ndarray
+                 ) -> tuple[bool, str]:  # fmt: skip
+        return feasible(self.state, hand, action, target, trajectory)
+
+
+def build_library(tasks: Sequence[str], n_demos: int, seed: int = 0,
+                  n_weights_per_dim: int = 10) -> ProMPLibrary:  # fmt: skip
+    """One ProMP per action from scripted robot demonstrations of ``tasks`` in the simulation."""
+    rng = np.random.default_rng(seed)
+    recs = [r for t in tasks for r in robot_demonstrations(t, n_demos, rng)]
+    return ProMPLibrary(n_dims=7, n_weights_per_dim=n_weights_per_dim).fit(promp_demos(recs))
+
+
+@dataclass
+class TrialResult:
+    success_rate: float
+    queries: int
+    infeasible: int
+    failed: bool
+    sq_err: float
+    n_err: int
+    frames: int
+    timeline: list[tuple[int, int, int, str | None]] = field(default_factory=list)
+    trace_t: list[int] = field(default_factory=list)  # grid frames
+    trace_pred: list[np.ndarray] = field(default_factory=list)  # (N, 3) predicted centres
+    trace_true: list[np.ndarray] = field(default_factory=list)  # (N, 3) simulated centres
+    instances: list[str] = field(default_factory=list)
+
+    @property
+    def infeasibility_rate(self) -> float:
+        return self.infeasible / self.queries if self.queries else 0.0
+
+    @property
+    def motion_rmse_m(self) -> float:
+        return float(np.sqrt(self.sq_err / self.n_err)) if self.n_err else float("nan")
+
+
+def run_trial(task: TableTask, rng: np.random.Generator, library: ProMPLibrary,
+              model: object | None = None, meta: dict | None = None,
+              cfg: PlannerConfig = PlannerConfig(), policy: str = "model",
+              max_seconds: float = 60.0) -> TrialResult:  # fmt: skip
+    """One trial (see the module docstring)."""
+    state = task.reset(rng)
+    fps = state.fps
+    planner = None
+    if policy == "model":
+        assert model is not None and meta is not None
+        rs = meta["graph_config"]["relation_settings"]
+        rc = RelationConfig(
+            zeta=rs["zeta_m"].get("kit", rs["default_zeta_m"]),
+            mode=rs["mode"],
+            past_offset=max(1, round(rs["past_s"].get("kit", 1 / 3) * fps)),
+        )
+        planner = Planner(model, meta, library, state.object_ids(), TASK_ID[task.name], rc, cfg)
+        planner.observe(state.boxes())
+    hand_nodes = [state.node_index(a.instance) for a in state.arms]
+    res = TrialResult(0.0, 0, 0, False, 0.0, 0, 0, instances=list(state.instances))
+    done = [False, False]
+    n_sub = len(task.subtasks(state))
+    while res.frames < max_seconds * fps:
+        free = [h for h in (0, 1) if state.arms[h].motion is None and not done[h]]
+        commands: list[tuple[int, int, str | None, np.ndarray | None]] = []
+        if planner is None:
+            for h in free:
+                step = task.expert_step(state, h)
+                if step is None:
+                    done[h] = True
+                else:
+                    commands.append((h, step.action, step.target, None))
+        elif free:  # every free hand queried independently, in one batched forward
+            for q in planner.query_hands(SimScene(state), [(h, hand_nodes[h]) for h in free]):
+                res.queries += 1
+                res.infeasible += len(q.rejected)
+                if q.failed or q.decision is None:
+                    res.failed = True
+                    break
+                d = q.decision
+                commands.append((q.hand, d.action, d.target, d.trajectory))
+        for h, action, target, traj in [] if res.failed else commands:
+            state = start(state, h, int(action), target, traj)
+            res.timeline.append((h, int(state.frame), int(action), target))
+            if planner is not None:
+                oid = -1 if target is None else OBJECT_ID[state.cls(target)]
+                tnode = -1 if target is None else state.node_index(target)
+                planner.executed(h, int(action), oid, tnode)
+        if res.failed or all(done) or all(a.motion is None for a in state.arms):
+            break
+        state, roll = advance(state)
+        for frame_boxes in roll.boxes:
+            res.frames += 1
+            if planner is None:
+                continue
+            planner.observe(frame_boxes)
+            if planner.frame % planner.spec.S == 0:
+                pred, ok = planner.predicted_motion(planner.frame)
+                true = 0.5 * (frame_boxes[:, 0::2] + frame_boxes[:, 1::2])
+                ok = np.asarray(ok, bool) & np.isfinite(pred).all(-1)
+                if ok.any():
+                    res.sq_err += float(((pred[ok] - true[ok]) ** 2).sum())
+                    res.n_err += int(ok.sum())
+                    res.trace_t.append(planner.frame)
+                    res.trace_pred.append(np.where(ok[:, None], pred, np.nan))
+                    res.trace_true.append(true)
+        if len(task.check(state)) == n_sub:
+            break
+    res.success_rate = task.success_rate(state)
+    return res
+
+
+def plan_eval(task_name: str, trials: int, library: ProMPLibrary, out: Path,
+              model: object | None = None, meta: dict | None = None, label: str = "model",
+              cfg: PlannerConfig = PlannerConfig(), seed: int = 0, policy: str = "model",
+              max_seconds: float = 60.0) -> pd.DataFrame:  # fmt: skip
+    """``trials`` trials; writes ``trials.csv``, ``summary.md`` and ``trial0.png`` to ``out``."""
+    task = get_task(task_name)
+    rng = np.random.default_rng(seed)
+    label = label if policy == "model" else "expert"
+    rows, first = [], None
+    for i in range(trials):
+        r = run_trial(task, rng, library, model, meta, cfg, policy, max_seconds)
+        first = first or r
+        rows.append({"model": label, "task": task.short, "trial": i,
+                     "success_rate": r.success_rate, "infeasibility_rate": r.infeasibility_rate,
+                     "motion_rmse_m": r.motion_rmse_m, "queries": r.queries,
+                     "failed": r.failed, "seconds": r.frames / 30.0})  # fmt: skip
+    df = pd.DataFrame(rows)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "trials.csv", df.to_csv(index=False).encode())
+    atomic_write_bytes(out / "summary.md", table_two(df).encode())
+    if first is not None:
+        plot_trial(first, out / "trial0.png", f"{label} | {task.short} | trial 0")
+    return df
+
+
+def table_two(df: pd.DataFrame) -> str:
+    """Markdown: mean ± std per (model, task) of the Table II columns."""
+    lines = [
+        "| model | task | success rate | infeasibility rate | motion RMSE (m) | trials |",
+        "|---|---|---|---|---|---|",
+    ]
+    for (model, task), g in df.groupby(["model", "task"], sort=False):
+        cells = []
+        for c in COLUMNS:
+            v = g[c].dropna()
+            cells.append(f"{v.mean():.3f} ± {v.std(ddof=0):.3f}" if len(v) else "n/a")
+        lines.append(f"| {model} | {task} | " + " | ".join(cells) + f" | {len(g)} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_trial(r: TrialResult, path: Path, title: str) -> Path:
+    """Predicted vs simulated object heights over time, and the action timeline per hand."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 6), height_ratios=[3, 1], sharex=True)
+    if r.trace_t:
+        t = np.asarray(r.trace_t) / 30.0
+        pred, true = np.stack(r.trace_pred), np.stack(r.trace_true)  # (F, N, 3)
+        moving = np.flatnonzero(np.nanmax(true[..., 1], 0) - np.nanmin(true[..., 1], 0) > 0.02)
+        for n in moving:
+            line = ax1.plot(t, true[:, n, 1], label=f"{r.instances[n]} (simulated)")[0]
+            ax1.plot(t, pred[:, n, 1], "--", color=line.get_color(), label="predicted")
+        ax1.legend(fontsize=7, ncol=3)
+    ax1.set_ylabel("height y (m)")
+    events = sorted(r.timeline, key=lambda e: (e[0], e[1]))  # (hand, start frame, action, target)
+    colours = plt.get_cmap("tab20")
+    for i, (h, f0, a, target) in enumerate(events):
+        nxt = next((e[1] for e in events[i + 1 :] if e[0] == h), r.frames)
+        ax2.broken_barh(
+            [(f0 / 30.0, max(nxt - f0, 1) / 30.0)],
+            (h - 0.4, 0.8),
+            color=colours(a % 20),
+            edgecolor="k",
+            linewidth=0.3,
+        )
+        ax2.text(f0 / 30.0, h, f" {ACTIONS[a]} {target or ''}", fontsize=6, va="center")
+    ax2.set_yticks([0, 1], ["left", "right"])
+    ax2.set_xlabel("time (s)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path

@@ -1,0 +1,70 @@
+"""A kinematic bimanual tabletop simulation: the toolkit's reproducible robot test bench.
+
+Two arms with 6D end-effector poses and grippers, objects with canonical boxes, the paper's two
+robot tasks (cooking, clear up) with sub-task checks and scripted experts, symbolic
+preconditions and physical feasibility checks for the planner, and scripted robot
+demonstrations exportable to the offline pipeline. See ``docs/simulation.md``.
+
+>>> import numpy as np
+>>> from taskgraph_models.planning.sim import get_task, robot_demonstrations
+>>> rec = robot_demonstrations("cooking", 1, np.random.default_rng(0))[0]
+>>> rec.success_rate
+1.0
+"""
+
+from __future__ import annotations
+
+from taskgraph_models.planning.sim.demos import robot_demonstrations, to_take_arrays, write_release
+from taskgraph_models.planning.sim.motion import (
+    PRIMITIVE_LIBRARY,
+    PrimitiveError,
+    default_trajectory,
+)
+from taskgraph_models.planning.sim.params import FPS, MOTION, ROBOT, MotionParams, RobotParams
+from taskgraph_models.planning.sim.preconditions import (
+    allowed_targets,
+    check_trajectory,
+    feasible,
+    precondition_mask,
+    resolve_target,
+)
+from taskgraph_models.planning.sim.primitives import Rollout, advance, execute, start
+from taskgraph_models.planning.sim.recording import PrimitiveRecord, Recording, promp_demos, record
+from taskgraph_models.planning.sim.tasks import TASKS, ClearUp, Cooking, Step, TableTask, get_task
+from taskgraph_models.planning.sim.world import TabletopState, new_state, standing
+
+__all__ = [
+    "FPS",
+    "MOTION",
+    "PRIMITIVE_LIBRARY",
+    "ROBOT",
+    "TASKS",
+    "ClearUp",
+    "Cooking",
+    "MotionParams",
+    "PrimitiveError",
+    "PrimitiveRecord",
+    "Recording",
+    "RobotParams",
+    "Rollout",
+    "Step",
+    "TableTask",
+    "TabletopState",
+    "advance",
+    "allowed_targets",
+    "check_trajectory",
+    "default_trajectory",
+    "execute",
+    "feasible",
+    "get_task",
+    "new_state",
+    "precondition_mask",
+    "promp_demos",
+    "record",
+    "resolve_target",
+    "robot_demonstrations",
+    "standing",
+    "start",
+    "to_take_arrays",
+    "write_release",
+]

@@ -1,0 +1,185 @@
+"""Symbolic preconditions and physical feasibility of a primitive (used by the planner).
+
+The planner first zeroes the action-object pairs that :func:`precondition_mask` rules out in the
+current state, then checks the chosen candidate with :func:`feasible` before executing it; a
+candidate that passes the mask but fails the check counts towards the infeasibility rate.
+
+Precondition table (``h`` the hand, ``o`` the target; a *free* object is graspable (not a hand,
+not the box) and not grasped by either hand; *empty*: ``h`` holds nothing; *at*: ``h``'s
+contact, the object it last approached / holds / grasped):
+
+==========  ============================================================================
+idle        always; no object
+approach    h empty; o free, not in the box, not h's contact, not the other hand's contact
+retreat     h empty, not at rest, last action approach, place or hold; o = last target
+lift        h empty; o = h's contact, free, not in the box, not the other hand's contact
+place       h holds o
+hold        as lift (h at o; o free, not in the box, the other hand not at o)
+pour        h holds a bottle or cup; o a bowl or cup, not held
+stir        h holds a whisk or knife; o a bowl, not held
+cut ...     cut / hammer / saw / screw / wipe: h holds the tool (knife, hammer, saw,
+            screwdriver, sponge); o any other graspable object not held
+drink       h holds a cup or bottle; o = the held object
+==========  ============================================================================
+
+The mask has one column per vocabulary object id plus a last "no object" column (the object
+classes of :class:`taskgraph_models.models.configuration`); a class column is true when some
+instance of the class qualifies. Idle is the only action with "no object".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bimacs_pipeline.vocab import ACTION_ID, ACTIONS, OBJECT_ID, OBJECTS
+from taskgraph_models.planning.sim.motion import (
+    PRIMITIVE_LIBRARY,
+    PrimitiveError,
+    default_trajectory,
+)
+from taskgraph_models.planning.sim.params import POUR_FROM, POUR_INTO, STIR_IN, STIR_WITH
+from taskgraph_models.planning.sim.world import HandLike, TabletopState, hand_index
+
+A = ACTION_ID
+N_ACTIONS, N_OBJECTS = len(ACTIONS), len(OBJECTS)
+#: Column of the "no object" class in :func:`precondition_mask`.
+NO_OBJECT = N_OBJECTS
+#: Tool actions: the classes the hand must hold.
+TOOLS: dict[int, frozenset[str]] = {
+    A["cut"]: frozenset({"knife"}),
+    A["hammer"]: frozenset({"hammer"}),
+    A["saw"]: frozenset({"saw"}),
+    A["screw"]: frozenset({"screwdriver"}),
+    A["wipe"]: frozenset({"sponge"}),
+}
+_RETREAT_AFTER = frozenset({A["approach"], A["place"], A["hold"]})
+
+
+def _action(action: int | str) -> int:
+    return A[action] if isinstance(action, str) else int(action)
+
+
+def allowed_targets(state: TabletopState, hand: HandLike, action: int | str) -> list[str | None]:
+    """Target instances (None = no object) that satisfy the preconditions of ``action``."""
+    h, a = hand_index(hand), _action(action)
+    arm, other = state.arms[h], state.arms[1 - h]
+    held = arm.held
+    free = [n for n in state.objects if state.graspable(n) and state.held_by(n) is None]
+    held_cls = None if held is None else state.objects[held].cls
+
+    def at_contact() -> list[str | None]:
+        c = arm.contact
+        ok = held is None and c in free and not state.in_container(c) and other.contact != c
+        return [c] if ok else []
+
+    if a == A["idle"]:
+        return [None]
+    if a == A["approach"]:
+        if held is not None:
+            return []
+        return [
+            n for n in free if n not in (arm.contact, other.contact) and not state.in_container(n)
+        ]
+    if a == A["retreat"]:
+        ok = held is None and arm.last_action in _RETREAT_AFTER and not state.at_rest(h)
+        return [arm.last_target] if ok else []
+    if a in (A["lift"], A["hold"]):
+        return at_contact()
+    if a == A["place"]:
+        return [held] if held is not None else []
+    if a in (A["pour"], A["stir"]):
+        tools, into = (POUR_FROM, POUR_INTO) if a == A["pour"] else (STIR_WITH, STIR_IN)
+        if held_cls not in tools:
+            return []
+        return [n for n in free if state.objects[n].cls in into]
+    if a in TOOLS:
+        return [n for n in free if n != held] if held_cls in TOOLS[a] else []
+    if a == A["drink"]:
+        return [held] if held_cls in ("cup", "bottle") else []
+    raise ValueError(f"unknown action id {a}")
+
+
+def precondition_mask(state: TabletopState, hand: HandLike) -> np.ndarray:
+    """(n_actions, n_objects + 1) bool: feasible action / object-class pairs for ``hand``."""
+    mask = np.zeros((N_ACTIONS, N_OBJECTS + 1), dtype=bool)
+    for a in range(N_ACTIONS):
+        for name in allowed_targets(state, hand, a):
+            col = NO_OBJECT if name is None else OBJECT_ID[state.objects[name].cls]
+            mask[a, col] = True
+    return mask
+
+
+def resolve_target(
+    state: TabletopState, hand: HandLike, action: int | str, object_id: int
+) -> str | None:
+    """The instance of class ``object_id`` the pair refers to: the qualifying one nearest the
+    EE (None for "no object"); raises ``ValueError`` when no instance qualifies."""
+    names = allowed_targets(state, hand, action)
+    if object_id == NO_OBJECT:
+        if None in names:
+            return None
+        raise ValueError(f"{ACTIONS[_action(action)]} needs an object")
+    cands = [n for n in names if n is not None and OBJECT_ID[state.objects[n].cls] == object_id]
+    if not cands:
+        raise ValueError(f"no {OBJECTS[object_id]} qualifies for {ACTIONS[_action(action)]}")
+    p = state.arms[hand_index(hand)].position
+    return min(cands, key=lambda n: float(np.linalg.norm(state.objects[n].centre - p)))
+
+
+def check_trajectory(state: TabletopState, hand: HandLike, trajectory: np.ndarray) -> str:
+    """Why the EE path violates the workspace, the arm's side or its reach ("" if it doesn't).
+
+    Checked on every row, in this order: workspace box, side half-space (``side * x >=
+    -side_limit``: the left arm may not cross far into the right side and vice versa), reach
+    sphere around the shoulder; then the gripper range [0, 1]."""
+    h = hand_index(hand)
+    traj = np.asarray(trajectory, dtype=np.float64)
+    if traj.ndim != 2 or traj.shape[1] != 7 or len(traj) == 0 or not np.isfinite(traj).all():
+        return f"trajectory: expected a finite (T >= 1, 7) array, got {traj.shape}"
+    p, arm, ws = traj[:, :3], state.robot.arm(h), state.workspace
+    name = ("left", "right")[h]
+    out = np.flatnonzero(((p < ws[0::2]) | (p > ws[1::2])).any(axis=1))
+    if len(out):
+        t = int(out[0])
+        return f"workspace: frame {t} at {np.round(p[t], 3).tolist()} outside {ws.tolist()}"
+    side = arm.side * p[:, 0] < -arm.side_limit
+    if side.any():
+        t = int(np.argmax(side))
+        return (
+            f"side: {name} arm at x = {p[t, 0]:.3f} crosses {arm.side_limit} m into the other side"
+        )
+    dist = np.linalg.norm(p - np.asarray(arm.shoulder), axis=1)
+    if (dist > arm.reach).any():
+        t = int(np.argmax(dist))
+        return f"reach: frame {t} is {dist[t]:.3f} m from the {name} shoulder (> {arm.reach})"
+    if ((traj[:, 6] < 0.0) | (traj[:, 6] > 1.0)).any():
+        return "gripper: opening outside [0, 1]"
+    return ""
+
+
+def feasible(
+    state: TabletopState,
+    hand: HandLike,
+    action: int | str,
+    target: str | None,
+    trajectory: np.ndarray | None = None,
+    library: frozenset[int] = PRIMITIVE_LIBRARY,
+) -> tuple[bool, str]:
+    """Physical feasibility: ``(True, "ok")`` or ``(False, reason)``.
+
+    Reasons start with their category: ``missing primitive`` (the action is not in the
+    robot's ``library``), ``unknown target``, ``no trajectory`` (the default one cannot be
+    scripted here), ``trajectory``, ``workspace``, ``side``, ``reach``, ``gripper``. The
+    symbolic preconditions are not re-checked (see :func:`precondition_mask`)."""
+    a = _action(action)
+    if a not in library:
+        return False, f"missing primitive: no {ACTIONS[a]!r} primitive"
+    if target is not None and target not in state.objects:
+        return False, f"unknown target: {target!r}"
+    if trajectory is None:
+        try:
+            trajectory = default_trajectory(state, hand, a, target)
+        except PrimitiveError as e:
+            return False, f"no trajectory: {e}"
+    why = check_trajectory(state, hand, trajectory)
+    return (False, why) if why else (True, "ok")
