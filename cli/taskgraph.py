@@ -243,6 +243,45 @@ def promps(
     console.print(f"{len(lib)} ProMPs ({', '.join(lib.actions())}) -> {path}")
 
 
+@app.command("robot-demos")
+def robot_demos(
+    out: OutOpt,
+    task: Annotated[str, typer.Option(help="tasks")] = "cooking,clear_up",
+    n: Annotated[int, typer.Option(help="demonstrations per task")] = 15,
+    seed: Annotated[int, typer.Option(help="seed")] = 0,
+) -> None:
+    """Scripted robot demonstrations in the simulation, written in the KIT release format
+    (ingest them with `bimacs ingest OUT --out DATASET --name robot` for finetuning)."""
+    import numpy as np
+
+    from taskgraph_models.planning.sim import robot_demonstrations, write_release
+
+    rng = np.random.default_rng(seed)
+    recs = [r for t in task.split(",") for r in robot_demonstrations(t.strip(), n, rng)]
+    for p in write_release(recs, out):
+        console.print(str(p))
+
+
+@app.command("collect-eval")
+def collect_eval(
+    root: Annotated[Path, typer.Argument(help="folder holding plan-eval outputs (trials.csv)")],
+) -> None:
+    """Gather every trials.csv below ROOT into ROOT/table2.md and ROOT/table2.csv."""
+    import pandas as pd
+
+    from bimacs_pipeline.io import atomic_write_bytes
+    from taskgraph_models.planning.evaluate import table_two
+
+    files = sorted(root.rglob("trials.csv"))
+    if not files:
+        console.print(f"[red]error:[/red] no trials.csv below {root}")
+        raise typer.Exit(2)
+    df = pd.concat([pd.read_csv(f) for f in files], ignore_index=True)
+    atomic_write_bytes(root / "table2.csv", df.to_csv(index=False).encode())
+    atomic_write_bytes(root / "table2.md", table_two(df).encode())
+    _print_summary(root / "table2.md")
+
+
 @app.command("plan-eval")
 def plan_eval_cmd(
     out: OutOpt,

@@ -93,3 +93,18 @@ def test_plan_eval_cli_with_a_trained_bundle(bundle, library, tmp_path):
 def test_plan_eval_cli_errors(tmp_path):
     r = CliRunner().invoke(app, ["plan-eval", "--out", str(tmp_path), "--policy", "model"])
     assert r.exit_code != 0 and "--checkpoint" in r.output
+
+
+def test_robot_demos_cli_ingests_and_collect_eval(tmp_path, library):
+    r = CliRunner().invoke(
+        app, ["robot-demos", "--task", "cooking", "--n", "2", "--out", str(tmp_path / "rel")]
+    )
+    assert r.exit_code == 0, r.output
+    res = ingest([tmp_path / "rel"], tmp_path / "ds", name="robot", jobs=1)
+    assert [x.status for x in res.results] == ["ingested", "ingested"]
+    for task in ("cooking", "clear_up"):
+        plan_eval(task, 1, ProMPLibrary.load(library), tmp_path / "eval" / task, policy="expert")
+    r = CliRunner().invoke(app, ["collect-eval", str(tmp_path / "eval")])
+    assert r.exit_code == 0, r.output
+    table = (tmp_path / "eval" / "table2.md").read_text()
+    assert "| expert | cooking |" in table and "| expert | clear_up |" in table

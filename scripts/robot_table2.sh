@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# The paper's robot protocol in the simulated tabletop (Table II analogue), for every model:
+# pretrain on human demonstrations (the embedded synthetic dataset), finetune the decoder on
+# scripted robot demonstrations, export, and run planner trials on both tasks.
+#   OUT=runs/table2 EPOCHS=2 STEPS=60 TRIALS=10 bash scripts/robot_table2.sh
+set -euo pipefail
+OUT=${OUT:-runs/table2}
+EPOCHS=${EPOCHS:-2}
+STEPS=${STEPS:-60}        # steps per epoch cap (empty: full epochs)
+TRIALS=${TRIALS:-10}
+MODELS=${MODELS:-"mpnn dreher lagamtzis transformer decoder_only"}
+BIN=${BIN:-.venv/bin}
+cap=(); [ -n "$STEPS" ] && cap=(--max-steps "$STEPS")
+
+$BIN/bimacs synth "$OUT/human_release" --subjects 3 --takes 4
+$BIN/bimacs ingest "$OUT/human_release" --out "$OUT/human" --name synth
+$BIN/bimacs build-graphs "$OUT/human" --out "$OUT/human_shards"
+$BIN/taskgraph robot-demos --task cooking,clear_up --n 15 --out "$OUT/robot_release"
+$BIN/bimacs ingest "$OUT/robot_release" --out "$OUT/robot" --name robot
+$BIN/bimacs build-graphs "$OUT/robot" --out "$OUT/robot_shards"
+$BIN/taskgraph promps --task cooking,clear_up --demos 15 --seed 1 --out "$OUT/promps.json"
+for m in $MODELS; do
+  $BIN/taskgraph train --shards "$OUT/human_shards" --out "$OUT/pre/$m" --model "$m" \
+    --epochs "$EPOCHS" "${cap[@]}"
+  $BIN/taskgraph finetune --checkpoint "$OUT/pre/$m/final" --shards "$OUT/robot_shards" \
+    --out "$OUT/ft/$m" --no-protocol --epochs "$EPOCHS" "${cap[@]}"
+  $BIN/taskgraph export --checkpoint "$OUT/ft/$m/final" --out "$OUT/bundles/$m"
+  for task in cooking clear_up; do
+    $BIN/taskgraph plan-eval --checkpoint "$OUT/bundles/$m" --task "$task" --trials "$TRIALS" \
+      --library "$OUT/promps.json" --out "$OUT/eval/$m/$task" --seed 7
+  done
+done
+for task in cooking clear_up; do
+  $BIN/taskgraph plan-eval --policy expert --task "$task" --trials "$TRIALS" \
+    --library "$OUT/promps.json" --out "$OUT/eval/expert/$task" --seed 7
+done
+$BIN/taskgraph collect-eval "$OUT/eval"
