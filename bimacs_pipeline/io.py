@@ -50,6 +50,20 @@ def atomic_write_parquet(path: Path, table: pa.Table, **kwargs: object) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def atomic_save_figure(fig: object, path: Path, dpi: int = 120) -> Path:
+    """Save a matplotlib figure as PNG atomically and close it."""
+    import matplotlib.pyplot as plt
+
+    tmp = _tmp(path)
+    try:
+        fig.savefig(tmp, format="png", dpi=dpi)  # type: ignore[attr-defined]
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)  # type: ignore[arg-type]
+        tmp.unlink(missing_ok=True)
+    return path
+
+
 def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -22,18 +22,18 @@ from bimacs_pipeline.vocab import TASK_ID
 HANDS_COL = ("left", "right")
 
 
+def _label_arrays(g: TakeGraph) -> list[tuple[str, np.ndarray]]:
+    """The per-frame, per-hand (T, 2) label arrays under their shard names."""
+    return [("action", g.action), ("object", g.object_), ("target", g.target),
+            ("segment", g.segment), ("future_action", g.future_action),
+            ("future_object", g.future_object)]  # fmt: skip
+
+
 def _tables(g: TakeGraph, k: int) -> dict[str, pa.Table]:
     T, N = g.n_frames, g.n_nodes
     frames = np.arange(T, dtype=np.int32)
     frame_cols = {"take_idx": np.full(T, k, np.int32), "frame": frames}
-    for name, arr in (
-        ("action", g.action),
-        ("object", g.object_),
-        ("target", g.target),
-        ("segment", g.segment),
-        ("future_action", g.future_action),
-        ("future_object", g.future_object),
-    ):
+    for name, arr in _label_arrays(g):
         for h, hand in enumerate(HANDS_COL):
             frame_cols[f"{name}_{hand}"] = arr[:, h]
     s, o = np.nonzero(~np.eye(N, dtype=bool))  # ordered pairs s != o
@@ -118,12 +118,7 @@ class ShardWriter:
                 ("pos", g.pos),
                 ("valid", g.valid),
                 ("edges", g.edges),
-                ("action", g.action),
-                ("object", g.object_),
-                ("target", g.target),
-                ("segment", g.segment),
-                ("future_action", g.future_action),
-                ("future_object", g.future_object),
+                *_label_arrays(g),
                 ("object_ids", g.object_ids),
                 ("seg_hand", g.seg_hand),
                 ("seg_start", g.seg_start),

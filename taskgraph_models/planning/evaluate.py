@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bimacs_pipeline.io import atomic_write_bytes
+from bimacs_pipeline.io import atomic_save_figure, atomic_write_bytes
 from bimacs_pipeline.relations import RelationConfig
 from bimacs_pipeline.vocab import ACTIONS, OBJECT_ID, TASK_ID
 from taskgraph_models.planning.library import ProMPLibrary
@@ -259,8 +259,4 @@ def plot_trial(r: TrialResult, path: Path, title: str) -> Path:
     ax2.set_xlabel("time (s)")
     fig.suptitle(title)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return atomic_save_figure(fig, path, dpi=110)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bimacs_pipeline.io import atomic_write_bytes
+from bimacs_pipeline.io import atomic_save_figure, atomic_write_bytes
 from taskgraph_models.training.metrics import METRICS
 
 LABELS = {
@@ -75,11 +75,7 @@ def bar_chart(summary: pd.DataFrame, path: Path, title: str = "") -> Path:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return atomic_save_figure(fig, path)
 
 
 def write_results(rows: pd.DataFrame, out: Path, title: str = "") -> dict[str, Path]:
