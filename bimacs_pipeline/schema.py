@@ -140,5 +140,8 @@ def write_schema_files(folder: Path) -> list[Path]:
 
 
 if __name__ == "__main__":
-    for p in write_schema_files(Path(sys.argv[1] if len(sys.argv) > 1 else "schemas")):
+    from bimacs_pipeline.graphs.format import write_schema_files as write_graph_schemas
+
+    folder = Path(sys.argv[1] if len(sys.argv) > 1 else "schemas")
+    for p in [*write_schema_files(folder), *write_graph_schemas(folder)]:
         print(p)

@@ -23,6 +23,15 @@ def test_published_schema_matches_code(name):
     assert published == schema_json(TABLES[name]), "run `make schemas` and commit schemas/"
 
 
+@pytest.mark.parametrize("name", ["takes", "frames", "nodes", "edges", "segments"])
+def test_published_graph_schema_matches_code(name, tmp_path):
+    from bimacs_pipeline.graphs.format import write_schema_files
+
+    (fresh,) = [p for p in write_schema_files(tmp_path) if p.name == f"graphs_{name}.schema.json"]
+    published = REPO / "schemas" / fresh.name
+    assert json.loads(published.read_text()) == json.loads(fresh.read_text()), "make schemas"
+
+
 def test_written_tables_carry_the_schema(real_dataset):
     take = next((real_dataset / "takes").glob("zed/*/*/*"))
     for name, schema in TABLES.items():

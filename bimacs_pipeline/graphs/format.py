@@ -107,3 +107,18 @@ class ShardMeta:
                 "`bimacs build-graphs`"
             )
         return cls(**d)
+
+
+def write_schema_files(folder: Path) -> list[Path]:
+    """``schemas/graphs_<table>.schema.json`` for every shard table (with the table docs)."""
+    from bimacs_pipeline.schema import schema_json
+
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for name, schema in TABLES.items():
+        d = schema_json(schema.with_metadata({"doc": TABLE_DOCS[name]}))
+        d["format_version"] = SHARD_FORMAT_VERSION
+        p = folder / f"graphs_{name}.schema.json"
+        p.write_text(orjson.dumps(d, option=orjson.OPT_INDENT_2).decode() + "\n")
+        out.append(p)
+    return out
