@@ -70,19 +70,15 @@ def main() -> None:
     table.add_row("memory: loaded store", f"{store.nbytes() / rep['samples']:.0f} B/sample")
     table.add_row("memory: one sample's batch tensors (H=10)", f"{per_sample:,.0f} B")
     table.add_row(f"loader, batch {args.batch}", f"{load_rate:,.0f} samples/s")
-    if train_rate:
-        table.add_row(f"MPNN training step, batch {args.batch}", f"{train_rate:,.0f} samples/s")
-        table.add_row("loader / training", f"{load_rate / train_rate:.1f}x")
+    table.add_row(f"MPNN training step, batch {args.batch}", f"{train_rate:,.0f} samples/s")
+    table.add_row("loader / training", f"{load_rate / train_rate:.1f}x")
     Console().print(table)
 
 
-def training_rate(ds, batch_size: int, steps: int) -> float | None:
-    try:
-        from taskgraph_models.training.loss import TaskLoss
+def training_rate(ds, batch_size: int, steps: int) -> float:
+    from taskgraph_models.models import build_model
+    from taskgraph_models.training.loss import TaskLoss
 
-        from taskgraph_models.models import build_model
-    except ImportError:
-        return None
     model = build_model("mpnn")
     loss_fn = TaskLoss.uniform(ds)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
