@@ -63,6 +63,9 @@ class PlannerConfig:
     jump_scale_m: float = 0.05  # exp(-(jump - tol) / scale)
     max_rejections: int = 10  # paper: a trial fails after 10 rejections of the same query
     duration_s: float = 1.5  # trajectory length of an action without demonstrations
+    #: silent, off: after a primitive ends, do not pick the same (action, object) again at once
+    #: (actions span many steps, so the ensembled next step mostly repeats the current pair)
+    exclude_repeat: bool = False
     fps: float = 30.0
 
 
@@ -244,6 +247,11 @@ class Planner:
         """Query several free hands at once, each independently; their candidates share one
         encoder and one decoder forward per (re)query round."""
         joint = {h: self.pair_probabilities(h) * scene.precondition_mask(h) for h, _ in hands}
+        if self.cfg.exclude_repeat:
+            for h in joint:
+                if self.history.segments[h]:
+                    a, o, _ = self.history.segments[h][-1]
+                    joint[h][a, o if o >= 0 else self.n_objects] = 0.0
         res = {h: QueryResult(h, None) for h, _ in hands}
         open_ = dict(hands)  # hand -> node, still to decide
         for _ in range(self.cfg.max_rejections):
