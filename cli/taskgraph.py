@@ -302,12 +302,12 @@ def plan_eval_cmd(
     from taskgraph_models.planning.planner import PlannerConfig
     from taskgraph_models.training.export import load_bundle
 
-    if policy not in ("model", "expert"):
-        raise typer.BadParameter("--policy must be model or expert")
+    if policy not in ("model", "expert", "expert_promp"):
+        raise typer.BadParameter("--policy must be model, expert or expert_promp")
     try:
         lib = ProMPLibrary.load(library) if library else build_library(["cooking", "clear_up"], 15)
         model = meta = None
-        label = "expert"
+        label = policy
         if policy == "model":
             if checkpoint is None:
                 raise typer.BadParameter("--checkpoint is required with --policy model")

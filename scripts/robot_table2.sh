@@ -30,8 +30,10 @@ for m in $MODELS; do
       --library "$OUT/promps.json" --out "$OUT/eval/$m/$task" --seed 7
   done
 done
-for task in cooking clear_up; do
-  $BIN/taskgraph plan-eval --policy expert --task "$task" --trials "$TRIALS" \
-    --library "$OUT/promps.json" --out "$OUT/eval/expert/$task" --seed 7
+for policy in expert expert_promp; do
+  for task in cooking clear_up; do
+    $BIN/taskgraph plan-eval --policy "$policy" --task "$task" --trials "$TRIALS" \
+      --library "$OUT/promps.json" --out "$OUT/eval/$policy/$task" --seed 7
+  done
 done
 $BIN/taskgraph collect-eval "$OUT/eval"

@@ -108,3 +108,12 @@ def test_robot_demos_cli_ingests_and_collect_eval(tmp_path, library):
     assert r.exit_code == 0, r.output
     table = (tmp_path / "eval" / "table2.md").read_text()
     assert "| expert | cooking |" in table and "| expert | clear_up |" in table
+
+
+def test_expert_choices_with_promp_motions(library, tmp_path):
+    df = plan_eval(
+        "clear_up", 2, ProMPLibrary.load(library), tmp_path, policy="expert_promp", seed=4
+    )
+    assert (df["queries"] > 0).all() and df["success_rate"].between(0, 1).all()
+    assert df["success_rate"].mean() > 0.5  # ProMP means reach the objects the expert picks
+    assert "| expert_promp | clear_up |" in (tmp_path / "summary.md").read_text()

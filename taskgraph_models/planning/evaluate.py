@@ -14,6 +14,9 @@ rejections in a row), or after ``max_seconds``. Columns, as in Table II:
   valid nodes of every frame on the model's S-frame grid.
 
 ``policy="expert"`` runs the task's scripted expert instead of the planner: a reference row.
+``policy="expert_promp"`` lets the expert choose the primitives but moves along the conditioned
+ProMP means (a scripted trajectory where the ProMP mean is infeasible, counted in the
+infeasibility rate): it separates *what to do* from *how to move*.
 """
 
 from __future__ import annotations
@@ -90,6 +93,15 @@ def build_library(tasks: Sequence[str], n_demos: int, seed: int = 0,
     return ProMPLibrary(n_dims=7, n_weights_per_dim=n_weights_per_dim).fit(promp_demos(recs))
 
 
+def _promp_trajectory(library: ProMPLibrary, state: TabletopState, hand: int, action: int,
+                      target: str | None, fps: float = 30.0) -> np.ndarray:  # fmt: skip
+    """The action's ProMP conditioned on the hand's state and the primitive's goal: its mean."""
+    name = ACTIONS[action]
+    goal = SimScene(state).goal_xyz(hand, name, target)
+    promp = library.condition_on_target(name, goal, state.arms[hand].state7())
+    return promp.mean_trajectory(np.linspace(0.0, 1.0, max(2, round(library.duration(name) * fps))))
+
+
 @dataclass
 class TrialResult:
     success_rate: float
@@ -144,8 +156,15 @@ def run_trial(task: TableTask, rng: np.random.Generator, library: ProMPLibrary,
                 step = task.expert_step(state, h)
                 if step is None:
                     done[h] = True
-                else:
-                    commands.append((h, step.action, step.target, None))
+                    continue
+                traj = None
+                if policy == "expert_promp":
+                    traj = _promp_trajectory(library, state, h, step.action, step.target)
+                    res.queries += 1
+                    if not feasible(state, h, int(step.action), step.target, traj)[0]:
+                        res.infeasible += 1
+                        traj = None
+                commands.append((h, step.action, step.target, traj))
         elif free:  # every free hand queried independently, in one batched forward
             for q in planner.query_hands(SimScene(state), [(h, hand_nodes[h]) for h in free]):
                 res.queries += 1
@@ -193,7 +212,7 @@ def plan_eval(task_name: str, trials: int, library: ProMPLibrary, out: Path,
     """``trials`` trials; writes ``trials.csv``, ``summary.md`` and ``trial0.png`` to ``out``."""
     task = get_task(task_name)
     rng = np.random.default_rng(seed)
-    label = label if policy == "model" else "expert"
+    label = label if policy == "model" else policy
     rows, first = [], None
     for i in range(trials):
         r = run_trial(task, rng, library, model, meta, cfg, policy, max_seconds)
