@@ -29,6 +29,11 @@ from bimacs_pipeline.graphs.store import GraphStore
 IGNORE = -1
 
 
+def object_class(obj: np.ndarray, act: np.ndarray, n_objects: int) -> np.ndarray:
+    """Object ids -> target classes: ``n_objects`` = no object; IGNORE where unlabelled."""
+    return np.where(act < 0, IGNORE, np.where(obj >= 0, obj, n_objects))
+
+
 @dataclass(frozen=True)
 class WindowSpec:
     H: int
@@ -103,7 +108,7 @@ class GraphWindows(torch.utils.data.Dataset):
         )
 
     def _object_class(self, obj: np.ndarray, act: np.ndarray) -> np.ndarray:
-        return np.where(act < 0, IGNORE, np.where(obj >= 0, obj, self.n_objects))
+        return object_class(obj, act, self.n_objects)
 
     def batch(self, idx: np.ndarray) -> dict[str, Tensor]:
         """Samples ``idx`` (B,) -> the model's input and target tensors (see module docstring)."""

@@ -9,7 +9,6 @@ from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
 from bimacs_pipeline.ingest import ingest
 from bimacs_pipeline.manifest import read_manifest
 from bimacs_pipeline.preprocess import PreprocessConfig
-from bimacs_pipeline.relations import RelationConfig
 from bimacs_pipeline.synth import SynthConfig, generate
 from bimacs_pipeline.takearrays import load_take
 from taskgraph_models.data import GraphWindows
@@ -56,9 +55,7 @@ def test_online_batches_equal_offline_windows(offline):
     m = read_manifest(root / "ds")
     take = load_take(m, m.takes[0])
     rs = cfg.relation_settings
-    rc = RelationConfig(
-        zeta=rs.zeta("kit"), mode=rs.mode, past_offset=rs.past_offset("kit", take.fps)
-    )
+    rc = rs.engine_config("kit", take.fps)
     b = OnlineGraphBuilder(
         take.object_ids,
         st.meta.takes[0]["task_id"],

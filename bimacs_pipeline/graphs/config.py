@@ -11,6 +11,7 @@ from typing import Literal
 
 from bimacs_pipeline.config_io import from_dict, to_dict
 from bimacs_pipeline.preprocess import PreprocessConfig
+from bimacs_pipeline.relations import RelationConfig
 from bimacs_pipeline.targets import TargetConfig
 
 
@@ -38,6 +39,12 @@ class RelationSettings:
 
     def past_offset(self, profile: str, fps: float) -> int:
         return max(1, round(self.past_s.get(profile, self.default_past_s) * fps))
+
+    def engine_config(self, profile: str, fps: float) -> RelationConfig:
+        """The relation engine's config for a source profile at ``fps`` (canonical metres)."""
+        return RelationConfig(
+            zeta=self.zeta(profile), mode=self.mode, past_offset=self.past_offset(profile, fps)
+        )
 
 
 @dataclass(frozen=True)

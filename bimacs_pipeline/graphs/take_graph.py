@@ -14,7 +14,7 @@ import numpy as np
 
 from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.graphs.labels import future_pairs, segments
-from bimacs_pipeline.relations import RelationConfig, compute_relations
+from bimacs_pipeline.relations import compute_relations
 from bimacs_pipeline.takearrays import TakeArrays
 
 
@@ -63,10 +63,7 @@ def relation_masks(take: TakeArrays, cfg: GraphConfig) -> tuple[np.ndarray, str]
     """The take's (T, N, N) relation masks and where they came from ("files" / "recomputed")."""
     if take.relations is not None and cfg.relations == "files":
         return take.relations, "files"
-    rs = cfg.relation_settings
-    rc = RelationConfig(
-        zeta=rs.zeta(take.profile), mode=rs.mode, past_offset=rs.past_offset(take.profile, take.fps)
-    )
+    rc = cfg.relation_settings.engine_config(take.profile, take.fps)
     return compute_relations(take.boxes, None, take.valid, rc), "recomputed"
 
 

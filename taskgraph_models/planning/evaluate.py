@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.io import atomic_save_figure, atomic_write_bytes
-from bimacs_pipeline.relations import RelationConfig
 from bimacs_pipeline.vocab import ACTIONS, OBJECT_ID, TASK_ID
 from taskgraph_models.planning.library import ProMPLibrary
 from taskgraph_models.planning.planner import Planner, PlannerConfig
@@ -136,12 +136,9 @@ def run_trial(task: TableTask, rng: np.random.Generator, library: ProMPLibrary,
     planner = None
     if policy == "model":
         assert model is not None and meta is not None
-        rs = meta["graph_config"]["relation_settings"]
-        rc = RelationConfig(
-            zeta=rs["zeta_m"].get("kit", rs["default_zeta_m"]),
-            mode=rs["mode"],
-            past_offset=max(1, round(rs["past_s"].get("kit", 1 / 3) * fps)),
-        )
+        # the simulation emits KIT-style camera boxes: the "kit" profile's relation settings
+        rs = GraphConfig.from_dict(meta["graph_config"]).relation_settings
+        rc = rs.engine_config("kit", fps)
         planner = Planner(model, meta, library, state.object_ids(), TASK_ID[task.name], rc, cfg)
         planner.observe(state.boxes())
     hand_nodes = [state.node_index(a.instance) for a in state.arms]

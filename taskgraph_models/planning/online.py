@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from bimacs_pipeline.relations import RelationConfig, compute_relations
-from taskgraph_models.data import IGNORE, WindowSpec
+from taskgraph_models.data import IGNORE, WindowSpec, object_class
 
 
 @dataclass
@@ -92,7 +92,7 @@ class OnlineGraphBuilder:
         return self.valid[self._slot(self.t)].copy()
 
     def _object_class(self, obj: np.ndarray, act: np.ndarray) -> np.ndarray:
-        return np.where(act < 0, IGNORE, np.where(obj >= 0, obj, self.n_objects))
+        return object_class(obj, act, self.n_objects)
 
     def batch(self, history: ActionHistory) -> dict[str, Tensor]:
         """The model input for the newest frame (B = 1), see the module docstring."""
