@@ -3,16 +3,28 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
 from bimacs_pipeline.errors import BimacsError
+from taskgraph_models.models import MODELS
 from taskgraph_models.training.trainer import TrainConfig
+
+#: --model choices: the registry's names and "all"
+ModelName = Enum("ModelName", {n: n for n in (*MODELS, "all")}, type=str)
 
 app = typer.Typer(
     help="Task-graph models: training, cross-validation, finetuning, export.",
@@ -21,25 +33,75 @@ app = typer.Typer(
 )
 console = Console(stderr=True)
 
+_DEFAULT = TrainConfig()
+
+
+class Device(StrEnum):
+    auto = "auto"
+    cpu = "cpu"
+    cuda = "cuda"
+
+
+class Validation(StrEnum):
+    auto = "auto"
+    subject = "subject"
+    take = "take"
+    none = "none"
+
+
+class Policy(StrEnum):
+    model = "model"
+    expert = "expert"
+    expert_promp = "expert_promp"
+
+
 ShardsOpt = Annotated[Path, typer.Option("--shards", "-s", help="graph shard folder")]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="output folder")]
-EpochsOpt = Annotated[int, typer.Option(help="epochs (every model compared at the same one)")]
+EpochsOpt = Annotated[
+    int, typer.Option(help="epoch budget (every model gets the same; early stopping may end it)")
+]
+BatchOpt = Annotated[int, typer.Option(help="batch size")]
+LrOpt = Annotated[float, typer.Option(help="AdamW peak learning rate")]
+MaxStepsOpt = Annotated[int | None, typer.Option(help="cap steps per epoch (smoke runs)")]
+DeviceOpt = Annotated[Device, typer.Option(help="where to train: auto picks cuda when present")]
+ValidationOpt = Annotated[
+    Validation, typer.Option(help="validation split from the training subjects (model selection)")
+]
+PatienceOpt = Annotated[
+    int, typer.Option(help="early stopping: epochs without validation improvement (0: never)")
+]
+PaperOpt = Annotated[
+    bool,
+    typer.Option(
+        "--paper-settings",
+        help="the paper's literal training settings (weighted CE, beta_MSE on standardised "
+        "coordinates, constant rate, last epoch) instead of the measured defaults",
+    ),
+]
 
 
-def _train_cfg(epochs: int, batch: int, lr: float, seed: int, max_steps: int | None) -> TrainConfig:
-    return TrainConfig(
-        epochs=epochs, batch_size=batch, lr=lr, seed=seed, max_steps_per_epoch=max_steps
-    )
+def _train_cfg(
+    epochs: int,
+    batch: int,
+    lr: float,
+    seed: int,
+    max_steps: int | None,
+    device: Device = Device.cpu,
+    validation: Validation = Validation.auto,
+    patience: int = _DEFAULT.patience or 0,
+    paper: bool = False,
+) -> TrainConfig:
+    common = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed,
+              "max_steps_per_epoch": max_steps, "device": device.value}  # fmt: skip
+    if paper:
+        return TrainConfig.paper(**common)
+    return TrainConfig(**common, validation=validation.value, patience=patience or None)
 
 
-def _models(spec: str) -> list[str]:
-    from taskgraph_models.models import MODELS
-
-    names = list(MODELS) if spec == "all" else [m.strip() for m in spec.split(",")]
-    unknown = [m for m in names if m not in MODELS]
-    if unknown:
-        raise typer.BadParameter(f"unknown model(s) {unknown}; known: {', '.join(MODELS)}")
-    return names
+def _models(chosen: list[ModelName]) -> list[str]:
+    """The chosen names, every registered model for ``all``, in registry order."""
+    names = [m.value for m in chosen]
+    return list(MODELS) if "all" in names else list(dict.fromkeys(names))
 
 
 def _print_summary(path: Path) -> None:
@@ -75,49 +137,75 @@ def models() -> None:
     Console(width=max(Console().width, 120)).print(table)
 
 
+def _rich_progress() -> Progress:
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+    )
+
+
+def _epoch_printer(prog: Progress, bar, label: str):
+    def on_step(epoch: int, step: int, loss: float) -> None:
+        prog.update(bar, description=f"{label} [epoch {epoch} step {step} loss {loss:.3g}]")
+
+    return on_step
+
+
 @app.command()
 def cv(
     shards: ShardsOpt,
     out: OutOpt,
-    model: Annotated[str, typer.Option(help="model name, comma list, or 'all'")] = "mpnn",
+    model: Annotated[
+        list[ModelName], typer.Option(help="model(s); repeat the option, or 'all'")
+    ] = [ModelName.mpnn],  # noqa: B006
     task: Annotated[
         list[str] | None, typer.Option(help="restrict to task(s) (single-task)")
     ] = None,
     seeds: Annotated[int, typer.Option(help="seeds per fold")] = 4,
-    epochs: EpochsOpt = 20,
-    batch: Annotated[int, typer.Option(help="batch size")] = 128,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate")] = 1e-3,
-    max_steps: Annotated[int | None, typer.Option(help="cap steps per epoch (smoke runs)")] = None,
+    epochs: EpochsOpt = _DEFAULT.epochs,
+    batch: BatchOpt = _DEFAULT.batch_size,
+    lr: LrOpt = _DEFAULT.lr,
+    max_steps: MaxStepsOpt = None,
     subject: Annotated[list[str] | None, typer.Option(help="only these held-out subjects")] = None,
+    device: DeviceOpt = Device.cpu,
+    validation: ValidationOpt = Validation.auto,
+    patience: PatienceOpt = _DEFAULT.patience or 0,
+    paper_settings: PaperOpt = False,
 ) -> None:
-    """Leave-one-subject-out cross-validation over subjects and seeds; tables and a plot."""
+    """Leave-one-subject-out cross-validation over subjects and seeds, beside the trivial
+    floors of every fold; tables and a plot."""
     from bimacs_pipeline.graphs import read_store
-    from taskgraph_models.training.cv import cross_validate
+    from taskgraph_models.training.cv import cross_validate, n_runs
 
     names = _models(model)
     try:
         store = read_store(shards)
-        with Progress(
-            TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), console=console
-        ) as prog:
-            bar = prog.add_task("cv", total=None)
+        cfg = _train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
+                         paper_settings)  # fmt: skip
+        with _rich_progress() as prog:
+            bar = prog.add_task("cv", total=n_runs(store, names, seeds, task, subject))
+            label = ["cv"]
 
             def on_run(m: str, s: str, seed: int, what: str) -> None:
-                prog.update(bar, description=f"{m} | held out {s} | seed {seed}: {what}")
+                if what == "done":
+                    prog.advance(bar)
+                label[0] = f"{m} | held out {s} | seed {seed}"
+                prog.update(bar, description=f"{label[0]}: {what}")
 
             def on_step(epoch: int, step: int, loss: float) -> None:
-                prog.update(
-                    bar,
-                    description=f"{prog.tasks[0].description.split(' [')[0]} "
-                    f"[epoch {epoch} step {step} loss {loss:.3g}]",
-                )
+                prog.update(bar, description=f"{label[0]} [epoch {epoch} step {step} "
+                                             f"loss {loss:.3g}]")  # fmt: skip
 
             df = cross_validate(
                 store,
                 names,
                 out,
                 seeds=tuple(range(seeds)),
-                cfg=_train_cfg(epochs, batch, lr, 0, max_steps),
+                cfg=cfg,
                 tasks=task,
                 subjects=subject,
                 on_run=on_run,
@@ -134,45 +222,104 @@ def cv(
 
 
 @app.command()
+def baselines(
+    shards: ShardsOpt,
+    out: Annotated[Path | None, typer.Option(help="write results.csv/json, summary.md")] = None,
+    task: Annotated[list[str] | None, typer.Option(help="restrict to task(s)")] = None,
+    subject: Annotated[list[str] | None, typer.Option(help="only these held-out subjects")] = None,
+) -> None:
+    """The trivial floors on every leave-one-subject-out fold: repeat current / hold position
+    and successor / constant velocity, scored with the models' metric code."""
+    import pandas as pd
+
+    from bimacs_pipeline.graphs import read_store
+    from taskgraph_models.training.cv import floor_rows
+    from taskgraph_models.training.report import markdown, summarise, write_results
+
+    try:
+        store = read_store(shards)
+        df = pd.DataFrame(floor_rows(store, task, subject))
+    except (BimacsError, ValueError, KeyError) as e:
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        raise typer.Exit(2) from None
+    if not len(df):
+        console.print("[red]error:[/red] no fold has both training and test takes")
+        raise typer.Exit(2)
+    if out is not None:
+        write_results(df, out, "Trivial floors (LOSO test splits)")
+    by_fold = df.assign(row=df["model"] + " | " + df["subject"])
+    console.print(markdown(summarise(by_fold, by="row")), soft_wrap=True, markup=False)
+
+
+@app.command()
 def train(
     shards: ShardsOpt,
     out: OutOpt,
-    model: Annotated[str, typer.Option(help="model name")] = "mpnn",
+    model: Annotated[ModelName, typer.Option(help="model name")] = ModelName.mpnn,
     test_subject: Annotated[str | None, typer.Option(help="hold out this subject")] = None,
-    epochs: EpochsOpt = 20,
-    batch: Annotated[int, typer.Option(help="batch size")] = 128,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate")] = 1e-3,
+    epochs: EpochsOpt = _DEFAULT.epochs,
+    batch: BatchOpt = _DEFAULT.batch_size,
+    lr: LrOpt = _DEFAULT.lr,
     seed: Annotated[int, typer.Option(help="seed")] = 0,
-    max_steps: Annotated[int | None, typer.Option(help="cap steps per epoch")] = None,
+    max_steps: MaxStepsOpt = None,
+    device: DeviceOpt = Device.cpu,
+    validation: ValidationOpt = Validation.auto,
+    patience: PatienceOpt = _DEFAULT.patience or 0,
+    paper_settings: PaperOpt = False,
 ) -> None:
-    """Train one model (resumes from OUT/last when present)."""
+    """Train one model (resumes from OUT/last when present); selects the best validation
+    epoch and prints the test metrics beside the fold's trivial floors."""
     from bimacs_pipeline.graphs import read_store
     from taskgraph_models.data import loso_takes
     from taskgraph_models.training.trainer import train_run
 
-    (name,) = _models(model)
-    store = read_store(shards)
-    tr, te = loso_takes(store, test_subject)
-    norm = (
-        store.meta.normalisation["folds"][test_subject]
-        if test_subject
-        else store.meta.normalisation["all"]
-    )
-    res = train_run(
-        store,
-        tr,
-        te,
-        name,
-        out,
-        _train_cfg(epochs, batch, lr, seed, max_steps),
-        norm,
-        on_step=lambda e, s, loss: (
-            console.print(f"epoch {e} step {s} loss {loss:.4g}") if s % 50 == 0 else None
-        ),
-    )
+    (name,) = _models([model])
+    try:
+        store = read_store(shards)
+        tr, te = loso_takes(store, test_subject)
+        norm = (
+            store.meta.normalisation["folds"][test_subject]
+            if test_subject
+            else store.meta.normalisation["all"]
+        )
+        cfg = _train_cfg(epochs, batch, lr, seed, max_steps, device, validation, patience,
+                         paper_settings)  # fmt: skip
+        with _rich_progress() as prog:
+            bar = prog.add_task(name, total=cfg.epochs)
+            step_cb = _epoch_printer(prog, bar, name)
+
+            def on_step(epoch: int, step: int, loss: float) -> None:
+                prog.update(bar, completed=epoch)
+                step_cb(epoch, step, loss)
+
+            res = train_run(store, tr, te, name, out, cfg, norm, on_step=on_step)
+    except (BimacsError, ValueError, KeyError, FloatingPointError) as e:
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        raise typer.Exit(2) from None
     if res.resumed_from is not None:
         console.print(f"resumed from epoch {res.resumed_from}")
-    console.print(f"checkpoint: {out}/final; test metrics: {res.metrics}", soft_wrap=True)
+    console.print(
+        f"checkpoint: {out}/final (epoch {res.best_epoch}); curves: {out}/curves.png",
+        soft_wrap=True,
+    )
+    if res.metrics:
+        _print_against_floors(store, tr, te, norm, name, res.metrics)
+
+
+def _print_against_floors(store, tr, te, norm, name: str, metrics: dict) -> None:
+    from taskgraph_models.data import GraphWindows
+    from taskgraph_models.training.floors import floor_metrics
+    from taskgraph_models.training.metrics import METRICS
+    from taskgraph_models.training.report import LABELS
+
+    floors = floor_metrics(GraphWindows(store, tr, norm), GraphWindows(store, te, norm))
+    table = Table(title="test metrics beside the trivial floors")
+    table.add_column("row")
+    for m in METRICS:
+        table.add_column(LABELS[m], justify="right")
+    for row, vals in {name: metrics, **{f"floor:{k}": v for k, v in floors.items()}}.items():
+        table.add_row(row, *(f"{vals[m]:.3f}" for m in METRICS))
+    Console(width=max(Console().width, 120)).print(table)
 
 
 @app.command()
@@ -181,11 +328,14 @@ def finetune(
     shards: ShardsOpt,
     out: OutOpt,
     protocol: Annotated[bool, typer.Option(help="run the Table I protocol (3 rows)")] = True,
-    epochs: EpochsOpt = 20,
-    batch: Annotated[int, typer.Option(help="batch size")] = 128,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate")] = 1e-3,
+    epochs: EpochsOpt = _DEFAULT.epochs,
+    batch: BatchOpt = _DEFAULT.batch_size,
+    lr: LrOpt = _DEFAULT.lr,
     seeds: Annotated[int, typer.Option(help="seeds")] = 1,
-    max_steps: Annotated[int | None, typer.Option(help="cap steps per epoch")] = None,
+    max_steps: MaxStepsOpt = None,
+    device: DeviceOpt = Device.cpu,
+    validation: ValidationOpt = Validation.auto,
+    patience: PatienceOpt = _DEFAULT.patience or 0,
 ) -> None:
     """Decoder-only finetuning (encoder frozen) on a small target dataset; with --protocol the
     paper's Table I: target only / pretrained not finetuned / finetuned."""
@@ -193,15 +343,21 @@ def finetune(
     from taskgraph_models.training.finetune import finetune as run_finetune
     from taskgraph_models.training.finetune import table_one, target_split
 
-    store = read_store(shards)
-    cfg = _train_cfg(epochs, batch, lr, 0, max_steps)
+    cfg = _train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience)
     try:
+        store = read_store(shards)
+        with _rich_progress() as prog:
+            bar = prog.add_task("finetune", total=None)
+            on_step = _epoch_printer(prog, bar, "finetune")
+            if protocol:
+                table_one(checkpoint, store, out, cfg, seeds=tuple(range(seeds)), on_step=on_step)
+            else:
+                tr, te, how = target_split(store)
+                res = run_finetune(checkpoint, store, tr, te, out, replace(cfg, seed=0),
+                                   on_step=on_step)  # fmt: skip
         if protocol:
-            table_one(checkpoint, store, out, cfg, seeds=tuple(range(seeds)))
             _print_summary(out / "summary.md")
         else:
-            tr, te, how = target_split(store)
-            res = run_finetune(checkpoint, store, tr, te, out, replace(cfg, seed=0))
             console.print(
                 f"{how}; finetuned checkpoint: {out}/final; metrics {res.metrics}", soft_wrap=True
             )
@@ -290,8 +446,8 @@ def plan_eval_cmd(
     trials: Annotated[int, typer.Option(help="trials")] = 10,
     library: Annotated[Path | None, typer.Option(help="ProMP library (default: learn one)")] = None,
     policy: Annotated[
-        str, typer.Option(help="model (the planner) or expert (reference)")
-    ] = "model",
+        Policy, typer.Option(help="model (the planner) or an expert reference")
+    ] = Policy.model,
     k: Annotated[int, typer.Option(help="top-k candidates")] = 4,
     seed: Annotated[int, typer.Option(help="seed of the scenes")] = 0,
     max_seconds: Annotated[float, typer.Option(help="trial time limit (simulated s)")] = 60.0,
@@ -302,8 +458,7 @@ def plan_eval_cmd(
     from taskgraph_models.planning.planner import PlannerConfig
     from taskgraph_models.training.export import load_bundle
 
-    if policy not in ("model", "expert", "expert_promp"):
-        raise typer.BadParameter("--policy must be model, expert or expert_promp")
+    policy = policy.value
     try:
         lib = ProMPLibrary.load(library) if library else build_library(["cooking", "clear_up"], 15)
         model = meta = None

@@ -60,6 +60,60 @@ def loso_takes(store: GraphStore, test_subject: str | None) -> tuple[np.ndarray,
     return np.flatnonzero(keys != test_subject), np.flatnonzero((keys == test_subject) & ~aug)
 
 
+def validation_takes(
+    store: GraphStore, train_takes: np.ndarray, mode: str = "auto"
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """Split a fold's training takes into (fit takes, validation recordings, description).
+
+    The validation split measures what the test measures, generalisation to a new person:
+
+    * ``subject`` (nested LOSO): one training subject is held out, with its augmented copies
+      removed from the fit takes; needs two subjects left to fit on. It is the last (sorted
+      keys) of the dataset with the most training subjects, so that every dataset keeps a person
+      to fit on where it can (a mixed ZED + OptiTrack fold holding out a ZED subject validates on
+      an OptiTrack one and still fits on the other ZED subject);
+    * ``take``: per training subject its last recording (sorted ids) is held out, with that
+      recording's augmented copies removed from the fit takes;
+    * ``auto``: ``subject`` where at least two subjects would remain, else ``take`` where every
+      subject has two recordings or more, else ``none``;
+    * ``none``: no validation (the final epoch is the result).
+
+    Validation takes are unaugmented recordings only.
+    """
+    if mode not in ("auto", "subject", "take", "none"):
+        raise ValueError(f"validation split {mode!r}: use auto, subject, take or none")
+    takes = store.meta.takes
+    train_takes = np.asarray(train_takes)
+    if mode == "none" or not len(train_takes):
+        return train_takes, np.zeros(0, np.int64), "no validation split"
+    keys = np.array([takes[k]["subject_key"] for k in train_takes])
+    source = np.array([takes[k]["source_take"] for k in train_takes])
+    aug = np.array([bool(takes[k]["augmentation"]) for k in train_takes])
+    subjects = sorted(set(keys))
+    if mode == "auto":
+        per_subject = [len(set(source[(keys == s) & ~aug])) for s in subjects]
+        mode = "subject" if len(subjects) >= 3 else "take" if min(per_subject) >= 2 else "none"
+        if mode == "none":
+            return train_takes, np.zeros(0, np.int64), "no validation split (one take a subject)"
+    if mode == "subject":
+        if len(subjects) < 3:
+            raise ValueError(f"nested LOSO needs three training subjects; the fold has {subjects}")
+        by_dataset: dict[str, list[str]] = {}
+        for s in subjects:
+            by_dataset.setdefault(s.split("/")[0], []).append(s)
+        largest = max(sorted(by_dataset), key=lambda d: len(by_dataset[d]))
+        val_subject = by_dataset[largest][-1]
+        held = keys == val_subject
+        how = f"validation subject {val_subject}"
+    else:
+        last = {s: max(source[(keys == s) & ~aug]) for s in subjects if ((keys == s) & ~aug).any()}
+        held = np.isin(source, list(last.values()))
+        if held.all():
+            raise ValueError("a validation take per subject leaves nothing to fit on")
+        how = f"validation takes {', '.join(sorted(last.values()))}"
+    return train_takes[~held], train_takes[held & ~aug], how
+
+
 class GraphWindows(torch.utils.data.Dataset):
     """Samples of the given takes. ``normalisation``: {"mean": [3], "std": [3]}."""
 

@@ -164,11 +164,16 @@ def test_cross_validation_tables_and_plot(store, tmp_path):
         cfg=TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=1),
         model_overrides=TINY,
     )
-    assert len(df) == 4  # 2 models x 2 held-out subjects x 1 seed
+    runs = df[~df.model.str.startswith("floor:")]
+    assert len(runs) == 4  # 2 models x 2 held-out subjects x 1 seed
+    floors = df[df.model.str.startswith("floor:")]
+    assert sorted(floors.model.unique()) == ["floor:repeat_hold", "floor:successor_velocity"]
+    assert len(floors) == 4 and (floors.seed == -1).all()
     for f in ("results.csv", "results.json", "summary.md", "results.png"):
         assert (tmp_path / "cv" / f).stat().st_size > 0
     md = (tmp_path / "cv" / "summary.md").read_text()
-    assert "| mpnn |" in md and "| decoder_only |" in md
+    assert "| mpnn |" in md and "| decoder_only |" in md and "| floor:repeat_hold |" in md
+    assert "Balanced (macro) accuracy" in md and "floor" in md.split("Balanced")[1]
     again = cross_validate(
         store,
         ["mpnn"],
@@ -177,7 +182,8 @@ def test_cross_validation_tables_and_plot(store, tmp_path):
         cfg=TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=1),
         model_overrides=TINY,
     )
-    assert again.equals(df[df.model == "mpnn"].reset_index(drop=True))  # finished runs reused
+    keep = (df.model == "mpnn") | df.model.str.startswith("floor:")
+    assert again.equals(df[keep].reset_index(drop=True))  # finished runs reused
 
 
 @pytest.fixture(scope="module")
@@ -232,4 +238,4 @@ def test_cli_models_and_cv(tiny_shards, tmp_path):
     r = CliRunner().invoke(
         app, ["cv", "--shards", str(tiny_shards), "--out", str(tmp_path / "x"), "--model", "nope"]
     )
-    assert r.exit_code != 0 and "unknown model" in r.output
+    assert r.exit_code == 2 and "nope" in r.output

@@ -55,9 +55,21 @@ class DecoderConfig:
     #: silent: in training, feed the ground-truth a_{t+1}, o_{t+1}, a_F, o_F (where labelled)
     #: to stage 2 and to the queries instead of the predictions
     teacher_forcing: bool = False
-    #: silent: predict motion as an offset from each object's current position. Off by default:
-    #: it would hand geometry to encoders that must not see it (Dreher)
-    motion_residual: bool = False
+    #: silent: stop the gradient of the later stages (a_F, o_F, the horizon and the motion
+    #: through the queries) at the stage-1/2 predictions they read, so that each classifier
+    #: learns from its own objective only (docs/training.md measures it)
+    detach_stages: bool = True
+    #: silent: a learned logit gain on the current pair (a_t, o_t) added to the a_{t+1},
+    #: o_{t+1} and per-step horizon logits (2 + 2P scalars): repeating the current action is
+    #: one parameter away instead of a map the MLP has to learn (docs/training.md)
+    copy_skip: bool = True
+    #: initial gain: the model starts close to repeating (AdamW moves a scalar by about lr per
+    #: step, so a gain learnt from 0 takes thousands of steps to reach a useful size)
+    copy_init: float = 4.0
+    #: silent: predict motion as a displacement from each object's current position (the
+    #: models that see geometry; measured in docs/training.md). Dreher's config turns it off:
+    #: it would hand geometry to an encoder that must not see it
+    motion_residual: bool = True
     dropout: float = 0.0  # silent
 
 
@@ -91,6 +103,7 @@ class MPNNConfig(ModelConfig):
 
 @dataclass(frozen=True)
 class DreherConfig(ModelConfig):
+    decoder: DecoderConfig = field(default_factory=lambda: DecoderConfig(motion_residual=False))
     iterations: int = 10  # one block, weights shared across the iterations
     block_hidden: int = 64  # silent: as for the MPNN (tuned)
     aggregation: Literal["mean", "sum"] = "mean"  # silent

@@ -8,7 +8,13 @@
    appended; the decoders' outputs at the slots are the P prediction steps.
 4. the action-object decoder attends to g_u (B, H, D) -> a_{t+1:t+P}, o_{t+1:t+P};
    the motion decoder attends to h_v (B, N * H, D); each slot output is combined with every
-   object's current embedding h_v[:, :, -1] into its xyz at that step (B, N, P, 3).
+   object's current embedding h_v[:, :, -1] into its xyz at that step (B, N, P, 3), a
+   displacement from the object's current position where ``motion_residual``.
+
+Where the paper is silent (``DecoderConfig``): the later stages read the earlier predictions
+with the gradient stopped (``detach_stages``), and a learned gain on the current pair is added
+to the a_{t+1}, o_{t+1} and horizon logits (``copy_skip``), so that repeating the current
+action, the strongest trivial predictor, is one parameter away.
 """
 
 from __future__ import annotations
@@ -47,9 +53,13 @@ class MultiStageDecoder(nn.Module):
         self.horizon_object = MLP(D, hid, 2 * O1)
         self.motion_mix = ConcatLinear([D, D], cfg.motion_hidden)  # [slot out; h_v] per object
         self.motion_out = nn.Linear(cfg.motion_hidden, 3)
+        if cfg.copy_skip:  # logit gains on the current pair: a_{t+1}, o_{t+1}, then P steps each
+            self.copy_gain = nn.Parameter(torch.full((2, 1 + cfg.P), cfg.copy_init))
 
     def _pair(self, a: Tensor, o: Tensor, gt_a: Tensor | None, gt_o: Tensor | None) -> Tensor:
         """Stage-1/2 logits (B, 2, A), (B, 2, O1) -> what the next stage sees (B, 2, A + O1)."""
+        if self.cfg.detach_stages:
+            a, o = a.detach(), o.detach()  # each classifier learns from its own objective only
         if self.cfg.stage2_input == "softmax":
             pa, po = a.softmax(-1), o.softmax(-1)
         else:
@@ -64,7 +74,8 @@ class MultiStageDecoder(nn.Module):
             raise ValueError(f"batch horizon {batch['horizon_mask'].shape[1]} != P {self.cfg.P}")
         out, nxt, fut = self.stages(pool_time(enc.g_u, enc.hist_mask), batch)
         q, q_mask = self.queries(nxt, fut, batch)
-        return out | self.horizon(q, q_mask, enc) | {"motion": self.motion(q, q_mask, enc, batch)}
+        motion = {"motion": self.motion(q, q_mask, enc, batch)}
+        return out | self.horizon(q, q_mask, enc, batch) | motion
 
     def stages(
         self, g_bar: Tensor, batch: dict[str, Tensor]
@@ -76,6 +87,9 @@ class MultiStageDecoder(nn.Module):
         x1 = torch.cat([cur.flatten(1), g_bar], -1)  # (B, 2 (A + O1) + D)
         next_a = self.next_action(x1).view(B, 2, A)  # (B, 2 A) -> (B, 2, A)
         next_o = self.next_object(x1).view(B, 2, O1)  # (B, 2, O1)
+        if self.cfg.copy_skip:
+            next_a = next_a + self.copy_gain[0, 0] * cur[..., :A]
+            next_o = next_o + self.copy_gain[1, 0] * cur[..., A:]
         nxt = self._pair(next_a, next_o, batch.get("next_action"), batch.get("next_object"))
         x2 = torch.cat([nxt.flatten(1), g_bar], -1)  # (B, 2 (A + O1) + D)
         fut_a = self.future_action(x2).view(B, 2, A)  # (B, 2, A)
@@ -104,12 +118,18 @@ class MultiStageDecoder(nn.Module):
         q = torch.cat([q_a, slots], dim=1)  # (B, L0 + P, D)
         return q, torch.cat([valid.any(1), valid.new_ones(B, cfg.P)], dim=1)  # (B, L0 + P)
 
-    def horizon(self, q: Tensor, q_mask: Tensor, enc: Encoded) -> dict[str, Tensor]:
+    def horizon(
+        self, q: Tensor, q_mask: Tensor, enc: Encoded, batch: dict[str, Tensor]
+    ) -> dict[str, Tensor]:
         """The action-object decoder attends to g_u (B, H, D); its slot outputs are the steps."""
         B, P = q.shape[0], self.cfg.P
         out = self.action_decoder(q, enc.g_u, q_mask, enc.hist_mask)[:, -P:]  # (B, P, D)
         act = self.horizon_action(out).view(B, P, 2, self.A).transpose(1, 2)  # (B, 2, P, A)
         obj = self.horizon_object(out).view(B, P, 2, self.O1).transpose(1, 2)  # (B, 2, P, O1)
+        if self.cfg.copy_skip:
+            g = self.copy_gain[:, 1:, None]  # (2, P, 1): per step
+            act = act + g[0] * one_hot(batch["action"], self.A)[:, :, None]  # (B, 2, 1, A)
+            obj = obj + g[1] * one_hot(batch["object"], self.O1)[:, :, None]
         return {"horizon_action": act, "horizon_object": obj}
 
     def motion(self, q: Tensor, q_mask: Tensor, enc: Encoded, batch: dict[str, Tensor]) -> Tensor:

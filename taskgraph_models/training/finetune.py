@@ -16,6 +16,7 @@ first held-out subject), else by holding out a seeded fraction of its recordings
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -27,8 +28,10 @@ from bimacs_pipeline.graphs.store import GraphStore
 from taskgraph_models.data import GraphWindows
 from taskgraph_models.models.base import TaskGraphModel
 from taskgraph_models.training.checkpoint import load_checkpoint
-from taskgraph_models.training.report import write_results
-from taskgraph_models.training.trainer import RunResult, TrainConfig, evaluate, train_run
+from taskgraph_models.training.floors import floor_metrics
+from taskgraph_models.training.metrics import evaluate
+from taskgraph_models.training.report import FLOOR_PREFIX, write_results
+from taskgraph_models.training.trainer import RunResult, TrainConfig, train_run
 
 
 def decoder_only(model: TaskGraphModel) -> list[torch.nn.Parameter]:
@@ -67,6 +70,7 @@ def finetune(
     test_takes: np.ndarray,
     run_dir: Path,
     cfg: TrainConfig = TrainConfig(),
+    on_step: Callable[[int, int, float], None] | None = None,
 ) -> RunResult:
     """Decoder-only finetuning of ``checkpoint`` on ``train_takes``; returns the RunResult."""
     ck = load_checkpoint(checkpoint, expect_vocabulary=store.meta.vocabulary)
@@ -80,6 +84,7 @@ def finetune(
         normalisation=ck.meta["normalisation"],
         trainable=decoder_only,
         init_from=checkpoint,
+        on_step=on_step,
     )
 
 
@@ -90,6 +95,7 @@ def table_one(
     cfg: TrainConfig = TrainConfig(),
     seeds: tuple[int, ...] = (0,),
     test_fraction: float = 0.3,
+    on_step: Callable[[int, int, float], None] | None = None,
 ) -> pd.DataFrame:
     """The three rows of Table I on the target shards; writes the tables and the plot."""
     train, test, how = target_split(store, test_fraction)
@@ -99,13 +105,18 @@ def table_one(
     pre = evaluate(ck.model, GraphWindows(store, test, ck.meta["normalisation"]))
     for seed in seeds:
         c = replace(cfg, seed=seed)
-        scratch = train_run(store, train, test, name, out / "target_only" / f"seed{seed}", c)
-        fine = finetune(checkpoint, store, train, test, out / "finetuned" / f"seed{seed}", c)
+        scratch = train_run(store, train, test, name, out / "target_only" / f"seed{seed}", c,
+                            on_step=on_step)  # fmt: skip
+        fine = finetune(checkpoint, store, train, test, out / "finetuned" / f"seed{seed}", c,
+                        on_step)  # fmt: skip
         rows += [
             {"model": "target only", "seed": seed, **scratch.metrics},
             {"model": "pretrained", "seed": seed, **pre},
             {"model": "finetuned", "seed": seed, **fine.metrics},
         ]
+    norm = ck.meta["normalisation"]
+    floors = floor_metrics(GraphWindows(store, train, norm), GraphWindows(store, test, norm))
+    rows += [{"model": f"{FLOOR_PREFIX}{k}", "seed": -1, **m} for k, m in floors.items()]
     df = pd.DataFrame(rows)
     write_results(df, out, f"Table I protocol: {name} ({how})")
     return df

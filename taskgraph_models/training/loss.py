@@ -6,8 +6,10 @@ over the action objectives {a_{t+1}, a_F, a_{t+1:t+P}} and the object objectives
 {o_{t+1}, o_F, o_{t+1:t+P}}, each a class-frequency-weighted cross-entropy pooled over both
 hands (and the P steps), with unlabelled entries (-1) ignored. The class weights are inverse
 class frequencies of the training split's labels (all frames, both hands), normalised to mean
-1 over the classes that occur; unseen classes get weight 1. MSE is over the valid (node, step)
-entries of the standardised motion targets.
+1 over the classes that occur; unseen classes get weight 1 (``TrainConfig.class_weights``
+switches the weighting off). MSE is the mean over the valid (node, step) entries and the three
+axes, of standardised coordinates or, given the standardisation ``scale`` (3,), of metres: the
+unit beta_MSE weighs is not stated in the paper (docs/training.md measures both).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from taskgraph_models.data import IGNORE, GraphWindows
+from taskgraph_models.data import IGNORE, GraphWindows, object_class
 
 ACTION_TERMS = ("next_action", "future_action", "horizon_action")
 OBJECT_TERMS = ("next_object", "future_object", "horizon_object")
@@ -46,31 +48,38 @@ class LossTerms:
 class TaskLoss(torch.nn.Module):
     """Weighted CE on every action/object objective plus beta_MSE times the motion MSE."""
 
-    def __init__(self, action_weight: Tensor, object_weight: Tensor, beta_mse: float = 1000.0):
+    def __init__(self, action_weight: Tensor, object_weight: Tensor, beta_mse: float = 1000.0,
+                 scale: np.ndarray | None = None) -> None:  # fmt: skip
         super().__init__()
         self.register_buffer("action_weight", action_weight)
         self.register_buffer("object_weight", object_weight)
+        self.register_buffer(
+            "scale", torch.ones(3) if scale is None else torch.as_tensor(scale, dtype=torch.float32)
+        )  # (3,) metres per standardised unit, or ones
         self.beta_mse = beta_mse
 
     @classmethod
-    def from_dataset(cls, ds: GraphWindows, beta_mse: float = 1000.0) -> TaskLoss:
+    def from_dataset(
+        cls, ds: GraphWindows, beta_mse: float = 1000.0, scale: np.ndarray | None = None
+    ) -> TaskLoss:
         """Class weights from the labels of the dataset's frames (the training split)."""
         st = ds.store
         act = st.action[ds.frames]
-        obj = np.where(
-            act < 0, -1, np.where(st.object_[ds.frames] >= 0, st.object_[ds.frames], ds.n_objects)
-        )
+        obj = object_class(st.object_[ds.frames], act, ds.n_objects)
         n_act = len(st.meta.vocabulary["actions"])
         return cls(
             inverse_frequency(act.ravel(), n_act),
             inverse_frequency(obj.ravel(), ds.n_objects + 1),
             beta_mse,
+            scale,
         )
 
     @classmethod
-    def uniform(cls, ds: GraphWindows, beta_mse: float = 1000.0) -> TaskLoss:
+    def uniform(
+        cls, ds: GraphWindows, beta_mse: float = 1000.0, scale: np.ndarray | None = None
+    ) -> TaskLoss:
         n_act = len(ds.store.meta.vocabulary["actions"])
-        return cls(torch.ones(n_act), torch.ones(ds.n_objects + 1), beta_mse)
+        return cls(torch.ones(n_act), torch.ones(ds.n_objects + 1), beta_mse, scale)
 
     def _ce(self, logits: Tensor, target: Tensor, weight: Tensor) -> Tensor:
         C = logits.shape[-1]
@@ -78,7 +87,7 @@ class TaskLoss(torch.nn.Module):
         if not (flat_t != IGNORE).any():
             return logits.sum() * 0.0
         return F.cross_entropy(
-            logits.reshape(-1, C), flat_t, weight=weight, ignore_index=IGNORE
+            logits.reshape(-1, C).float(), flat_t, weight=weight, ignore_index=IGNORE
         )  # (B*2[*P], C)
 
     def forward(self, out: dict[str, Tensor], batch: dict[str, Tensor]) -> LossTerms:
@@ -88,7 +97,7 @@ class TaskLoss(torch.nn.Module):
         for name in OBJECT_TERMS:
             terms[name] = self._ce(out[name], batch[name], self.object_weight)
         m = batch["motion_mask"]  # (B, N, P)
-        err = (out["motion"] - batch["motion"]).pow(2).sum(-1)  # (B, N, P)
+        err = ((out["motion"].float() - batch["motion"]) * self.scale).pow(2).sum(-1)  # (B, N, P)
         terms["motion_mse"] = (err * m).sum() / (3 * m.sum()).clamp_min(1)
         total = sum(v for k, v in terms.items() if k != "motion_mse")
         total = total + self.beta_mse * terms["motion_mse"]

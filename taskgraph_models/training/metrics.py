@@ -1,11 +1,16 @@
 """The paper's metrics: accuracies of a_{t+1}, a_F, a_{t+1:t+P}, o_{t+1}, o_F, o_{t+1:t+P}
 (pooled over both hands and the P steps, unlabelled entries ignored) and the motion RMSE in
 metres: sqrt of the mean squared Euclidean error of the predicted box centres over the valid
-(object, step) entries, after undoing the standardisation."""
+(object, step) entries, after undoing the standardisation.
+
+Beside every accuracy the balanced (macro) accuracy ``<name>_bal``: the mean over the classes
+that occur in the targets of the per-class recall, so that what class-weighted cross-entropy
+trades (rare classes against plain accuracy) is visible rather than hidden in one number.
+Everything that is scored (models and the trivial floors of :mod:`.floors`) goes through
+:class:`MetricAccumulator`, so the rows of a table are comparable by construction.
+"""
 
 from __future__ import annotations
-
-from collections import defaultdict
 
 import torch
 from torch import Tensor
@@ -22,33 +27,64 @@ ACCURACIES = {
     "o_horizon": ("horizon_object", "horizon_object"),
 }
 METRICS = (*ACCURACIES, "motion_rmse_m")
+BALANCED = tuple(f"{m}_bal" for m in ACCURACIES)
 
 
 class MetricAccumulator:
     """Sums over batches; :meth:`result` gives the metrics of everything added."""
 
     def __init__(self, std: Tensor) -> None:
-        self.std = std  # (3,) standardisation scale: metres per standardised unit
-        self.correct: dict[str, float] = defaultdict(float)
-        self.count: dict[str, float] = defaultdict(float)
+        self.std = torch.as_tensor(std, dtype=torch.float32)  # (3,) metres per standardised unit
+        self.hits: dict[str, Tensor] = {}  # name -> (C,) correct predictions per target class
+        self.support: dict[str, Tensor] = {}  # name -> (C,) targets per class
+        self.sq_err = 0.0
+        self.n_motion = 0.0
 
     @torch.no_grad()
     def add(self, out: dict[str, Tensor], batch: dict[str, Tensor]) -> None:
         for name, (o, y) in ACCURACIES.items():
-            target = batch[y]
+            logits = out[o].float().cpu()
+            C = logits.shape[-1]
+            target = batch[y].cpu().reshape(-1)
             keep = target != IGNORE
-            pred = out[o].argmax(-1)
-            self.correct[name] += float(((pred == target) & keep).sum())
-            self.count[name] += float(keep.sum())
-        m = batch["motion_mask"]  # (B, N, P)
-        diff = (out["motion"] - batch["motion"]) * self.std.to(out["motion"].device)  # metres
-        self.correct["motion_rmse_m"] += float((diff.pow(2).sum(-1) * m).sum())
-        self.count["motion_rmse_m"] += float(m.sum())
+            t = target[keep]
+            hit = logits.argmax(-1).reshape(-1)[keep] == t
+            sup = torch.bincount(t, minlength=C).double()
+            cor = torch.bincount(t[hit], minlength=C).double()
+            self.support[name] = self.support.get(name, 0) + sup
+            self.hits[name] = self.hits.get(name, 0) + cor
+        m = batch["motion_mask"].to(out["motion"].device)  # (B, N, P)
+        diff = (out["motion"].float() - batch["motion"].to(out["motion"].device)) * self.std.to(
+            out["motion"].device
+        )  # (B, N, P, 3) metres
+        self.sq_err += float((diff.pow(2).sum(-1) * m).sum())
+        self.n_motion += float(m.sum())
 
     def result(self) -> dict[str, float]:
-        res = {}
-        for name in METRICS:
-            n = self.count[name]
-            v = self.correct[name] / n if n else float("nan")
-            res[name] = v**0.5 if name == "motion_rmse_m" else v
+        res: dict[str, float] = {}
+        nan = float("nan")
+        for name in ACCURACIES:
+            sup, hits = self.support.get(name), self.hits.get(name)
+            if sup is None or not float(sup.sum()):
+                res[name] = res[f"{name}_bal"] = nan
+                continue
+            res[name] = float(hits.sum() / sup.sum())
+            seen = sup > 0
+            res[f"{name}_bal"] = float((hits[seen] / sup[seen]).mean())
+        res["motion_rmse_m"] = (self.sq_err / self.n_motion) ** 0.5 if self.n_motion else nan
         return res
+
+
+@torch.no_grad()
+def evaluate(
+    model: torch.nn.Module, ds, batch_size: int = 256, device: str | torch.device = "cpu"
+) -> dict[str, float]:
+    """The metrics over every sample of ``ds`` (a ``GraphWindows``), in eval mode."""
+    was_training = model.training
+    model.eval()
+    acc = MetricAccumulator(torch.as_tensor(ds.std))
+    for b in ds.iter_batches(batch_size, shuffle=False):
+        b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
+        acc.add(model(b), b)
+    model.train(was_training)
+    return acc.result()

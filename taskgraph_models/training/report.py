@@ -1,4 +1,9 @@
-"""Result tables (CSV, JSON, markdown) and the Figure-4-like bar chart (PNG)."""
+"""Result tables (CSV, JSON, markdown), the Figure-4-like bar chart and training curves (PNG).
+
+Rows whose model name starts with ``floor:`` are the trivial floors (:mod:`.floors`); the
+markdown summary lists them first and names every cell where a model is not above the best
+floor, so that a model below its floor cannot go unnoticed.
+"""
 
 from __future__ import annotations
 
@@ -8,31 +13,58 @@ import numpy as np
 import pandas as pd
 
 from bimacs_pipeline.io import atomic_save_figure, atomic_write_bytes
-from taskgraph_models.training.metrics import METRICS
+from taskgraph_models.training.metrics import BALANCED, METRICS
+
+FLOOR_PREFIX = "floor:"
 
 LABELS = {
     "a_next": "a_{t+1}", "a_future": "a_F", "a_horizon": "a_{t+1:t+P}",
     "o_next": "o_{t+1}", "o_future": "o_F", "o_horizon": "o_{t+1:t+P}",
     "motion_rmse_m": "RMSE x (m)",
-}  # fmt: skip
+} | {f"{m}_bal": f"{v} bal" for m, v in (("a_next", "a_{t+1}"), ("a_future", "a_F"),
+      ("a_horizon", "a_{t+1:t+P}"), ("o_next", "o_{t+1}"), ("o_future", "o_F"),
+      ("o_horizon", "o_{t+1:t+P}"))}  # fmt: skip
 
 
 def summarise(rows: pd.DataFrame, by: str = "model") -> pd.DataFrame:
-    """Mean and std over folds and seeds of every metric, one row per ``by`` value."""
-    g = rows.groupby(by, sort=False)[list(METRICS)]
+    """Mean and std over folds and seeds of every metric, one row per ``by`` value (floors
+    first)."""
+    cols = [m for m in (*METRICS, *BALANCED) if m in rows]
+    order = sorted(rows[by].unique(), key=lambda m: not str(m).startswith(FLOOR_PREFIX))
+    rows = rows.set_index(by).loc[order].reset_index()
+    g = rows.groupby(by, sort=False)[cols]
     mean, std = g.mean(), g.std(ddof=0)
     out = pd.concat({"mean": mean, "std": std}, axis=1)
     out[("runs", "")] = g.size()
     return out
 
 
-def markdown(summary: pd.DataFrame) -> str:
-    head = "| model | " + " | ".join(LABELS[m] for m in METRICS) + " | runs |"
-    sep = "|---" * (len(METRICS) + 2) + "|"
+def below_floor(summary: pd.DataFrame) -> list[str]:
+    """``model: metric (model value vs best floor value)`` for every mean not above the floor."""
+    floors = [m for m in summary.index if str(m).startswith(FLOOR_PREFIX)]
+    if not floors:
+        return []
+    out = []
+    for m in METRICS:
+        col = summary[("mean", m)]
+        best = col[floors].min() if m == "motion_rmse_m" else col[floors].max()
+        for model in summary.index:
+            if model in floors:
+                continue
+            v = col[model]
+            if (v >= best) if m == "motion_rmse_m" else (v <= best):
+                out.append(f"{model}: {LABELS[m]} {v:.3f} vs floor {best:.3f}")
+    return out
+
+
+def _table(summary: pd.DataFrame, metrics: tuple[str, ...]) -> list[str]:
+    metrics = tuple(m for m in metrics if ("mean", m) in summary)
+    head = "| model | " + " | ".join(LABELS[m] for m in metrics) + " | runs |"
+    sep = "|---" * (len(metrics) + 2) + "|"
     lines = [head, sep]
     for model, row in summary.iterrows():
         cells = []
-        for m in METRICS:
+        for m in metrics:
             mu, sd = row[("mean", m)], row[("std", m)]
             cells.append(
                 f"{mu:.3f} ± {sd:.3f}"
@@ -40,8 +72,23 @@ def markdown(summary: pd.DataFrame) -> str:
                 else f"{100 * mu:.1f} ± {100 * sd:.1f}"
             )
         lines.append(f"| {model} | " + " | ".join(cells) + f" | {int(row[('runs', '')])} |")
+    return lines
+
+
+def markdown(summary: pd.DataFrame) -> str:
     note = "(accuracies in %, RMSE in metres; mean ± std over folds and seeds)"
-    return "\n".join(lines) + f"\n\n{note}\n"
+    parts = ["\n".join(_table(summary, METRICS)), note]
+    if any(("mean", m) in summary for m in BALANCED):
+        parts += ["Balanced (macro) accuracy: the mean per-class recall.",
+                  "\n".join(_table(summary, BALANCED))]  # fmt: skip
+    below = below_floor(summary)
+    if any(str(m).startswith(FLOOR_PREFIX) for m in summary.index):
+        parts.append(
+            "**Not above the best floor:** " + "; ".join(below)
+            if below
+            else "Every model is above the best floor on every metric."
+        )
+    return "\n\n".join(parts) + "\n"
 
 
 def bar_chart(summary: pd.DataFrame, path: Path, title: str = "") -> Path:
@@ -74,6 +121,40 @@ def bar_chart(summary: pd.DataFrame, path: Path, title: str = "") -> Path:
     ax2.set_ylabel("motion RMSE (m)")
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return atomic_save_figure(fig, path)
+
+
+def curve_plot(history: list[dict], floors: dict[str, dict[str, float]], best_epoch: int | None,
+               path: Path, title: str = "") -> Path:  # fmt: skip
+    """Loss and the 7 metrics per epoch (train, validation), validation floors as dashed lines,
+    the selected epoch marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 4, figsize=(14, 6))
+    ep = [h["epoch"] for h in history]
+    for ax, key in zip(axes.flat, ("loss", *METRICS)):
+        if key == "loss":
+            ax.plot(ep, [h["loss"] for h in history], label="train")
+            if history and "val" in history[0]:
+                ax.plot(ep, [h["val"]["loss"] for h in history], label="validation")
+            ax.set_yscale("log")
+        else:
+            ax.plot(ep, [h["train"][key] for h in history], label="train")
+            if history and "val" in history[0]:
+                ax.plot(ep, [h["val"][key] for h in history], label="validation")
+            for (name, f), style in zip(floors.items(), (":", "--")):
+                ax.axhline(f[key], color="grey", ls=style, lw=1, label=f"floor {name}")
+        if best_epoch is not None:
+            ax.axvline(best_epoch, color="k", lw=0.6)
+        ax.set_title(key if key == "loss" else f"${LABELS[key]}$", fontsize=9)
+        ax.set_xlabel("epoch", fontsize=8)
+    axes.flat[-1].legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return atomic_save_figure(fig, path)
 

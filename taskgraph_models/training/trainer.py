@@ -1,14 +1,22 @@
-"""A flat, readable training loop with resume, seeds and evaluation.
+"""A flat, readable training loop with validation, model selection, resume, seeds and devices.
 
-``train_run`` trains one model on the training takes of one fold and evaluates it on the
-fold's test takes. The run folder holds ``last/`` (a checkpoint after every epoch, with the
-optimizer state: a rerun resumes from it), ``metrics.json`` and, when finished, ``final/``.
-Epoch e shuffles with ``numpy.random.default_rng([seed, e])``, so a resumed run sees exactly the
-batches an uninterrupted one would.
+``train_run`` trains one model on the fit takes of one fold, scores it every epoch on a
+validation split drawn from the training subjects (:func:`taskgraph_models.data.
+validation_takes`, never the held-out subject), keeps the best validation epoch, stops early
+when validation stops improving, and evaluates the best epoch on the fold's test takes.
+
+The run folder holds ``last/`` (a checkpoint after every epoch, with the optimizer state: a
+rerun resumes from it), ``best/`` (the best validation epoch so far), ``metrics.json``
+(per-epoch train and validation metrics, the validation floors, the test metrics), ``curves.png``
+and, when finished, ``final/`` (the best epoch's weights). Epoch e shuffles with
+``numpy.random.default_rng([seed, e])`` and the learning rate is a pure function of the global
+step, so a resumed run sees exactly the batches and rates an uninterrupted one would.
 """
 
 from __future__ import annotations
 
+import contextlib
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,29 +29,53 @@ import torch
 from bimacs_pipeline.config_io import to_dict
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.io import atomic_write_json
-from taskgraph_models.data import GraphWindows, WindowSpec
+from taskgraph_models.data import GraphWindows, WindowSpec, validation_takes
 from taskgraph_models.training.checkpoint import (
     load_checkpoint,
     load_optimizer_state,
     read_meta,
     save_checkpoint,
 )
+from taskgraph_models.training.floors import floor_metrics
 from taskgraph_models.training.loss import TaskLoss
-from taskgraph_models.training.metrics import MetricAccumulator
+from taskgraph_models.training.metrics import MetricAccumulator, evaluate
+from taskgraph_models.training.schedule import lr_factor
+
+#: TrainConfig fields that say where and how fast a run executes, not what it computes
+EXECUTION_FIELDS = ("epochs", "device", "threads")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 20  # the paper does not say; every model is compared at the same epoch
+    """Training settings. ``paper`` marks the paper's values; every other default was chosen by
+    measurement on the real recordings (docs/training.md names each departure)."""
+
+    epochs: int = 30  # a budget whose validation curve is flat (docs/training.md)
     batch_size: int = 128  # paper
-    lr: float = 1e-3
+    lr: float = 1e-3  # AdamW (paper); the rate is not given
     weight_decay: float = 1e-2  # AdamW (paper); decay value not given
     beta_mse: float = 1000.0  # paper
+    #: the unit of the MSE that beta_MSE weighs: "metres" (m^2) or "standardised" coordinates
+    mse_space: str = "metres"
     grad_clip: float = 1.0
     seed: int = 0
     max_steps_per_epoch: int | None = None  # tests and smoke runs
-    class_weights: bool = True  # class-frequency-weighted CE (paper)
+    class_weights: bool = False  # paper: True (class-frequency-weighted CE); see docs
+    schedule: str = "cosine"  # linear warm-up then cosine decay; "constant" for none
+    warmup: float = 0.05  # fraction of all steps
+    validation: str = "auto"  # auto | subject | take | none (data.validation_takes)
+    select_on: str = "loss"  # validation quantity that picks the best epoch ("loss" or a metric)
+    patience: int | None = 8  # epochs without validation improvement before stopping
+    device: str = "cpu"  # cpu | cuda | auto
     threads: int | None = None  # torch CPU threads (None: torch's default)
+
+    @classmethod
+    def paper(cls, **overrides) -> TrainConfig:
+        """The paper's literal settings: weighted CE, beta_MSE on standardised coordinates (the
+        unit is not stated), a constant rate, the last epoch."""
+        base = {"class_weights": True, "mse_space": "standardised", "schedule": "constant",
+                "warmup": 0.0, "validation": "none", "patience": None, "epochs": 20}  # fmt: skip
+        return cls(**(base | overrides))
 
 
 @dataclass
@@ -52,16 +84,18 @@ class RunResult:
     metrics: dict[str, float]  # on the test takes (empty without test takes)
     history: list[dict] = field(default_factory=list)
     resumed_from: int | None = None
+    best_epoch: int | None = None
 
 
-@torch.no_grad()
-def evaluate(model: torch.nn.Module, ds: GraphWindows, batch_size: int = 256) -> dict[str, float]:
-    """The paper's metrics over every sample of ``ds``."""
-    model.eval()
-    acc = MetricAccumulator(torch.as_tensor(ds.std))
-    for b in ds.iter_batches(batch_size, shuffle=False):
-        acc.add(model(b), b)
-    return acc.result()
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> cuda where available, else cpu; refuses cuda where there is none."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} asked for but torch sees no CUDA device")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise ValueError(f"device {name!r}: use auto, cpu or cuda")
+    return torch.device(name)
 
 
 def window_overrides(spec: WindowSpec, overrides: dict | None = None) -> dict:
@@ -77,6 +111,38 @@ def window_overrides(spec: WindowSpec, overrides: dict | None = None) -> dict:
 def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
+
+
+def _same_run(a: dict, b: dict) -> bool:
+    return {k: v for k, v in a.items() if k not in EXECUTION_FIELDS} == {
+        k: v for k, v in b.items() if k not in EXECUTION_FIELDS
+    }
+
+
+def _score(entry: dict, select_on: str) -> float:
+    """Lower is better: the validation loss, the RMSE, or minus an accuracy."""
+    v = entry["val"][select_on]
+    return v if select_on in ("loss", "motion_rmse_m") else -v
+
+
+def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    if device.type == "cpu":
+        return batch
+    return {k: v.pin_memory().to(device, non_blocking=True) for k, v in batch.items()}
+
+
+@torch.no_grad()
+def _validate(model, loss_fn, ds: GraphWindows, device, batch_size: int = 256) -> dict:
+    model.eval()
+    acc, total, n = MetricAccumulator(torch.as_tensor(ds.std)), 0.0, 0
+    for b in ds.iter_batches(batch_size, shuffle=False):
+        b = _to(b, device)
+        out = model(b)
+        total += float(loss_fn(out, b).total) * len(b["t"])
+        n += len(b["t"])
+        acc.add(out, b)
+    model.train()
+    return {"loss": total / max(n, 1), **acc.result()}
 
 
 def train_run(
@@ -96,24 +162,26 @@ def train_run(
     (default all: decoder-only finetuning passes the decoder's); ``init_from`` starts from a
     checkpoint's weights."""
     from taskgraph_models.models import build_model
+    from taskgraph_models.training.report import curve_plot
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device)
     norm = normalisation or store.meta.normalisation["all"]
-    train_ds = GraphWindows(store, train_takes, norm)
+    fit_takes, val_takes, val_how = validation_takes(store, train_takes, cfg.validation)
+    train_ds = GraphWindows(store, fit_takes, norm)
+    val_ds = GraphWindows(store, val_takes, norm) if len(val_takes) else None
     test_ds = GraphWindows(store, test_takes, norm) if len(test_takes) else None
     vocab = store.meta.vocabulary
     window = to_dict(WindowSpec.from_config(store.meta.config))
     _seed_all(cfg.seed)
     start_epoch, history, resumed = 0, [], None
-    last = run_dir / "last"
+    last, best_dir = run_dir / "last", run_dir / "best"
     if (last / "checkpoint.json").exists():
         ck = load_checkpoint(last, expect_vocabulary=vocab, expect_window=window)
-        same = {k: v for k, v in ck.meta["train"]["config"].items() if k != "epochs"} == {
-            k: v for k, v in to_dict(cfg).items() if k != "epochs"
-        }
+        same = _same_run(ck.meta["train"]["config"], to_dict(cfg))
         if not same or ck.meta["model"] != model_name:
             raise ValueError(
                 f"{last}: a different run lives here (model or training config "
@@ -132,79 +200,121 @@ def train_run(
             Vocabulary.from_dict(vocab),
             **window_overrides(WindowSpec.from_config(store.meta.config), model_overrides),
         )
+    model.to(device)
     params = trainable(model) if trainable else [p for p in model.parameters()]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     if resumed is not None and (state := load_optimizer_state(last)) is not None:
         opt.load_state_dict(state)
-    loss_fn = (
-        TaskLoss.from_dataset(train_ds, cfg.beta_mse)
-        if cfg.class_weights
-        else TaskLoss.uniform(train_ds, cfg.beta_mse)
-    )
+    weighted = TaskLoss.from_dataset if cfg.class_weights else TaskLoss.uniform
+    scale = train_ds.std if cfg.mse_space == "metres" else None
+    loss_fn = weighted(train_ds, cfg.beta_mse, scale).to(device)
     steps_per_epoch = -(-len(train_ds) // cfg.batch_size)
     if cfg.max_steps_per_epoch:
         steps_per_epoch = min(steps_per_epoch, cfg.max_steps_per_epoch)
+    total_steps = steps_per_epoch * cfg.epochs
+    val_floors = floor_metrics(train_ds, val_ds) if val_ds is not None else {}
+    autocast = (
+        torch.autocast("cuda", dtype=torch.bfloat16)
+        if device.type == "cuda"
+        else contextlib.nullcontext()
+    )
     meta_common = {
         "vocabulary": vocab,
         "window": window,
         "normalisation": norm,
         "graph_config": store.meta.config,
-        "shards": {"take_ids": [store.meta.takes[k]["take_id"] for k in train_takes]},
+        "shards": {
+            "take_ids": [store.meta.takes[k]["take_id"] for k in fit_takes],
+            "validation_take_ids": [store.meta.takes[k]["take_id"] for k in val_takes],
+        },
     }
+    scored = [h for h in history if "val" in h]
+    best = min(scored, key=lambda h: _score(h, cfg.select_on)) if scored else None
     for epoch in range(start_epoch, cfg.epochs):
+        if best is not None and cfg.patience and epoch - best["epoch"] > cfg.patience:
+            break
         model.train()
         rng = np.random.default_rng([cfg.seed, epoch])
         t0, total, n = time.perf_counter(), 0.0, 0
+        fit_acc = MetricAccumulator(torch.as_tensor(train_ds.std))
         for step, batch in enumerate(train_ds.iter_batches(cfg.batch_size, generator=rng)):
             if step >= steps_per_epoch:
                 break
-            loss = loss_fn(model(batch), batch).total
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr * lr_factor(
+                    epoch * steps_per_epoch + step, total_steps, cfg.schedule, cfg.warmup
+                )
+            batch = _to(batch, device)
+            with autocast:
+                out = model(batch)
+                loss = loss_fn(out, batch).total
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             opt.step()
+            fit_acc.add({k: v.detach() for k, v in out.items()}, batch)
             value = loss.item()
             total += value
             n += 1
             if on_step:
                 on_step(epoch, step, value)
-        history.append(
-            {
-                "epoch": epoch,
-                "loss": total / max(n, 1),
-                "steps": n,
-                "seconds": time.perf_counter() - t0,
-            }
-        )
-        save_checkpoint(
-            last,
-            model,
-            model_name,
-            {**meta_common, "train": {"config": to_dict(cfg), "epoch": epoch, "history": history}},
-            optimizer=opt,
-        )
-    metrics = evaluate(model, test_ds) if test_ds is not None else {}
+        if not np.isfinite(total):
+            raise FloatingPointError(f"{run_dir}: training loss is not finite in epoch {epoch}")
+        entry = {
+            "epoch": epoch,
+            "loss": total / max(n, 1),
+            "steps": n,
+            "seconds": time.perf_counter() - t0,
+            "samples_per_s": n * cfg.batch_size / max(time.perf_counter() - t0, 1e-9),
+            "lr": opt.param_groups[0]["lr"],
+            "train": fit_acc.result(),
+        }
+        if val_ds is not None:
+            entry["val"] = _validate(model, loss_fn, val_ds, device)
+        history.append(entry)
+        meta_epoch = {**meta_common, "train": {"config": to_dict(cfg), "epoch": epoch,
+                                               "history": history}}  # fmt: skip
+        if val_ds is not None and (
+            best is None or _score(entry, cfg.select_on) < _score(best, cfg.select_on)
+        ):
+            best = entry
+            save_checkpoint(best_dir, model, model_name, meta_epoch)
+        save_checkpoint(last, model, model_name, meta_epoch, optimizer=opt)
+    if best is not None:
+        model = load_checkpoint(best_dir, expect_vocabulary=vocab, expect_window=window).model
+        model.to(device)
+    best_epoch = best["epoch"] if best is not None else (history[-1]["epoch"] if history else None)
+    metrics = evaluate(model, test_ds, device=device) if test_ds is not None else {}
     save_checkpoint(
         run_dir / "final",
         model,
         model_name,
         {
             **meta_common,
-            "train": {"config": to_dict(cfg), "epoch": cfg.epochs - 1, "history": history},
+            "train": {
+                "config": to_dict(cfg),
+                "epoch": best_epoch,
+                "history": history,
+                "validation": val_how,
+                "selected_on": cfg.select_on,
+            },
             "test_metrics": metrics,
         },
     )
-    atomic_write_json(
-        run_dir / "metrics.json",
-        {
-            "model": model_name,
-            "test": metrics,
-            "history": history,
-            "test_takes": [store.meta.takes[k]["take_id"] for k in test_takes],
-        },
-    )
-    return RunResult(run_dir, metrics, history, resumed)
+    summary = {
+        "model": model_name,
+        "test": metrics,
+        "best_epoch": best_epoch,
+        "validation": val_how,
+        "val_floors": val_floors,
+        "history": history,
+        "test_takes": [store.meta.takes[k]["take_id"] for k in test_takes],
+    }
+    atomic_write_json(run_dir / "metrics.json", summary)
+    curve_plot(history, val_floors, best_epoch, run_dir / "curves.png", f"{model_name}: {val_how}")
+    shutil.rmtree(best_dir, ignore_errors=True)
+    return RunResult(run_dir, metrics, history, resumed, best_epoch)
 
 
 def finished(run_dir: Path) -> dict | None:

@@ -1,0 +1,110 @@
+"""The trivial floors every learned result stands beside.
+
+Each floor is a module with a model's output dict (the keys of ``models.base.OUTPUT_SHAPES``),
+so it is scored by the same :class:`~taskgraph_models.training.metrics.MetricAccumulator` on
+the same windows and masks as the models:
+
+* ``repeat_hold``: *repeat current* for every label (a_t, o_t for a_{t+1}, a_F and every
+  horizon step) and *hold position* for motion (every object stays where it is at t);
+* ``successor_velocity``: *successor* for a_F and o_F (the most frequent next different
+  segment after the current (action, object) pair in the fold's training takes, counted once
+  per segment and hand; a pair never seen in training falls back to the most frequent successor
+  of its action, then to repeating), *repeat current* for a_{t+1} and the horizon, and
+  *constant velocity* for motion (the displacement over the last history step, S frames,
+  extrapolated linearly to every prediction step; hold where the previous step is missing).
+
+A model that does not beat these on held-out subjects has not learnt the task.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from taskgraph_models.data import GraphWindows, object_class
+from taskgraph_models.training.metrics import evaluate
+
+FLOORS = ("repeat_hold", "successor_velocity")
+
+
+def _one_hot_logits(idx: Tensor, n: int) -> Tensor:
+    """Class ids (...) -> logits (..., n) whose argmax is the id (unlabelled -1: class 0)."""
+    return torch.nn.functional.one_hot(idx.clamp_min(0), n).float()
+
+
+def successor_table(ds: GraphWindows) -> np.ndarray:
+    """The fold's successor map from the training dataset ``ds``: (A, O + 1, 2) int64, the most
+    frequent (a_F, o_F class) after each (action, object class) pair; -1 where never seen."""
+    st, n_obj = ds.store, ds.n_objects
+    A, O1 = len(st.meta.vocabulary["actions"]), n_obj + 1
+    seg = np.unique(st.segment[ds.frames].ravel())  # (G',) every training segment once
+    take = np.repeat(np.arange(st.n_takes), np.diff(st.seg_offset))[seg]
+    first = st.take_offset[take] + st.seg_start[seg]  # (G',) global first frame
+    hand = st.seg_hand[seg]
+    a = st.action[first, hand]
+    o = object_class(st.object_[first, hand], a, n_obj)
+    fa = st.future_action[first, hand]
+    fo = object_class(st.future_object[first, hand], a, n_obj)
+    keep = (a >= 0) & (fa >= 0) & ((fa != a) | (fo != o))  # a real transition
+    counts = np.zeros((A, O1, A * O1), np.int64)
+    np.add.at(counts, (a[keep], o[keep], fa[keep] * O1 + fo[keep]), 1)
+    by_action = counts.sum(1)  # (A, A * O1)
+    best = np.where(counts.sum(-1) > 0, counts.argmax(-1), -1)  # (A, O1)
+    fallback = np.where(by_action.sum(-1) > 0, by_action.argmax(-1), -1)  # (A,)
+    best = np.where(best >= 0, best, fallback[:, None])
+    return np.stack([np.where(best >= 0, best // O1, -1), np.where(best >= 0, best % O1, -1)], -1)
+
+
+class Floor(nn.Module):
+    """A trivial predictor with the models' interface (``floor(batch) -> outputs``)."""
+
+    def __init__(self, kind: str, n_actions: int, n_objects: int, P: int, S: int, stride: int,
+                 successors: np.ndarray | None = None) -> None:  # fmt: skip
+        super().__init__()
+        if kind not in FLOORS:
+            raise ValueError(f"unknown floor {kind!r}; known: {', '.join(FLOORS)}")
+        if kind == "successor_velocity" and successors is None:
+            raise ValueError("the successor floor needs the training takes' successor table")
+        self.kind, self.A, self.O1, self.P = kind, n_actions, n_objects + 1, P
+        self.steps_per_history = stride / S  # prediction step / history step, in frames
+        self.successors = None if successors is None else torch.as_tensor(successors)
+
+    @classmethod
+    def for_fold(cls, kind: str, train: GraphWindows) -> Floor:
+        sp = train.spec
+        succ = successor_table(train) if kind == "successor_velocity" else None
+        A = len(train.store.meta.vocabulary["actions"])
+        return cls(kind, A, train.n_objects, sp.P, sp.S, sp.stride, succ)
+
+    def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        a, o = batch["action"], batch["object"]  # (B, 2)
+        P, A, O1 = self.P, self.A, self.O1
+        fa, fo = a, o
+        if self.successors is not None:
+            known = a >= 0
+            s = self.successors[a.clamp_min(0), o.clamp_min(0)]  # (B, 2, 2)
+            ok = known & (s[..., 0] >= 0)
+            fa, fo = torch.where(ok, s[..., 0], a), torch.where(ok, s[..., 1], o)
+        pos, valid = batch["pos"], batch["pos_valid"]  # (B, N, H, 3), (B, N, H)
+        now = pos[:, :, -1]  # (B, N, 3)
+        k = torch.arange(1, P + 1, dtype=now.dtype)[None, None, :, None]  # (1, 1, P, 1)
+        motion = now[:, :, None].expand(-1, -1, P, -1)  # (B, N, P, 3) hold position
+        if self.kind == "successor_velocity" and pos.shape[2] > 1:
+            both = (valid[:, :, -1] & valid[:, :, -2])[..., None]  # (B, N, 1)
+            v = torch.where(both, now - pos[:, :, -2], 0.0)  # (B, N, 3) per history step
+            motion = motion + v[:, :, None] * k * self.steps_per_history
+        return {
+            "next_action": _one_hot_logits(a, A),
+            "next_object": _one_hot_logits(o, O1),
+            "future_action": _one_hot_logits(fa, A),
+            "future_object": _one_hot_logits(fo, O1),
+            "horizon_action": _one_hot_logits(a, A)[:, :, None].expand(-1, -1, P, -1),
+            "horizon_object": _one_hot_logits(o, O1)[:, :, None].expand(-1, -1, P, -1),
+            "motion": motion,
+        }
+
+
+def floor_metrics(train: GraphWindows, test: GraphWindows) -> dict[str, dict[str, float]]:
+    """Every floor's metrics on ``test``, fitted (successor table) on ``train``."""
+    return {kind: evaluate(Floor.for_fold(kind, train), test) for kind in FLOORS}

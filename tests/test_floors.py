@@ -1,0 +1,115 @@
+"""The trivial floors, balanced accuracy, the validation split and the learning-rate schedule."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
+from taskgraph_models.data import IGNORE, GraphWindows, loso_takes, validation_takes
+from taskgraph_models.training.floors import Floor, floor_metrics, successor_table
+from taskgraph_models.training.metrics import MetricAccumulator, evaluate
+from taskgraph_models.training.schedule import lr_factor
+
+
+@pytest.fixture(scope="module")
+def real_store(real_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("floor_sh")
+    build_graphs(real_dataset, out, GraphConfig())
+    return read_store(out)
+
+
+def _fold(store, subject="zed/subject_3"):
+    tr, te = loso_takes(store, subject)
+    norm = store.meta.normalisation["folds"][subject]
+    return GraphWindows(store, tr, norm), GraphWindows(store, te, norm)
+
+
+def test_repeat_and_hold_floor_equal_a_direct_count(real_store):
+    train, test = _fold(real_store)
+    m = evaluate(Floor.for_fold("repeat_hold", train), test)
+    b = test.batch(np.arange(len(test)))
+    a, y = b["action"].numpy(), b["next_action"].numpy()
+    keep = y != IGNORE
+    assert m["a_next"] == pytest.approx(((a == y) & keep).sum() / keep.sum())
+    mask = b["motion_mask"].numpy()  # (B, N, P)
+    err = (b["motion"].numpy() - b["pos"].numpy()[:, :, -1:]) * test.std  # metres
+    direct = math.sqrt(((err**2).sum(-1) * mask).sum() / mask.sum())
+    assert m["motion_rmse_m"] == pytest.approx(direct, rel=1e-5)
+    # the real recordings' floor is high: what the issue measured for zed/subject_3
+    assert m["a_next"] == pytest.approx(0.903, abs=2e-3)
+    assert m["motion_rmse_m"] == pytest.approx(0.107, abs=2e-3)
+
+
+def test_successor_floor_beats_repeating_on_the_future_segment(real_store):
+    train, test = _fold(real_store)
+    floors = floor_metrics(train, test)
+    rep, suc = floors["repeat_hold"], floors["successor_velocity"]
+    assert suc["a_future"] > rep["a_future"] + 0.3  # the next different segment is predictable
+    assert suc["a_next"] == rep["a_next"]  # a_{t+1} repeats in both
+
+
+def test_successor_table_counts_each_segment_once(real_store):
+    train, _ = _fold(real_store)
+    table = successor_table(train)
+    st = real_store
+    g = np.unique(st.segment[train.frames].ravel())
+    take = np.repeat(np.arange(st.n_takes), np.diff(st.seg_offset))[g]
+    first = st.take_offset[take] + st.seg_start[g]
+    a = st.action[first, st.seg_hand[g]]
+    fa = st.future_action[first, st.seg_hand[g]]
+    # the most frequent successor action of the most frequent labelled action, recounted
+    top = np.bincount(a[a >= 0]).argmax()
+    succ = np.bincount(fa[(a == top) & (fa >= 0) & (fa != top)])
+    assert succ[table[top][:, 0][table[top][:, 0] >= 0]].max() == succ.max()
+
+
+def test_balanced_accuracy_is_the_mean_recall():
+    acc = MetricAccumulator(torch.ones(3))
+    out = {k: torch.zeros(1, 2, 3) for k in ("next_action", "future_action", "next_object",
+                                             "future_object")}  # fmt: skip
+    out["next_action"] = torch.tensor([[[1.0, 0, 0], [1.0, 0, 0]]])  # predicts class 0 twice
+    out |= {k: torch.zeros(1, 2, 1, 3) for k in ("horizon_action", "horizon_object")}
+    out["motion"] = torch.zeros(1, 1, 1, 3)
+    batch = {k: torch.tensor([[0, 1]]) for k in ("next_action", "future_action", "next_object",
+                                                 "future_object")}  # fmt: skip
+    batch |= {k: torch.tensor([[[0], [0]]]) for k in ("horizon_action", "horizon_object")}
+    batch |= {"motion": torch.ones(1, 1, 1, 3), "motion_mask": torch.ones(1, 1, 1)}
+    acc.add(out, batch)
+    r = acc.result()
+    assert r["a_next"] == 0.5 and r["a_next_bal"] == 0.5  # recall 1 for class 0, 0 for 1
+    assert r["motion_rmse_m"] == pytest.approx(math.sqrt(3))
+
+
+def test_validation_split_holds_out_a_person_never_the_test_one(real_store):
+    st = real_store
+    tr, te = loso_takes(st, "zed/subject_3")
+    takes = st.meta.takes
+    fit, val, how = validation_takes(st, tr, "auto")  # three training subjects: nested LOSO
+    assert "subject" in how
+    val_subj = {takes[k]["subject_key"] for k in val}
+    assert len(val_subj) == 1 and "zed/subject_3" not in val_subj
+    assert not val_subj & {takes[k]["subject_key"] for k in fit}  # mirrored copies too
+    assert not any(takes[k]["augmentation"] for k in val)
+    fit, val, how = validation_takes(st, tr, "take")
+    val_src = {takes[k]["source_take"] for k in val}
+    assert len(val_src) == 3  # one recording per training subject
+    assert not val_src & {takes[k]["source_take"] for k in fit}
+    fit, val, _ = validation_takes(st, tr, "none")
+    assert len(val) == 0 and np.array_equal(fit, tr)
+    with pytest.raises(ValueError, match="validation split"):
+        validation_takes(st, tr, "bogus")
+
+
+def test_lr_schedule_warms_up_then_decays_to_the_floor():
+    total = 100
+    f = [lr_factor(s, total, "cosine", 0.1, 0.05) for s in range(total)]
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
+    assert all(a >= b for a, b in zip(f[9:], f[10:]))  # non-increasing after warm-up
+    assert f[-1] == pytest.approx(0.05, abs=1e-3)
+    assert lr_factor(50, total, "constant", 0.0) == 1.0
+    with pytest.raises(ValueError, match="unknown schedule"):
+        lr_factor(0, 10, "linear")

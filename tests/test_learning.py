@@ -1,0 +1,49 @@
+"""Learning itself: a short MPNN run on a tiny synthetic set must beat the trivial floors.
+
+A change that breaks learning (a loss that drowns the classifiers, a target the decoder cannot
+reach, a mask that hides the labels) fails here in seconds instead of in a converged run. The
+floors and the model are scored by the same metric code on the same held-out subject.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
+from bimacs_pipeline.ingest import ingest
+from bimacs_pipeline.synth import SynthConfig, generate
+from taskgraph_models.data import GraphWindows, loso_takes
+from taskgraph_models.training.floors import floor_metrics
+from taskgraph_models.training.trainer import TrainConfig, train_run
+
+EPOCHS = 3
+SMALL = {"d_mp": 32, "decoder": {"d_ff": 32, "mlp_hidden": 32, "motion_hidden": 16}}
+
+
+@pytest.fixture(scope="module")
+def synth_store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("learn")
+    generate(
+        root / "rel",
+        SynthConfig(subjects=3, takes=2, tasks=("task_1_k_cooking",), fps_15_fraction=0.0, seed=2),
+    )
+    ingest([root / "rel"], root / "ds", name="synth", jobs=1)
+    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4))
+    return read_store(root / "sh")
+
+
+def test_a_short_mpnn_run_beats_repeat_current_and_hold_position(synth_store, tmp_path):
+    st = synth_store
+    subject = st.meta.split["subjects"][0]
+    tr, te = loso_takes(st, subject)
+    norm = st.meta.normalisation["folds"][subject]
+    cfg = TrainConfig(epochs=EPOCHS, batch_size=64, lr=3e-3, seed=0, validation="none",
+                      patience=None, threads=2)  # fmt: skip
+    res = train_run(st, tr, te, "mpnn", tmp_path / "run", cfg, norm, SMALL)
+    floors = floor_metrics(GraphWindows(st, tr, norm), GraphWindows(st, te, norm))
+    rep = floors["repeat_hold"]
+    m = res.metrics
+    assert m["motion_rmse_m"] < 0.9 * rep["motion_rmse_m"], (m, rep)
+    assert m["a_next"] >= rep["a_next"], (m, rep)
+    assert m["a_horizon"] > rep["a_horizon"], (m, rep)
+    assert m["a_future"] > floors["successor_velocity"]["a_future"] - 0.05, (m, floors)
