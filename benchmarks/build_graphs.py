@@ -29,7 +29,7 @@ REAL = REPO.parent / "shared" / "data" / "real"
 
 def main() -> None:
     from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
-    from bimacs_pipeline.ingest import ingest
+    from bimacs_pipeline.ingest.run import ingest
     from taskgraph_models.data import GraphWindows, loso_takes
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])

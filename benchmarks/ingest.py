@@ -56,7 +56,7 @@ def raw_dir(root: Path) -> int:
 
 
 def run_ingest(paths: list[Path], jobs: int) -> int:
-    from bimacs_pipeline.ingest import ingest
+    from bimacs_pipeline.ingest.run import ingest
 
     out = Path(tempfile.mkdtemp(prefix="bench_ingest_"))
     try:

@@ -64,7 +64,7 @@ def time_steps(model, loss_fn, batches, steps: int) -> float:
 
 def main() -> None:
     from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
-    from bimacs_pipeline.ingest import ingest
+    from bimacs_pipeline.ingest.run import ingest
     from taskgraph_models.data import GraphWindows, loso_takes
     from taskgraph_models.models import MODELS, build_model
     from taskgraph_models.training.loss import TaskLoss

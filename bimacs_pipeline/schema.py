@@ -1,8 +1,9 @@
 """The canonical per-take tables, declared once as Arrow schemas.
 
 ``schemas/*.json`` are generated from these (``python -m bimacs_pipeline.schema schemas``) and a
-test keeps them in sync. Coordinates are canonical metres (see :mod:`bimacs_pipeline.profiles`)
-except in ``detections``, which keeps the file's own unit and axes so that nothing read is lost.
+test keeps them in sync. Coordinates are canonical metres (see
+:mod:`bimacs_pipeline.ingest.profiles`) except in ``detections``, which keeps the file's own unit
+and axes so that nothing read is lost.
 """
 
 from __future__ import annotations

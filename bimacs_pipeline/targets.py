@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bimacs_pipeline.takearrays import TakeArrays
+from bimacs_pipeline.ingest.takearrays import TakeArrays
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
 
 #: Actions whose labelled object is the one acted upon, not the tool in the hand.
@@ -236,8 +236,8 @@ def main(argv: list[str]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from bimacs_pipeline.manifest import read_manifest
-    from bimacs_pipeline.takearrays import load_take
+    from bimacs_pipeline.ingest.manifest import read_manifest
+    from bimacs_pipeline.ingest.takearrays import load_take
 
     overrides: dict[str, object] = {}
     parse = {bool: lambda v: v.lower() in ("1", "true"), tuple: lambda v: tuple(v.split(","))}

@@ -34,8 +34,8 @@ def ingest(
     jobs: Annotated[int, typer.Option("--jobs", "-j", help="worker processes (0: all cores)")] = 0,
 ) -> None:
     """Read recordings into canonical per-take Parquet tables and a manifest."""
-    from bimacs_pipeline.ingest import ingest as run
-    from bimacs_pipeline.take import TakeOptions
+    from bimacs_pipeline.ingest.run import ingest as run
+    from bimacs_pipeline.ingest.take import TakeOptions
 
     if duplicates not in ("last", "first", "mean"):
         raise typer.BadParameter("--duplicates must be last, first or mean")

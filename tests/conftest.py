@@ -56,7 +56,7 @@ def raw_real() -> dict[str, dict]:
 def real_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Both real archives ingested, as shipped, with two workers."""
     require_real()
-    from bimacs_pipeline.ingest import ingest
+    from bimacs_pipeline.ingest.run import ingest
 
     out = tmp_path_factory.mktemp("real_ds")
     result = ingest(list(REAL_TARS), out, jobs=2)

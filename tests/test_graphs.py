@@ -15,9 +15,9 @@ import pytest
 from bimacs_pipeline.errors import FormatVersionError
 from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
 from bimacs_pipeline.graphs.take_graph import relation_masks
-from bimacs_pipeline.manifest import read_manifest
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.takearrays import load_take
 from bimacs_pipeline.preprocess import PreprocessConfig
-from bimacs_pipeline.takearrays import load_take
 from taskgraph_models.data import GraphWindows, loso_takes
 
 from .conftest import REPO

@@ -12,8 +12,8 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from bimacs_pipeline.ingest import ingest
-from bimacs_pipeline.manifest import read_manifest
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.run import ingest
 from cli.bimacs import app
 
 from ._mini import obj, scene, write_take
@@ -102,7 +102,7 @@ def test_missing_ground_truth_and_gap(tmp_path):
 
 
 def _opts(**kw):
-    from bimacs_pipeline.take import TakeOptions
+    from bimacs_pipeline.ingest.take import TakeOptions
 
     return TakeOptions(**kw)
 

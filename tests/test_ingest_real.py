@@ -9,8 +9,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bimacs_pipeline.manifest import read_manifest
-from bimacs_pipeline.profiles import PROFILES
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.profiles import PROFILES
 from bimacs_pipeline.vocab import ACTIONS, RELATION_ID, RELATIONS
 
 BOX = ["x0", "x1", "y0", "y1", "z0", "z1"]
@@ -215,7 +215,7 @@ def test_quirks_reported(manifest, raw_real):
 
 
 def test_rerun_skips_everything_and_changes_nothing(real_dataset):
-    from bimacs_pipeline.ingest import ingest
+    from bimacs_pipeline.ingest.run import ingest
 
     from .conftest import REAL_TARS
 

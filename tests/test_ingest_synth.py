@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bimacs_pipeline.ingest import ingest
-from bimacs_pipeline.manifest import read_manifest
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.synth import SynthConfig, generate
 
 

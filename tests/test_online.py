@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
-from bimacs_pipeline.ingest import ingest
-from bimacs_pipeline.manifest import read_manifest
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.run import ingest
+from bimacs_pipeline.ingest.takearrays import load_take
 from bimacs_pipeline.preprocess import PreprocessConfig
 from bimacs_pipeline.synth import SynthConfig, generate
-from bimacs_pipeline.takearrays import load_take
 from taskgraph_models.data import GraphWindows
 from taskgraph_models.planning.online import ActionHistory, OnlineGraphBuilder
 

@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
-from bimacs_pipeline.ingest import ingest
+from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.synth import SynthConfig, generate
 from cli.taskgraph import app
 from taskgraph_models.data import loso_takes

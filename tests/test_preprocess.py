@@ -11,8 +11,9 @@ import torch
 from scipy.ndimage import gaussian_filter1d
 from scipy.signal import savgol_filter
 
-from bimacs_pipeline.ingest import ingest
-from bimacs_pipeline.manifest import read_manifest
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.run import ingest
+from bimacs_pipeline.ingest.takearrays import TakeArrays, load_take
 from bimacs_pipeline.preprocess import (
     STAGES,
     BackgroundConfig,
@@ -34,7 +35,6 @@ from bimacs_pipeline.preprocess import (
 from bimacs_pipeline.preprocess.smooth import run_bounds, savgol_window
 from bimacs_pipeline.relations import RelationConfig, compute_relations
 from bimacs_pipeline.synth import SynthConfig, generate
-from bimacs_pipeline.takearrays import TakeArrays, load_take
 from bimacs_pipeline.vocab import OBJECT_ID, RELATION_ID
 
 LR = np.uint16((1 << RELATION_ID["left of"]) | (1 << RELATION_ID["right of"]))

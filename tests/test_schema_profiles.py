@@ -8,9 +8,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from bimacs_pipeline.canonical import instance_of
-from bimacs_pipeline.labels import frame_labels, parse_ground_truth
-from bimacs_pipeline.profiles import KIT, OPTITRACK, PROFILES, ZED, canonical_subject
+from bimacs_pipeline.ingest.canonical import instance_of
+from bimacs_pipeline.ingest.labels import frame_labels, parse_ground_truth
+from bimacs_pipeline.ingest.profiles import KIT, OPTITRACK, PROFILES, ZED, canonical_subject
 from bimacs_pipeline.schema import TABLES, schema_json
 from bimacs_pipeline.vocab import OBJECTS, RELATION_ID, canonical_object, resolve_task
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bimacs_pipeline.ingest import ingest
-from bimacs_pipeline.manifest import read_manifest
-from bimacs_pipeline.takearrays import load_take
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.run import ingest
+from bimacs_pipeline.ingest.takearrays import load_take
 from bimacs_pipeline.vocab import ACTION_ID, OBJECT_ID, OBJECTS
 from taskgraph_models.planning.sim import (
     PRIMITIVE_LIBRARY,

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bimacs_pipeline.manifest import read_manifest
-from bimacs_pipeline.takearrays import TakeArrays, load_take
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.takearrays import TakeArrays, load_take
 from bimacs_pipeline.targets import (
     TargetConfig,
     apply_inferred_targets,

@@ -11,7 +11,7 @@ import torch
 from typer.testing import CliRunner
 
 from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
-from bimacs_pipeline.ingest import ingest
+from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.synth import SynthConfig, generate
 from cli.taskgraph import app
 from taskgraph_models.data import GraphWindows, loso_takes

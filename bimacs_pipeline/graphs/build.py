@@ -23,9 +23,9 @@ from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.graphs.format import META_FILE, SHARD_FORMAT_VERSION, ShardMeta
 from bimacs_pipeline.graphs.take_graph import take_graph
 from bimacs_pipeline.graphs.writer import ShardWriter
-from bimacs_pipeline.manifest import read_manifest
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.takearrays import TakeArrays, load_take
 from bimacs_pipeline.preprocess import augment, preprocess
-from bimacs_pipeline.takearrays import TakeArrays, load_take
 from bimacs_pipeline.targets import apply_inferred_targets
 from bimacs_pipeline.vocab import DEFAULT_VOCABULARY, TASK_ID
 

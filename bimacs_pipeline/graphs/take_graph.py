@@ -14,8 +14,8 @@ import numpy as np
 
 from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.graphs.labels import future_pairs, segments
+from bimacs_pipeline.ingest.takearrays import TakeArrays
 from bimacs_pipeline.relations import compute_relations
-from bimacs_pipeline.takearrays import TakeArrays
 
 
 @dataclass

@@ -31,7 +31,7 @@ from typing import Literal
 
 import numpy as np
 
-from bimacs_pipeline.takearrays import TakeArrays
+from bimacs_pipeline.ingest.takearrays import TakeArrays
 from bimacs_pipeline.vocab import HANDS, OBJECT_ID
 
 _HAND_IDS = np.array([OBJECT_ID[h] for h in HANDS])

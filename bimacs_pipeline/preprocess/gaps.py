@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bimacs_pipeline.takearrays import TakeArrays
+from bimacs_pipeline.ingest.takearrays import TakeArrays
 
 
 def seconds_to_frames(seconds: float, fps: float) -> int:

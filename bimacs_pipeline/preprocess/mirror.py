@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from bimacs_pipeline.ingest.takearrays import TakeArrays
 from bimacs_pipeline.relations import mirror_masks
-from bimacs_pipeline.takearrays import TakeArrays
 from bimacs_pipeline.vocab import OBJECT_ID
 
 LEFT, RIGHT = OBJECT_ID["left_hand"], OBJECT_ID["right_hand"]

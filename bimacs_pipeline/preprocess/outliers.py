@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import median_filter
 
+from bimacs_pipeline.ingest.takearrays import TakeArrays
 from bimacs_pipeline.preprocess.gaps import seconds_to_frames
-from bimacs_pipeline.takearrays import TakeArrays
 
 
 @dataclass(frozen=True)

@@ -12,13 +12,13 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from bimacs_pipeline.ingest.takearrays import TakeArrays
 from bimacs_pipeline.preprocess.background import BackgroundConfig, background
 from bimacs_pipeline.preprocess.gaps import GapConfig, fill_gaps
 from bimacs_pipeline.preprocess.mirror import mirror as mirror_take
 from bimacs_pipeline.preprocess.outliers import OutlierConfig, reject_outliers
 from bimacs_pipeline.preprocess.resample import ResampleConfig, resample, resample_speed
 from bimacs_pipeline.preprocess.smooth import SmoothConfig, smooth
-from bimacs_pipeline.takearrays import TakeArrays
 
 #: Stage names, in the default order.
 STAGES: tuple[str, ...] = ("background", "outliers", "gaps", "smooth", "resample")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bimacs_pipeline.takearrays import TakeArrays
+from bimacs_pipeline.ingest.takearrays import TakeArrays
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ from typing import Literal
 import numpy as np
 from scipy.signal import savgol_coeffs
 
-from bimacs_pipeline.takearrays import TakeArrays
+from bimacs_pipeline.ingest.takearrays import TakeArrays
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from bimacs_pipeline.takearrays import TakeArrays
+from bimacs_pipeline.ingest.takearrays import TakeArrays
 
 #: 1 mm: a floor far below any real spread of the centres (centimetres to decimetres per axis)
 #: that keeps a degenerate axis (every object at one height) from dividing by zero.

@@ -6,10 +6,10 @@ heights and durations varied per demonstration) after a short random idle per ha
 
 Export, so robot demonstrations go through the same pipeline as the human ones:
 
-- :func:`to_take_arrays`: a :class:`bimacs_pipeline.takearrays.TakeArrays` in memory, equal to
-  what ingesting :func:`write_release`'s files gives (boxes rounded to 1/1000 mm; the relations
-  of the release files: the relation engine in ``compatible`` mode on the millimetre values,
-  zeta = 5 mm, past boxes 333 ms earlier, only the relations the published writer emits).
+- :func:`to_take_arrays`: a :class:`bimacs_pipeline.ingest.takearrays.TakeArrays` in memory,
+  equal to what ingesting :func:`write_release`'s files gives (boxes rounded to 1/1000 mm; the
+  relations of the release files: the relation engine in ``compatible`` mode on the millimetre
+  values, zeta = 5 mm, past boxes 333 ms earlier, only the relations the published writer emits).
 - :func:`write_release`: the KIT release format through the synthetic generator's writer
   (:mod:`bimacs_pipeline.synth.writer`): millimetres, KIT camera axes (x right, y up, z towards
   the camera, i.e. the canonical axes: only the unit changes), KIT class names, int/null ground
@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bimacs_pipeline.ingest.takearrays import TakeArrays
 from bimacs_pipeline.relations import RelationConfig, compute_relations
 from bimacs_pipeline.synth import writer as w
 from bimacs_pipeline.synth.catalogue import KINDS
@@ -31,7 +32,6 @@ from bimacs_pipeline.synth.groundtruth import GroundTruthChoice, kit_json, objec
 from bimacs_pipeline.synth.scene import Scene
 from bimacs_pipeline.synth.script import Plan, Segment
 from bimacs_pipeline.synth.sensor import Observation, past_offset
-from bimacs_pipeline.takearrays import TakeArrays
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
 from taskgraph_models.planning.sim.recording import Recording, record
 from taskgraph_models.planning.sim.tasks import Step, TableTask, get_task

@@ -10,7 +10,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 
-from bimacs_pipeline.profiles import SourceProfile, canonical_subject, canonical_take
+from bimacs_pipeline.ingest.profiles import SourceProfile, canonical_subject, canonical_take
 
 #: <subject>/<task>/<take> followed by a frame file, the ground-truth file or metadata.csv
 _MEMBER = re.compile(

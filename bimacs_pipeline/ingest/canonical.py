@@ -20,8 +20,8 @@ import pandas as pd
 import pyarrow as pa
 
 from bimacs_pipeline.errors import IngestError
-from bimacs_pipeline.parse import RawDetections, RawRelations
-from bimacs_pipeline.profiles import SourceProfile
+from bimacs_pipeline.ingest.parse import RawDetections, RawRelations
+from bimacs_pipeline.ingest.profiles import SourceProfile
 from bimacs_pipeline.schema import (
     DETECTIONS,
     MISSING_NON_FINITE,

@@ -14,7 +14,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from bimacs_pipeline.manifest import Manifest
+from bimacs_pipeline.ingest.manifest import Manifest
 from bimacs_pipeline.relations import triples_to_masks
 from bimacs_pipeline.vocab import HANDS
 

@@ -21,7 +21,7 @@ from bimacs_pipeline.schema import INGEST_FORMAT_VERSION
 from bimacs_pipeline.vocab import DEFAULT_VOCABULARY
 
 if TYPE_CHECKING:
-    from bimacs_pipeline.ingest import TakeResult
+    from bimacs_pipeline.ingest.run import TakeResult
 
 MANIFEST = "manifest.json"
 

@@ -16,12 +16,17 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from bimacs_pipeline.canonical import DuplicatePolicy, canonicalise, instance_of, relations_table
 from bimacs_pipeline.errors import IngestError
+from bimacs_pipeline.ingest.canonical import (
+    DuplicatePolicy,
+    canonicalise,
+    instance_of,
+    relations_table,
+)
+from bimacs_pipeline.ingest.labels import NO_LABEL, GroundTruth, frame_labels, parse_ground_truth
+from bimacs_pipeline.ingest.layout import Member, TakeFiles
+from bimacs_pipeline.ingest.parse import loads, parse_objects, parse_relations
 from bimacs_pipeline.io import atomic_write_json, atomic_write_parquet, sha256_file
-from bimacs_pipeline.labels import NO_LABEL, GroundTruth, frame_labels, parse_ground_truth
-from bimacs_pipeline.layout import Member, TakeFiles
-from bimacs_pipeline.parse import loads, parse_objects, parse_relations
 from bimacs_pipeline.schema import INGEST_FORMAT_VERSION, LABELS
 from bimacs_pipeline.vocab import HANDS, OBJECTS, RELATION_ID
 

@@ -21,12 +21,12 @@ from pathlib import Path
 import orjson
 
 from bimacs_pipeline.errors import BimacsError, IngestError
-from bimacs_pipeline.layout import Layout, Member, TakeFiles, discover
-from bimacs_pipeline.manifest import write_manifest
-from bimacs_pipeline.parse import loads
-from bimacs_pipeline.profiles import PROFILES, SourceProfile, detect_profile
-from bimacs_pipeline.sources import TAR_SUFFIXES, Source, open_source
-from bimacs_pipeline.take import TakeOptions, ingest_take, take_dir
+from bimacs_pipeline.ingest.layout import Layout, Member, TakeFiles, discover
+from bimacs_pipeline.ingest.manifest import write_manifest
+from bimacs_pipeline.ingest.parse import loads
+from bimacs_pipeline.ingest.profiles import PROFILES, SourceProfile, detect_profile
+from bimacs_pipeline.ingest.sources import TAR_SUFFIXES, Source, open_source
+from bimacs_pipeline.ingest.take import TakeOptions, ingest_take, take_dir
 
 
 @dataclass
