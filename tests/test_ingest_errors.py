@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
 import zipfile
 from pathlib import Path
 
@@ -187,7 +188,8 @@ def test_ground_truth_end_conventions(tmp_path, end, labelled, note):
         assert any(note in q for q in res.notes)
 
 
-def test_zip_tar_and_folder_give_identical_tables(tmp_path):
+def _one_release_three_ways(tmp_path: Path) -> dict[str, list[Path]]:
+    """Two takes as a folder, as two KIT-style zips and as one tar.xz."""
     import tarfile
 
     src = tmp_path / "src"
@@ -203,8 +205,17 @@ def test_zip_tar_and_folder_give_identical_tables(tmp_path):
     tar = tmp_path / "all.tar.xz"
     with tarfile.open(tar, "w:xz") as tf:
         tf.add(src, arcname="bimacs_release")
+    return {"dir": [src], "zip": zips, "tar": [tar]}
+
+
+def _table_digests(root: Path) -> list[dict[str, str]]:
+    return [{k: f["sha256"] for k, f in t["files"].items()} for t in read_manifest(root).takes]
+
+
+def test_zip_tar_and_folder_give_identical_tables(tmp_path):
+    sources = _one_release_three_ways(tmp_path)
     outs = {}
-    for name, paths in (("dir", [src]), ("zip", zips), ("tar", [tar])):
+    for name, paths in sources.items():
         res = ingest(paths, tmp_path / name, jobs=1)
         assert [r.status for r in res.results] == ["ingested"] * 2, [r.error for r in res.results]
         outs[name] = read_manifest(tmp_path / name)
@@ -223,3 +234,14 @@ def test_zip_tar_and_folder_give_identical_tables(tmp_path):
         for table in ("objects", "relations", "labels"):
             digests = {t["files"][table]["sha256"] for t in (t_dir, t_zip, t_tar)}
             assert len(digests) == 1, table
+
+
+def test_spawned_workers_write_the_tables_of_the_default(tmp_path):
+    """Workers get all they need as arguments: a spawn pool gives the default pool's tables."""
+    spawn = mp.get_context("spawn")
+    for kind, paths in _one_release_three_ways(tmp_path).items():
+        for how, ctx in (("default", None), ("spawn", spawn)):
+            res = ingest(paths, tmp_path / kind / how, jobs=2, mp_context=ctx)
+            assert [r.status for r in res.results] == ["ingested"] * 2, res.failed
+        spawned, default = (_table_digests(tmp_path / kind / how) for how in ("spawn", "default"))
+        assert spawned == default, kind

@@ -10,7 +10,6 @@ from __future__ import annotations
 import datetime as _dt
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import orjson
 
@@ -19,9 +18,6 @@ from bimacs_pipeline.errors import FormatVersionError
 from bimacs_pipeline.io import atomic_write_json
 from bimacs_pipeline.schema import INGEST_FORMAT_VERSION
 from bimacs_pipeline.vocab import DEFAULT_VOCABULARY
-
-if TYPE_CHECKING:
-    from bimacs_pipeline.ingest.run import TakeResult
 
 MANIFEST = "manifest.json"
 
@@ -42,10 +38,12 @@ def _take_records(out: Path) -> list[dict]:
     return recs
 
 
-def write_manifest(out: Path, failed: list[TakeResult], cam_norm: list[tuple[str, object]]) -> Path:
-    """(Re)build the manifest from the take records under ``out``."""
-    failed_ids = {r.take_id for r in failed}
-    takes = [r for r in _take_records(out) if r["take_id"] not in failed_ids]
+def write_manifest(
+    out: Path, failed: dict[str, str | None], cam_norm: list[tuple[str, object]]
+) -> Path:
+    """(Re)build the manifest from the take records under ``out``; ``failed``: take id -> error
+    of the takes that failed in this run."""
+    takes = [r for r in _take_records(out) if r["take_id"] not in failed]
     manifest = {
         "format_version": INGEST_FORMAT_VERSION,
         "kind": "bimacs-ingest",
@@ -56,7 +54,7 @@ def write_manifest(out: Path, failed: list[TakeResult], cam_norm: list[tuple[str
         "n_takes": len(takes),
         "n_frames": sum(t["n_frames"] for t in takes),
         "takes": takes,
-        "failed": [{"take_id": r.take_id, "error": r.error} for r in failed],
+        "failed": [{"take_id": k, "error": e} for k, e in failed.items()],
         "cam_norm": [{"file": f, "content": c} for f, c in cam_norm],
     }
     path = out / MANIFEST

@@ -1,10 +1,13 @@
 """``bimacs ingest``: sources -> canonical per-take tables and a dataset manifest.
 
-Takes are independent: each is ingested in a worker process (``fork``, so the bytes of a tar
-source read once by the parent are shared, not pickled), written atomically, and reported. A
-bad take is recorded and skipped; ``strict`` stops at the first. A rerun compares each take's
-input fingerprint (zip CRCs, file sizes and mtimes, or the bytes of a tar member) and options
-with its ``take.json`` and skips the take when both are unchanged.
+Takes are independent: each is ingested in a worker process, written atomically, and reported.
+Workers need nothing but their task's arguments: the take's files, and per source what
+:meth:`~bimacs_pipeline.ingest.sources.Source.for_members` gives for the take's members (a tar
+source read once by the parent sends the bytes of those members only), so any start method
+works (``mp_context``, e.g. ``multiprocessing.get_context("spawn")``). A bad take is recorded and
+skipped; ``strict`` stops at the first. A rerun compares each take's input fingerprint (zip
+CRCs, file sizes and mtimes, or the header of a tar member) and options with its ``take.json``
+and skips the take when both are unchanged.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import traceback
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
+from multiprocessing.context import BaseContext
 from pathlib import Path
 
 import orjson
@@ -51,27 +55,18 @@ class IngestResult:
         return [r for r in self.results if r.status == "failed"]
 
 
-# the sources of the running ingest; set before the worker pool forks
-_SOURCES: list[Source] = []
+def _run_take(
+    tf: TakeFiles, sources: list[Source], out: Path, options: TakeOptions, fingerprint: str
+) -> TakeResult:
+    def read(m: Member) -> bytes:
+        return sources[m[0]].read(m[1])
 
+    def describe(m: Member) -> str:
+        return sources[m[0]].describe(m[1])
 
-def _reset_worker() -> None:
-    for s in _SOURCES:
-        s._zip = None  # never share a zip file handle (and its offset) across processes
-
-
-def _read(m: Member) -> bytes:
-    return _SOURCES[m[0]].read(m[1])
-
-
-def _describe(m: Member) -> str:
-    return _SOURCES[m[0]].describe(m[1])
-
-
-def _run_take(tf: TakeFiles, out: Path, options: TakeOptions, fingerprint: str) -> TakeResult:
     try:
         rec = ingest_take(
-            tf, _read, _describe, [str(s.path) for s in _SOURCES], out, options, fingerprint
+            tf, read, describe, [str(s.path) for s in sources], out, options, fingerprint
         )
     except IngestError as e:
         return TakeResult(tf.take_id, "failed", error=str(e))
@@ -87,11 +82,19 @@ def _run_take(tf: TakeFiles, out: Path, options: TakeOptions, fingerprint: str) 
     )
 
 
-def _fingerprint(tf: TakeFiles, options: TakeOptions) -> str:
+def _fingerprint(tf: TakeFiles, sources: list[Source], options: TakeOptions) -> str:
     h = hashlib.sha256(f"{options.key()};{tf.profile.name}".encode())
     for si, name in tf.members():
-        h.update(f"{name}\0{_SOURCES[si].digest_hint(name)}\n".encode())
+        h.update(f"{name}\0{sources[si].digest_hint(name)}\n".encode())
     return h.hexdigest()
+
+
+def _worker_sources(tf: TakeFiles, sources: list[Source]) -> list[Source]:
+    """Per source, what a worker needs to read this take's members."""
+    names: list[list[str]] = [[] for _ in sources]
+    for si, name in tf.members():
+        names[si].append(name)
+    return [s.for_members(n) for s, n in zip(sources, names)]
 
 
 def _done(tf: TakeFiles, out: Path, fingerprint: str) -> dict | None:
@@ -160,15 +163,15 @@ def ingest(
     strict: bool = False,
     jobs: int | None = None,
     on_progress: Callable[[str, int, int], None] | None = None,
+    mp_context: BaseContext | None = None,
 ) -> IngestResult:
     """Ingest ``paths`` into ``out``. ``name`` names the dataset (default: the profile's name).
 
     ``on_progress(kind, done, total)`` is called with kind ``"total"`` once, then ``"take"``.
+    ``mp_context`` starts the workers (default: the platform's start method).
     """
-    global _SOURCES
     out = Path(out)
     sources, profiles = resolve_sources(paths, source)
-    _SOURCES = sources
     names = [s.names() for s in sources]  # reads tar sources once, in the parent
     datasets = [name or p.name for p in profiles]
     layout: Layout = discover(names, profiles, datasets)
@@ -180,7 +183,7 @@ def ingest(
     results: dict[str, TakeResult] = {}
     todo: list[tuple[TakeFiles, str]] = []
     for tf in layout.takes.values():
-        fp = _fingerprint(tf, options)
+        fp = _fingerprint(tf, sources, options)
         rec = _done(tf, out, fp)
         if rec is not None:
             results[tf.take_id] = TakeResult(
@@ -194,17 +197,19 @@ def ingest(
     jobs = max(1, min(jobs or os.cpu_count() or 1, len(todo) or 1))
     if jobs == 1:
         for tf, fp in todo:
-            r = _run_take(tf, out, options, fp)
+            r = _run_take(tf, sources, out, options, fp)
             results[tf.take_id] = r
             if on_progress:
                 on_progress("take", len(results), total)
             if strict and r.status == "failed":
                 break
     else:
-        ctx = mp.get_context("fork")
-        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_reset_worker) as pool:
+        with ProcessPoolExecutor(jobs, mp_context=mp_context or mp.get_context()) as pool:
             pending: dict[Future, str] = {
-                pool.submit(_run_take, tf, out, options, fp): tf.take_id for tf, fp in todo
+                pool.submit(
+                    _run_take, tf, _worker_sources(tf, sources), out, options, fp
+                ): tf.take_id
+                for tf, fp in todo
             }
             stop = False
             while pending and not stop:
@@ -221,7 +226,7 @@ def ingest(
     ordered = [results[k] for k in layout.takes if k in results]
     write_manifest(
         out,
-        [r for r in ordered if r.status == "failed"],
+        {r.take_id: r.error for r in ordered if r.status == "failed"},
         cam_norm=[
             (sources[si].describe(n), loads(sources[si].read(n), sources[si].describe(n)))
             for si, n in layout.cam_norm

@@ -1,11 +1,16 @@
 """Sources: folders and release archives seen as one flat list of member files.
 
-A source is anything a ``bimacs ingest SOURCE`` argument names: an unpacked folder, a zip archive
-(the KIT release; read in place, members on demand), a tar archive (``.tar``, ``.tar.xz``,
-``.tar.gz``, ``.tar.bz2``: compressed tar has no random access, so it is read in one sequential
-pass and its JSON/CSV members are held in memory), or a single JSON file (``cam_norm``).
-Member names are POSIX paths relative to the source root. Sources are picklable: a worker process
-reopens the archive itself.
+A source is anything a ``bimacs ingest SOURCE`` argument names, one class per kind behind the
+:class:`Source` interface: an unpacked folder, a zip archive (the KIT release; read in place,
+members on demand), a tar archive (``.tar``, ``.tar.xz``, ``.tar.gz``, ``.tar.bz2``: compressed
+tar has no random access, so it is read in one sequential pass and its JSON/CSV members are held
+in memory), or a single JSON file (``cam_norm``). Member names are POSIX paths relative to the
+source root.
+
+Sources cross to worker processes by pickling (any start method): :meth:`Source.for_members`
+gives what a worker needs for some members, and a pickled source drops its caches and open
+handles, which the worker rebuilds on first use. A tar source's view carries the bytes of its
+members, so an archive is decompressed once, by the parent.
 """
 
 from __future__ import annotations
@@ -14,7 +19,8 @@ import gc
 import os
 import tarfile
 import zipfile
-from dataclasses import dataclass, field
+from abc import ABC, abstractmethod
+from collections.abc import Collection
 from pathlib import Path
 
 from bimacs_pipeline.errors import IngestError
@@ -23,23 +29,15 @@ _WANTED_SUFFIXES = (".json", ".csv")
 TAR_SUFFIXES = (".tar", ".tar.xz", ".txz", ".tar.gz", ".tgz", ".tar.bz2", ".tbz2")
 
 
-@dataclass
-class Source:
+class Source(ABC):
     """One ingest argument. Use :func:`open_source`."""
 
-    path: Path
-    kind: str  # "dir" | "zip" | "tar" | "file"
-    _names: list[str] | None = field(default=None, repr=False)
-    _blobs: dict[str, bytes] | None = field(default=None, repr=False)
-    _zip: zipfile.ZipFile | None = field(default=None, repr=False)
-    _tar_hints: dict[str, str] | None = field(default=None, repr=False)
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._names: list[str] | None = None
 
     def __getstate__(self) -> dict:
-        state = dict(self.__dict__)
-        state["_zip"] = None  # reopened lazily in the worker
-        if self.kind == "tar":
-            state["_blobs"] = None  # a pickled tar source carries no bytes (workers fork instead)
-        return state
+        return {**self.__dict__, "_names": None}
 
     def names(self) -> list[str]:
         """All member files (JSON and CSV only) as POSIX paths relative to the root."""
@@ -47,20 +45,93 @@ class Source:
             self._names = self._list()
         return self._names
 
+    def read(self, name: str) -> bytes:
+        """The bytes of one member."""
+        try:
+            return self._read(name)
+        except (OSError, KeyError, zipfile.BadZipFile) as e:
+            raise IngestError(f"{self.path}:{name}", f"cannot read member ({e})") from e
+
+    @abstractmethod
+    def digest_hint(self, name: str) -> str:
+        """A cheap fingerprint of a member that changes when its content does, without hashing
+        it: the zip CRC and size, the tar header (size, mtime, checksum), a file's size and
+        mtime."""
+
+    def describe(self, name: str) -> str:
+        """``archive.zip:member`` or the file path, for error messages."""
+        return f"{self.path}:{name}"
+
+    def top_folders(self) -> list[str]:
+        """The first path components (and the source's own name) for profile detection."""
+        tops = {n.split("/", 1)[0] for n in self.names()}
+        tops.add(self.path.name)
+        return sorted(tops)
+
+    def for_members(self, names: Collection[str]) -> Source:
+        """What a worker process needs to read ``names`` (pickled with its task)."""
+        return self
+
+    @abstractmethod
+    def _list(self) -> list[str]: ...
+
+    @abstractmethod
+    def _read(self, name: str) -> bytes: ...
+
+
+def _stat_hint(path: str | Path) -> str:
+    st = os.stat(path)
+    return f"stat:{st.st_size}:{st.st_mtime_ns}"
+
+
+class FolderSource(Source):
+    """An unpacked folder."""
+
     def _list(self) -> list[str]:
-        if self.kind == "dir":
-            out: list[str] = []
-            root = str(self.path)
-            for dirpath, _, files in os.walk(root):
-                rel = os.path.relpath(dirpath, root)
-                prefix = "" if rel == "." else rel.replace(os.sep, "/") + "/"
-                out.extend(prefix + f for f in files if f.endswith(_WANTED_SUFFIXES))
-            return out
-        if self.kind == "zip":
-            return [n for n in self._zipfile().namelist() if n.endswith(_WANTED_SUFFIXES)]
-        if self.kind == "tar":
-            return list(self._tar_blobs())
+        out: list[str] = []
+        root = str(self.path)
+        for dirpath, _, files in os.walk(root):
+            rel = os.path.relpath(dirpath, root)
+            prefix = "" if rel == "." else rel.replace(os.sep, "/") + "/"
+            out.extend(prefix + f for f in files if f.endswith(_WANTED_SUFFIXES))
+        return out
+
+    def _read(self, name: str) -> bytes:
+        with open(f"{self.path}/{name}", "rb") as f:
+            return f.read()
+
+    def digest_hint(self, name: str) -> str:
+        return _stat_hint(f"{self.path}/{name}")
+
+    def describe(self, name: str) -> str:
+        return str(self.path / name)
+
+
+class FileSource(Source):
+    """A single JSON file; its one member is its own name."""
+
+    def _list(self) -> list[str]:
         return [self.path.name]
+
+    def _read(self, name: str) -> bytes:
+        return self.path.read_bytes()
+
+    def digest_hint(self, name: str) -> str:
+        return _stat_hint(self.path)
+
+    def describe(self, name: str) -> str:
+        return str(self.path)
+
+
+class ZipSource(Source):
+    """A zip archive, read in place; the handle is opened on first use in each process."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path)
+        self._zip: zipfile.ZipFile | None = None
+
+    def __getstate__(self) -> dict:
+        return {**super().__getstate__(), "_zip": None}  # never share a handle and its offset
 
     def _zipfile(self) -> zipfile.ZipFile:
         if self._zip is None:
@@ -70,8 +141,28 @@ class Source:
                 raise IngestError(self.path, f"not a readable zip archive ({e})") from e
         return self._zip
 
-    def _tar_blobs(self) -> dict[str, bytes]:
-        if self._blobs is None:
+    def _list(self) -> list[str]:
+        return [n for n in self._zipfile().namelist() if n.endswith(_WANTED_SUFFIXES)]
+
+    def _read(self, name: str) -> bytes:
+        return self._zipfile().read(name)
+
+    def digest_hint(self, name: str) -> str:
+        info = self._zipfile().getinfo(name)
+        return f"crc32:{info.CRC:08x}:{info.file_size}"
+
+
+class TarSource(Source):
+    """A tar archive, read in one sequential pass; members (and header hints) held in memory."""
+
+    def __init__(
+        self, path: Path, members: tuple[dict[str, bytes], dict[str, str]] | None = None
+    ) -> None:
+        super().__init__(path)
+        self._members = members  # (bytes, digest hints) per member name
+
+    def _load(self) -> tuple[dict[str, bytes], dict[str, str]]:
+        if self._members is None:
             blobs: dict[str, bytes] = {}
             hints: dict[str, str] = {}
             gc_was = gc.isenabled()
@@ -93,52 +184,21 @@ class Source:
             finally:
                 if gc_was:
                     gc.enable()
-            self._blobs, self._tar_hints = blobs, hints
-        return self._blobs
+            self._members = blobs, hints
+        return self._members
 
-    def read(self, name: str) -> bytes:
-        """The bytes of one member."""
-        try:
-            if self.kind == "dir":
-                with open(f"{self.path}/{name}", "rb") as f:
-                    return f.read()
-            if self.kind == "zip":
-                return self._zipfile().read(name)
-            if self.kind == "tar":
-                return self._tar_blobs()[name]
-            return self.path.read_bytes()
-        except (OSError, KeyError, zipfile.BadZipFile) as e:
-            raise IngestError(f"{self.path}:{name}", f"cannot read member ({e})") from e
+    def _list(self) -> list[str]:
+        return list(self._load()[0])
+
+    def _read(self, name: str) -> bytes:
+        return self._load()[0][name]
 
     def digest_hint(self, name: str) -> str:
-        """A cheap fingerprint of a member that changes when its content does, without hashing it:
-        the zip CRC and size, the tar header (size, mtime, checksum), a file's size and mtime."""
-        if self.kind == "zip":
-            info = self._zipfile().getinfo(name)
-            return f"crc32:{info.CRC:08x}:{info.file_size}"
-        if self.kind == "tar":
-            self._tar_blobs()
-            assert self._tar_hints is not None
-            return self._tar_hints[name]
-        if self.kind == "dir":
-            st = os.stat(f"{self.path}/{name}")
-            return f"stat:{st.st_size}:{st.st_mtime_ns}"
-        st = self.path.stat()
-        return f"stat:{st.st_size}:{st.st_mtime_ns}"
+        return self._load()[1][name]
 
-    def top_folders(self) -> list[str]:
-        """The first path components (and the source's own name) for profile detection."""
-        tops = {n.split("/", 1)[0] for n in self.names()}
-        tops.add(self.path.name)
-        return sorted(tops)
-
-    def describe(self, name: str) -> str:
-        """``archive.zip:member`` or the file path, for error messages."""
-        if self.kind == "dir":
-            return str(self.path / name)
-        if self.kind == "file":
-            return str(self.path)
-        return f"{self.path}:{name}"
+    def for_members(self, names: Collection[str]) -> Source:
+        blobs, hints = self._load()
+        return TarSource(self.path, ({n: blobs[n] for n in names}, {n: hints[n] for n in names}))
 
 
 def open_source(path: str | Path) -> Source:
@@ -147,12 +207,12 @@ def open_source(path: str | Path) -> Source:
     if not p.exists():
         raise IngestError(p, "no such file or folder")
     if p.is_dir():
-        return Source(p, "dir")
+        return FolderSource(p)
     lower = p.name.lower()
     if lower.endswith(".zip"):
-        return Source(p, "zip")
+        return ZipSource(p)
     if lower.endswith(TAR_SUFFIXES):
-        return Source(p, "tar")
+        return TarSource(p)
     if lower.endswith(".json"):
-        return Source(p, "file")
+        return FileSource(p)
     raise IngestError(p, "unsupported source: expected a folder, .zip, .tar[.xz|.gz|.bz2] or .json")
