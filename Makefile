@@ -34,7 +34,7 @@ bench: install
 	$(PY) benchmarks/ingest.py
 
 schemas: install
-	$(PY) -m bimacs_pipeline.schema schemas
+	$(VENV)/bin/bimacs schemas schemas
 
 clean:
 	rm -rf $(DEMO) .pytest_cache

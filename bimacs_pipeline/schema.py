@@ -1,15 +1,14 @@
 """The canonical per-take tables, declared once as Arrow schemas.
 
-``schemas/*.json`` are generated from these (``python -m bimacs_pipeline.schema schemas``) and a
-test keeps them in sync. Coordinates are canonical metres (see
-:mod:`bimacs_pipeline.ingest.profiles`) except in ``detections``, which keeps the file's own unit
-and axes so that nothing read is lost.
+``schemas/*.json`` are generated from these (``bimacs schemas``, with the graph shard tables of
+:mod:`bimacs_pipeline.graphs.format`) and a test keeps them in sync. Coordinates are canonical
+metres (see :mod:`bimacs_pipeline.ingest.profiles`) except in ``detections``, which keeps the
+file's own unit and axes so that nothing read is lost.
 """
 
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import pyarrow as pa
@@ -131,6 +130,7 @@ def schema_json(schema: pa.Schema) -> dict:
 
 
 def write_schema_files(folder: Path) -> list[Path]:
+    """``schemas/ingest_<table>.schema.json`` for every ingest table."""
     folder.mkdir(parents=True, exist_ok=True)
     out = []
     for name, schema in TABLES.items():
@@ -138,11 +138,3 @@ def write_schema_files(folder: Path) -> list[Path]:
         p.write_text(json.dumps(schema_json(schema), indent=2) + "\n")
         out.append(p)
     return out
-
-
-if __name__ == "__main__":
-    from bimacs_pipeline.graphs.format import write_schema_files as write_graph_schemas
-
-    folder = Path(sys.argv[1] if len(sys.argv) > 1 else "schemas")
-    for p in [*write_schema_files(folder), *write_graph_schemas(folder)]:
-        print(p)

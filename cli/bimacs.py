@@ -225,6 +225,18 @@ def build_graphs_cmd(
     )
 
 
+@app.command()
+def schemas(
+    folder: Annotated[Path, typer.Argument(help="folder to write into")] = Path("schemas"),
+) -> None:
+    """Write the published JSON schemas of the ingest tables and the graph shard tables."""
+    from bimacs_pipeline.graphs.format import write_schema_files as write_graph_schemas
+    from bimacs_pipeline.schema import write_schema_files as write_ingest_schemas
+
+    for p in [*write_ingest_schemas(folder), *write_graph_schemas(folder)]:
+        console.print(str(p))
+
+
 def main() -> None:
     app()
 

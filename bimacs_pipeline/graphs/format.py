@@ -20,6 +20,8 @@ import orjson
 import pyarrow as pa
 
 from bimacs_pipeline.errors import FormatVersionError
+from bimacs_pipeline.io import atomic_write_bytes
+from bimacs_pipeline.schema import schema_json
 
 SHARD_FORMAT_VERSION = 1
 META_FILE = "shards.json"
@@ -84,8 +86,6 @@ class ShardMeta:
     formats: list[str] = field(default_factory=lambda: ["parquet", "hdf5"])
 
     def write(self, folder: Path) -> None:
-        from bimacs_pipeline.io import atomic_write_bytes
-
         atomic_write_bytes(
             folder / META_FILE, orjson.dumps(dataclasses.asdict(self), option=orjson.OPT_INDENT_2)
         )
@@ -111,8 +111,6 @@ class ShardMeta:
 
 def write_schema_files(folder: Path) -> list[Path]:
     """``schemas/graphs_<table>.schema.json`` for every shard table (with the table docs)."""
-    from bimacs_pipeline.schema import schema_json
-
     folder.mkdir(parents=True, exist_ok=True)
     out = []
     for name, schema in TABLES.items():

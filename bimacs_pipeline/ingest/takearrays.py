@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 
 from bimacs_pipeline.ingest.manifest import Manifest
 from bimacs_pipeline.relations import triples_to_masks
-from bimacs_pipeline.vocab import HANDS
+from bimacs_pipeline.vocab import HANDS, OBJECT_ID
 
 
 @dataclass
@@ -57,8 +57,6 @@ class TakeArrays:
 
     def hand_nodes(self) -> np.ndarray:
         """(2,) node index of the left and right hand (-1 when the take has none)."""
-        from bimacs_pipeline.vocab import OBJECT_ID
-
         out = np.full(2, -1)
         for h, hand in enumerate(HANDS):
             idx = np.flatnonzero(self.object_ids == OBJECT_ID[hand])
