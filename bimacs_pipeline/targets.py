@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bimacs_pipeline.ingest.takearrays import TakeArrays
+from bimacs_pipeline.runs import runs
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
 
 #: Actions whose labelled object is the one acted upon, not the tool in the hand.
@@ -64,12 +65,6 @@ def box_distances(boxes: np.ndarray) -> np.ndarray:
     return np.sqrt((np.maximum(gap, 0.0) ** 2).sum(-1))
 
 
-def segments(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(T,) labels -> (starts, ends) of its maximal constant runs, ends exclusive."""
-    starts = np.flatnonzero(np.r_[len(labels) > 0, labels[1:] != labels[:-1]])
-    return starts, np.r_[starts[1:], len(labels)]
-
-
 def _window_means(d: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Mean of (T, ...) ``d`` over frames [a_s, b_s) per window, ignoring NaN (inf if none)."""
     ok = np.isfinite(d)
@@ -96,7 +91,7 @@ def infer_targets(
     B, C = box_distances(boxes), np.linalg.norm(c[:, :, None] - c[:, None], axis=-1)  # (T, N, N)
     candidate = np.ones(N, dtype=bool)
     candidate[hands[hands >= 0]] = False
-    segs = [segments(take.action[:, h]) for h in range(2)]
+    segs = [runs(take.action[:, h])[:2] for h in range(2)]
     acts = [take.action[s0, h] for h, (s0, _) in enumerate(segs)]
     picks = [np.full(len(s0), -1) for s0, _ in segs]
     tools = [np.full(len(s0), -1) for s0, _ in segs]
@@ -165,8 +160,7 @@ def _agreement_counts(
     out = np.zeros((len(_ROWS), len(_COUNTS)), dtype=np.int64)
     for h in range(2):
         a, o, t = take.action[:, h], take.object_[:, h], take.target[:, h]
-        key = (a * 1000 + o + 1) * 1000 + t + 1  # one code per (action, object, instance)
-        for s, e in zip(*segments(key)):
+        for s, e in zip(*runs(np.stack([a, o, t], 1))[:2]):  # (action, object, instance) runs
             if a[s] <= _IDLE or o[s] < 0:
                 continue
             hit_o = int((inferred_object[s:e, h] == o[s]).sum())

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bimacs_pipeline.runs import runs
+
 
 @dataclass
 class Segments:
@@ -34,14 +36,7 @@ def segments(
     action: np.ndarray, object_: np.ndarray, target: np.ndarray
 ) -> tuple[Segments, np.ndarray]:
     """Segments of one hand from per-frame (T,) labels -> (table, per-frame segment index (T,))."""
-    T = len(action)
-    change = np.r_[
-        True,
-        (action[1:] != action[:-1]) | (target[1:] != target[:-1]) | (object_[1:] != object_[:-1]),
-    ]
-    start = np.flatnonzero(change)
-    end = np.r_[start[1:], T]
-    seg_of_frame = np.cumsum(change) - 1
+    start, end, seg_of_frame = runs(np.stack([action, object_, target], 1))  # (S,), (S,), (T,)
     table = Segments(start, end, action[start], object_[start], target[start])
     return table, seg_of_frame
 
@@ -53,10 +48,7 @@ def future_pairs(table: Segments) -> tuple[np.ndarray, np.ndarray]:
     segments are grouped into runs of equal pairs and each segment points at the next run.
     """
     S = len(table.start)
-    pair = table.action * 1000 + table.object_  # (S,) one code per (action, object)
-    new_run = np.r_[True, pair[1:] != pair[:-1]]  # (S,)
-    run_id = np.cumsum(new_run) - 1  # (S,)
-    run_first = np.flatnonzero(new_run)  # (R,) first segment of each run
+    run_first, _, run_id = runs(np.stack([table.action, table.object_], 1))  # (R,), _, (S,)
     nxt = np.where(
         run_id + 1 < len(run_first),
         run_first[np.minimum(run_id + 1, len(run_first) - 1)],

@@ -22,6 +22,7 @@ import pyarrow as pa
 from bimacs_pipeline.errors import IngestError
 from bimacs_pipeline.ingest.parse import RawDetections, RawRelations
 from bimacs_pipeline.ingest.profiles import SourceProfile
+from bimacs_pipeline.runs import runs
 from bimacs_pipeline.schema import (
     DETECTIONS,
     MISSING_NON_FINITE,
@@ -102,10 +103,8 @@ def canonicalise(
     cell = raw.frame.astype(np.int64) * N + det_inst  # (E,)
     entries = np.bincount(cell, minlength=T * N)  # (T*N,)
     order = np.argsort(cell, kind="stable")  # file order within a cell
-    sorted_cell = cell[order]
-    first = np.r_[True, sorted_cell[1:] != sorted_cell[:-1]]
-    last = np.r_[sorted_cell[1:] != sorted_cell[:-1], True]
-    pick = order[last if duplicates in ("last", "mean") else first]  # one entry per used cell
+    first, end, _ = runs(cell[order])  # the entries of each used cell, in file order
+    pick = order[end - 1 if duplicates in ("last", "mean") else first]  # one entry per used cell
     used = cell[pick]
     box = np.full((T * N, 6), np.nan)
     past = np.full((T * N, 6), np.nan)
