@@ -30,8 +30,13 @@ import sys
 from dataclasses import dataclass
 
 import numpy as np
+import orjson
+from rich.console import Console
+from rich.table import Table
 
-from bimacs_pipeline.ingest.takearrays import TakeArrays
+from bimacs_pipeline.config_io import from_dict
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.takearrays import TakeArrays, load_take
 from bimacs_pipeline.runs import runs
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
 
@@ -225,20 +230,11 @@ def apply_inferred_targets(take: TakeArrays, cfg: TargetConfig = TargetConfig())
 def main(argv: list[str]) -> None:
     """``DATASET_DIR [field=value ...]``: print the agreement table with rich.
 
-    The ``field=value`` pairs override :class:`TargetConfig` fields (``chain=false``).
+    Each ``field=value`` overrides a :class:`TargetConfig` field, the value in JSON
+    (``chain=false``, ``centre_weight=0``, ``tool_actions='["stir","cut"]'``).
     """
-    from rich.console import Console
-    from rich.table import Table
-
-    from bimacs_pipeline.ingest.manifest import read_manifest
-    from bimacs_pipeline.ingest.takearrays import load_take
-
-    overrides: dict[str, object] = {}
-    parse = {bool: lambda v: v.lower() in ("1", "true"), tuple: lambda v: tuple(v.split(","))}
-    for key, value in (arg.split("=", 1) for arg in argv[1:]):
-        kind = type(getattr(TargetConfig(), key))
-        overrides[key] = parse.get(kind, kind)(value)
-    cfg = TargetConfig(**overrides)  # type: ignore[arg-type]
+    pairs = dict(arg.split("=", 1) for arg in argv[1:])
+    cfg = from_dict(TargetConfig, {k: orjson.loads(v) for k, v in pairs.items()})
     m = read_manifest(argv[0])
     result = pooled_agreement([load_take(m, t) for t in m.takes], cfg)
     table = Table(title=f"target agreement: {len(m.takes)} takes of {argv[0]}")
