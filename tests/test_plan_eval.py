@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
 from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.synth import SynthConfig, generate
-from cli.taskgraph import app
+from bimacs_taskgraph_cli.taskgraph import app
 from taskgraph_models.data import loso_takes
 from taskgraph_models.planning.evaluate import build_library, plan_eval
 from taskgraph_models.planning.library import ProMPLibrary

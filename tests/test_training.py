@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
 from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.synth import SynthConfig, generate
-from cli.taskgraph import app
+from bimacs_taskgraph_cli.taskgraph import app
 from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.models import MODELS, build_model
 from taskgraph_models.training.checkpoint import CheckpointError, load_checkpoint
