@@ -1,7 +1,14 @@
-"""``bimacs``: the dataset pipeline's command line."""
+"""``bimacs``: the dataset pipeline's command line.
+
+Fixed choices are :class:`~enum.StrEnum` options (typer lists and checks them). They repeat the
+pipeline's own declarations (the source profiles, ``DuplicatePolicy``, ``SynthConfig.format``,
+``GraphConfig.relations``) because importing those at start-up would cost a second on every
+command; a test keeps each equal to its declaration.
+"""
 
 from __future__ import annotations
 
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -20,13 +27,19 @@ app = typer.Typer(
 console = Console(stderr=True)
 
 
+Profile = StrEnum("Profile", ["auto", "kit", "zed", "optitrack"])
+Duplicates = StrEnum("Duplicates", ["last", "first", "mean"])
+ReleaseFormat = StrEnum("ReleaseFormat", ["zip", "dir"])
+Relations = StrEnum("Relations", ["files", "recompute"])
+
+
 @app.command()
 def ingest(
     sources: Annotated[list[Path], typer.Argument(help="folders, release zips, .tar.xz archives")],
     out: Annotated[Path, typer.Option("--out", "-o", help="dataset folder to write")],
-    source: Annotated[str, typer.Option(help="source profile: kit|zed|optitrack|auto")] = "auto",
+    source: Annotated[Profile, typer.Option(help="source profile")] = Profile.auto,
     name: Annotated[str | None, typer.Option(help="dataset name (default: the profile)")] = None,
-    duplicates: Annotated[str, typer.Option(help="duplicate entries: last|first|mean")] = "last",
+    duplicates: Annotated[Duplicates, typer.Option(help="duplicate entries")] = Duplicates.last,
     strict: Annotated[bool, typer.Option(help="stop at the first bad take")] = False,
     allow_missing_labels: Annotated[
         bool, typer.Option(help="ingest takes without ground truth")
@@ -37,8 +50,6 @@ def ingest(
     from bimacs_pipeline.ingest.run import ingest as run
     from bimacs_pipeline.ingest.take import TakeOptions
 
-    if duplicates not in ("last", "first", "mean"):
-        raise typer.BadParameter("--duplicates must be last, first or mean")
     with Progress(
         TextColumn("[bold]ingest"),
         BarColumn(),
@@ -56,10 +67,10 @@ def ingest(
             result = run(
                 sources,
                 out,
-                source=source,
+                source=source.value,
                 name=name,
                 options=TakeOptions(
-                    duplicates=duplicates,  # type: ignore[arg-type]
+                    duplicates=duplicates.value,  # type: ignore[arg-type]
                     allow_missing_labels=allow_missing_labels,
                 ),
                 strict=strict,
@@ -105,7 +116,9 @@ def synth(
         str, typer.Option(help="comma-separated tasks (full or short names)")
     ] = "cooking,clear_up",
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
-    fmt: Annotated[str, typer.Option("--format", help="zip (the KIT release) or dir")] = "zip",
+    fmt: Annotated[
+        ReleaseFormat, typer.Option("--format", help="zip (the KIT release) or dir")
+    ] = ReleaseFormat.zip,
     object_labels: Annotated[
         bool, typer.Option(help="also write object-labelled ground truth")
     ] = True,
@@ -120,7 +133,7 @@ def synth(
             subjects=subjects,
             takes=takes,
             seed=seed,
-            format=fmt,  # type: ignore[arg-type]
+            format=fmt.value,  # type: ignore[arg-type]
             object_labels=object_labels,
         )
     except KeyError as e:
@@ -143,7 +156,9 @@ def build_graphs_cmd(
     n_past: Annotated[int | None, typer.Option(help="history action-object pairs")] = None,
     mirror: Annotated[bool | None, typer.Option(help="add mirrored copies")] = None,
     speeds: Annotated[str | None, typer.Option(help="speed factors, e.g. 0.8,1.25")] = None,
-    relations: Annotated[str | None, typer.Option(help="files|recompute")] = None,
+    relations: Annotated[
+        Relations | None, typer.Option(help="relations read from the files or recomputed")
+    ] = None,
     formats: Annotated[str, typer.Option(help="parquet,hdf5")] = "parquet,hdf5",
     force: Annotated[bool, typer.Option(help="rebuild even when up to date")] = False,
 ) -> None:
@@ -161,7 +176,7 @@ def build_graphs_cmd(
         ("P", P),
         ("n_past", n_past),
         ("mirror", mirror),
-        ("relations", relations),
+        ("relations", relations and relations.value),
     ):
         if val is not None:
             d[key] = val
