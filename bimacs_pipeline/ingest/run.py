@@ -1,10 +1,10 @@
 """``bimacs ingest``: sources -> canonical per-take tables and a dataset manifest.
 
 Takes are independent: each is ingested in a worker process, written atomically, and reported.
-Workers need nothing but their task's arguments: the take's files, and per source what
-:meth:`~bimacs_pipeline.ingest.sources.Source.for_members` gives for the take's members (a tar
-source read once by the parent sends the bytes of those members only), so any start method
-works (``mp_context``, e.g. ``multiprocessing.get_context("spawn")``). A bad take is recorded and
+A worker gets its sources once, as arguments (so a zip's directory is read once per worker),
+then takes from a queue, each with the bytes of its members that the parent holds in memory
+(those of tar sources, read once by the parent). Nothing is inherited, so any start method works
+(``mp_context``, e.g. ``multiprocessing.get_context("spawn")``). A bad take is recorded and
 skipped; ``strict`` stops at the first. A rerun compares each take's input fingerprint (zip
 CRCs, file sizes and mtimes, or the header of a tar member) and options with its ``take.json``
 and skips the take when both are unchanged.
@@ -16,11 +16,15 @@ import hashlib
 import multiprocessing as mp
 import os
 import traceback
-from collections.abc import Callable, Iterable
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import closing, suppress
 from dataclasses import dataclass, field
+from itertools import islice
 from multiprocessing.context import BaseContext
+from multiprocessing.process import BaseProcess
+from multiprocessing.queues import Queue
 from pathlib import Path
+from queue import Empty
 
 import orjson
 
@@ -56,10 +60,15 @@ class IngestResult:
 
 
 def _run_take(
-    tf: TakeFiles, sources: list[Source], out: Path, options: TakeOptions, fingerprint: str
+    tf: TakeFiles,
+    sources: list[Source],
+    held: dict[Member, bytes],
+    out: Path,
+    options: TakeOptions,
+    fingerprint: str,
 ) -> TakeResult:
     def read(m: Member) -> bytes:
-        return sources[m[0]].read(m[1])
+        return held[m] if m in held else sources[m[0]].read(m[1])
 
     def describe(m: Member) -> str:
         return sources[m[0]].describe(m[1])
@@ -82,19 +91,67 @@ def _run_take(
     )
 
 
+def _worker(
+    sources: list[Source], out: Path, options: TakeOptions, tasks: Queue, done: Queue
+) -> None:
+    """One worker process: ingest (take, fingerprint, held bytes) tasks until a None."""
+    for tf, fp, held in iter(tasks.get, None):
+        done.put(_run_take(tf, sources, held, out, options, fp))
+
+
+def _held(tf: TakeFiles, sources: list[Source]) -> dict[Member, bytes]:
+    return {m: b for m in tf.members() if (b := sources[m[0]].held(m[1])) is not None}
+
+
+def _next_result(done: Queue, workers: list[BaseProcess]) -> TakeResult:
+    while True:
+        with suppress(Empty):
+            return done.get(timeout=1.0)
+        if any(w.exitcode for w in workers):  # killed (out of memory?) or crashed
+            raise BimacsError("an ingest worker process died")
+
+
+def _take_results(
+    todo: list[tuple[TakeFiles, str]],
+    sources: list[Source],
+    out: Path,
+    options: TakeOptions,
+    jobs: int,
+    ctx: BaseContext,
+) -> Iterator[TakeResult]:
+    """The takes' results as they finish: here (``jobs == 1``) or in ``jobs`` workers, at most
+    one task queued ahead per worker; closing the iterator lets the running takes finish."""
+    if jobs == 1:
+        yield from (_run_take(tf, sources, {}, out, options, fp) for tf, fp in todo)
+        return
+    tasks, done = ctx.Queue(), ctx.Queue()
+    own = [s.for_worker() for s in sources]
+    workers = [ctx.Process(target=_worker, args=(own, out, options, tasks, done), daemon=True)
+               for _ in range(jobs)]  # fmt: skip
+    for w in workers:
+        w.start()
+    waiting = iter(todo)
+    try:
+        for tf, fp in islice(waiting, 2 * jobs):
+            tasks.put((tf, fp, _held(tf, sources)))
+        for _ in todo:
+            r = _next_result(done, workers)
+            for tf, fp in islice(waiting, 1):
+                tasks.put((tf, fp, _held(tf, sources)))
+            yield r
+    finally:
+        for _ in workers:
+            tasks.put(None)
+        while any(w.is_alive() for w in workers):  # drain, so no worker blocks on a full pipe
+            with suppress(Empty):
+                done.get(timeout=0.1)
+
+
 def _fingerprint(tf: TakeFiles, sources: list[Source], options: TakeOptions) -> str:
     h = hashlib.sha256(f"{options.key()};{tf.profile.name}".encode())
     for si, name in tf.members():
         h.update(f"{name}\0{sources[si].digest_hint(name)}\n".encode())
     return h.hexdigest()
-
-
-def _worker_sources(tf: TakeFiles, sources: list[Source]) -> list[Source]:
-    """Per source, what a worker needs to read this take's members."""
-    names: list[list[str]] = [[] for _ in sources]
-    for si, name in tf.members():
-        names[si].append(name)
-    return [s.for_members(n) for s, n in zip(sources, names)]
 
 
 def _done(tf: TakeFiles, out: Path, fingerprint: str) -> dict | None:
@@ -195,34 +252,14 @@ def ingest(
     if on_progress:
         on_progress("total", len(results), total)
     jobs = max(1, min(jobs or os.cpu_count() or 1, len(todo) or 1))
-    if jobs == 1:
-        for tf, fp in todo:
-            r = _run_take(tf, sources, out, options, fp)
-            results[tf.take_id] = r
+    finished = _take_results(todo, sources, out, options, jobs, mp_context or mp.get_context())
+    with closing(finished):
+        for r in finished:
+            results[r.take_id] = r
             if on_progress:
                 on_progress("take", len(results), total)
             if strict and r.status == "failed":
                 break
-    else:
-        with ProcessPoolExecutor(jobs, mp_context=mp_context or mp.get_context()) as pool:
-            pending: dict[Future, str] = {
-                pool.submit(
-                    _run_take, tf, _worker_sources(tf, sources), out, options, fp
-                ): tf.take_id
-                for tf, fp in todo
-            }
-            stop = False
-            while pending and not stop:
-                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    r = fut.result()
-                    results[pending.pop(fut)] = r
-                    if on_progress:
-                        on_progress("take", len(results), total)
-                    if strict and r.status == "failed":
-                        stop = True
-            for fut in pending:
-                fut.cancel()
     ordered = [results[k] for k in layout.takes if k in results]
     write_manifest(
         out,

@@ -7,20 +7,21 @@ tar has no random access, so it is read in one sequential pass and its JSON/CSV 
 in memory), or a single JSON file (``cam_norm``). Member names are POSIX paths relative to the
 source root.
 
-Sources cross to worker processes by pickling (any start method): :meth:`Source.for_members`
-gives what a worker needs for some members, and a pickled source drops its caches and open
-handles, which the worker rebuilds on first use. A tar source's view carries the bytes of its
-members, so an archive is decompressed once, by the parent.
+A worker process starts from :meth:`Source.for_worker`, a copy without caches, open handles or
+member bytes (what pickling keeps too), and reopens what it needs on first use: nothing is
+shared with the parent, whatever the start method. The bytes a tar source holds in memory
+(:meth:`Source.held`) travel with each take's task instead, so an archive is decompressed once,
+by the parent.
 """
 
 from __future__ import annotations
 
+import copy
 import gc
 import os
 import tarfile
 import zipfile
 from abc import ABC, abstractmethod
-from collections.abc import Collection
 from pathlib import Path
 
 from bimacs_pipeline.errors import IngestError
@@ -68,9 +69,13 @@ class Source(ABC):
         tops.add(self.path.name)
         return sorted(tops)
 
-    def for_members(self, names: Collection[str]) -> Source:
-        """What a worker process needs to read ``names`` (pickled with its task)."""
-        return self
+    def held(self, name: str) -> bytes | None:
+        """The member's bytes where this source holds them in memory (tar), else None."""
+        return None
+
+    def for_worker(self) -> Source:
+        """A copy for a worker process: without caches, open handles or member bytes."""
+        return copy.copy(self)  # the state of __getstate__
 
     @abstractmethod
     def _list(self) -> list[str]: ...
@@ -155,11 +160,12 @@ class ZipSource(Source):
 class TarSource(Source):
     """A tar archive, read in one sequential pass; members (and header hints) held in memory."""
 
-    def __init__(
-        self, path: Path, members: tuple[dict[str, bytes], dict[str, str]] | None = None
-    ) -> None:
+    def __init__(self, path: Path) -> None:
         super().__init__(path)
-        self._members = members  # (bytes, digest hints) per member name
+        self._members: tuple[dict[str, bytes], dict[str, str]] | None = None  # bytes, hints
+
+    def __getstate__(self) -> dict:
+        return {**super().__getstate__(), "_members": None}  # bytes travel with the tasks
 
     def _load(self) -> tuple[dict[str, bytes], dict[str, str]]:
         if self._members is None:
@@ -196,9 +202,8 @@ class TarSource(Source):
     def digest_hint(self, name: str) -> str:
         return self._load()[1][name]
 
-    def for_members(self, names: Collection[str]) -> Source:
-        blobs, hints = self._load()
-        return TarSource(self.path, ({n: blobs[n] for n in names}, {n: hints[n] for n in names}))
+    def held(self, name: str) -> bytes | None:
+        return self._load()[0][name]
 
 
 def open_source(path: str | Path) -> Source:
