@@ -29,12 +29,13 @@ test: install
 
 lint: install
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 
 bench: install
 	$(PY) benchmarks/ingest.py
 
 schemas: install
-	$(PY) -m bimacs_pipeline.schema schemas
+	$(VENV)/bin/bimacs schemas schemas
 
 clean:
 	rm -rf $(DEMO) .pytest_cache

@@ -30,8 +30,14 @@ import sys
 from dataclasses import dataclass
 
 import numpy as np
+import orjson
+from rich.console import Console
+from rich.table import Table
 
-from bimacs_pipeline.takearrays import TakeArrays
+from bimacs_pipeline.config_io import from_dict
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.takearrays import TakeArrays, load_take
+from bimacs_pipeline.runs import runs
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
 
 #: Actions whose labelled object is the one acted upon, not the tool in the hand.
@@ -64,12 +70,6 @@ def box_distances(boxes: np.ndarray) -> np.ndarray:
     return np.sqrt((np.maximum(gap, 0.0) ** 2).sum(-1))
 
 
-def segments(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(T,) labels -> (starts, ends) of its maximal constant runs, ends exclusive."""
-    starts = np.flatnonzero(np.r_[len(labels) > 0, labels[1:] != labels[:-1]])
-    return starts, np.r_[starts[1:], len(labels)]
-
-
 def _window_means(d: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Mean of (T, ...) ``d`` over frames [a_s, b_s) per window, ignoring NaN (inf if none)."""
     ok = np.isfinite(d)
@@ -96,7 +96,7 @@ def infer_targets(
     B, C = box_distances(boxes), np.linalg.norm(c[:, :, None] - c[:, None], axis=-1)  # (T, N, N)
     candidate = np.ones(N, dtype=bool)
     candidate[hands[hands >= 0]] = False
-    segs = [segments(take.action[:, h]) for h in range(2)]
+    segs = [runs(take.action[:, h])[:2] for h in range(2)]
     acts = [take.action[s0, h] for h, (s0, _) in enumerate(segs)]
     picks = [np.full(len(s0), -1) for s0, _ in segs]
     tools = [np.full(len(s0), -1) for s0, _ in segs]
@@ -165,8 +165,7 @@ def _agreement_counts(
     out = np.zeros((len(_ROWS), len(_COUNTS)), dtype=np.int64)
     for h in range(2):
         a, o, t = take.action[:, h], take.object_[:, h], take.target[:, h]
-        key = (a * 1000 + o + 1) * 1000 + t + 1  # one code per (action, object, instance)
-        for s, e in zip(*segments(key)):
+        for s, e in zip(*runs(np.stack([a, o, t], 1))[:2]):  # (action, object, instance) runs
             if a[s] <= _IDLE or o[s] < 0:
                 continue
             hit_o = int((inferred_object[s:e, h] == o[s]).sum())
@@ -231,20 +230,11 @@ def apply_inferred_targets(take: TakeArrays, cfg: TargetConfig = TargetConfig())
 def main(argv: list[str]) -> None:
     """``DATASET_DIR [field=value ...]``: print the agreement table with rich.
 
-    The ``field=value`` pairs override :class:`TargetConfig` fields (``chain=false``).
+    Each ``field=value`` overrides a :class:`TargetConfig` field, the value in JSON
+    (``chain=false``, ``centre_weight=0``, ``tool_actions='["stir","cut"]'``).
     """
-    from rich.console import Console
-    from rich.table import Table
-
-    from bimacs_pipeline.manifest import read_manifest
-    from bimacs_pipeline.takearrays import load_take
-
-    overrides: dict[str, object] = {}
-    parse = {bool: lambda v: v.lower() in ("1", "true"), tuple: lambda v: tuple(v.split(","))}
-    for key, value in (arg.split("=", 1) for arg in argv[1:]):
-        kind = type(getattr(TargetConfig(), key))
-        overrides[key] = parse.get(kind, kind)(value)
-    cfg = TargetConfig(**overrides)  # type: ignore[arg-type]
+    pairs = dict(arg.split("=", 1) for arg in argv[1:])
+    cfg = from_dict(TargetConfig, {k: orjson.loads(v) for k, v in pairs.items()})
     m = read_manifest(argv[0])
     result = pooled_agreement([load_take(m, t) for t in m.takes], cfg)
     table = Table(title=f"target agreement: {len(m.takes)} takes of {argv[0]}")

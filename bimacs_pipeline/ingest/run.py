@@ -1,10 +1,13 @@
 """``bimacs ingest``: sources -> canonical per-take tables and a dataset manifest.
 
-Takes are independent: each is ingested in a worker process (``fork``, so the bytes of a tar
-source read once by the parent are shared, not pickled), written atomically, and reported. A
-bad take is recorded and skipped; ``strict`` stops at the first. A rerun compares each take's
-input fingerprint (zip CRCs, file sizes and mtimes, or the bytes of a tar member) and options
-with its ``take.json`` and skips the take when both are unchanged.
+Takes are independent: each is ingested in a worker process, written atomically, and reported.
+A worker gets its sources once, as arguments (so a zip's directory is read once per worker),
+then takes from a queue, each with the bytes of its members that the parent holds in memory
+(those of tar sources, read once by the parent). Nothing is inherited, so any start method works
+(``mp_context``, e.g. ``multiprocessing.get_context("spawn")``). A bad take is recorded and
+skipped; ``strict`` stops at the first. A rerun compares each take's input fingerprint (zip
+CRCs, file sizes and mtimes, or the header of a tar member) and options with its ``take.json``
+and skips the take when both are unchanged.
 """
 
 from __future__ import annotations
@@ -13,20 +16,25 @@ import hashlib
 import multiprocessing as mp
 import os
 import traceback
-from collections.abc import Callable, Iterable
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import closing, suppress
 from dataclasses import dataclass, field
+from itertools import islice
+from multiprocessing.context import BaseContext
+from multiprocessing.process import BaseProcess
+from multiprocessing.queues import Queue
 from pathlib import Path
+from queue import Empty
 
 import orjson
 
 from bimacs_pipeline.errors import BimacsError, IngestError
-from bimacs_pipeline.layout import Layout, Member, TakeFiles, discover
-from bimacs_pipeline.manifest import write_manifest
-from bimacs_pipeline.parse import loads
-from bimacs_pipeline.profiles import PROFILES, SourceProfile, detect_profile
-from bimacs_pipeline.sources import TAR_SUFFIXES, Source, open_source
-from bimacs_pipeline.take import TakeOptions, ingest_take, take_dir
+from bimacs_pipeline.ingest.layout import Layout, Member, TakeFiles, discover
+from bimacs_pipeline.ingest.manifest import write_manifest
+from bimacs_pipeline.ingest.parse import loads
+from bimacs_pipeline.ingest.profiles import PROFILES, SourceProfile, detect_profile
+from bimacs_pipeline.ingest.sources import TAR_SUFFIXES, Source, open_source
+from bimacs_pipeline.ingest.take import TakeOptions, ingest_take, take_dir
 
 
 @dataclass
@@ -51,27 +59,23 @@ class IngestResult:
         return [r for r in self.results if r.status == "failed"]
 
 
-# the sources of the running ingest; set before the worker pool forks
-_SOURCES: list[Source] = []
+def _run_take(
+    tf: TakeFiles,
+    sources: list[Source],
+    held: dict[Member, bytes],
+    out: Path,
+    options: TakeOptions,
+    fingerprint: str,
+) -> TakeResult:
+    def read(m: Member) -> bytes:
+        return held[m] if m in held else sources[m[0]].read(m[1])
 
+    def describe(m: Member) -> str:
+        return sources[m[0]].describe(m[1])
 
-def _reset_worker() -> None:
-    for s in _SOURCES:
-        s._zip = None  # never share a zip file handle (and its offset) across processes
-
-
-def _read(m: Member) -> bytes:
-    return _SOURCES[m[0]].read(m[1])
-
-
-def _describe(m: Member) -> str:
-    return _SOURCES[m[0]].describe(m[1])
-
-
-def _run_take(tf: TakeFiles, out: Path, options: TakeOptions, fingerprint: str) -> TakeResult:
     try:
         rec = ingest_take(
-            tf, _read, _describe, [str(s.path) for s in _SOURCES], out, options, fingerprint
+            tf, read, describe, [str(s.path) for s in sources], out, options, fingerprint
         )
     except IngestError as e:
         return TakeResult(tf.take_id, "failed", error=str(e))
@@ -87,10 +91,66 @@ def _run_take(tf: TakeFiles, out: Path, options: TakeOptions, fingerprint: str) 
     )
 
 
-def _fingerprint(tf: TakeFiles, options: TakeOptions) -> str:
+def _worker(
+    sources: list[Source], out: Path, options: TakeOptions, tasks: Queue, done: Queue
+) -> None:
+    """One worker process: ingest (take, fingerprint, held bytes) tasks until a None."""
+    for tf, fp, held in iter(tasks.get, None):
+        done.put(_run_take(tf, sources, held, out, options, fp))
+
+
+def _held(tf: TakeFiles, sources: list[Source]) -> dict[Member, bytes]:
+    return {m: b for m in tf.members() if (b := sources[m[0]].held(m[1])) is not None}
+
+
+def _next_result(done: Queue, workers: list[BaseProcess]) -> TakeResult:
+    while True:
+        with suppress(Empty):
+            return done.get(timeout=1.0)
+        if any(w.exitcode for w in workers):  # killed (out of memory?) or crashed
+            raise BimacsError("an ingest worker process died")
+
+
+def _take_results(
+    todo: list[tuple[TakeFiles, str]],
+    sources: list[Source],
+    out: Path,
+    options: TakeOptions,
+    jobs: int,
+    ctx: BaseContext,
+) -> Iterator[TakeResult]:
+    """The takes' results as they finish: here (``jobs == 1``) or in ``jobs`` workers, at most
+    one task queued ahead per worker; closing the iterator lets the running takes finish."""
+    if jobs == 1:
+        yield from (_run_take(tf, sources, {}, out, options, fp) for tf, fp in todo)
+        return
+    tasks, done = ctx.Queue(), ctx.Queue()
+    own = [s.for_worker() for s in sources]
+    workers = [ctx.Process(target=_worker, args=(own, out, options, tasks, done), daemon=True)
+               for _ in range(jobs)]  # fmt: skip
+    for w in workers:
+        w.start()
+    waiting = iter(todo)
+    try:
+        for tf, fp in islice(waiting, 2 * jobs):
+            tasks.put((tf, fp, _held(tf, sources)))
+        for _ in todo:
+            r = _next_result(done, workers)
+            for tf, fp in islice(waiting, 1):
+                tasks.put((tf, fp, _held(tf, sources)))
+            yield r
+    finally:
+        for _ in workers:
+            tasks.put(None)
+        while any(w.is_alive() for w in workers):  # drain, so no worker blocks on a full pipe
+            with suppress(Empty):
+                done.get(timeout=0.1)
+
+
+def _fingerprint(tf: TakeFiles, sources: list[Source], options: TakeOptions) -> str:
     h = hashlib.sha256(f"{options.key()};{tf.profile.name}".encode())
     for si, name in tf.members():
-        h.update(f"{name}\0{_SOURCES[si].digest_hint(name)}\n".encode())
+        h.update(f"{name}\0{sources[si].digest_hint(name)}\n".encode())
     return h.hexdigest()
 
 
@@ -160,15 +220,15 @@ def ingest(
     strict: bool = False,
     jobs: int | None = None,
     on_progress: Callable[[str, int, int], None] | None = None,
+    mp_context: BaseContext | None = None,
 ) -> IngestResult:
     """Ingest ``paths`` into ``out``. ``name`` names the dataset (default: the profile's name).
 
     ``on_progress(kind, done, total)`` is called with kind ``"total"`` once, then ``"take"``.
+    ``mp_context`` starts the workers (default: the platform's start method).
     """
-    global _SOURCES
     out = Path(out)
     sources, profiles = resolve_sources(paths, source)
-    _SOURCES = sources
     names = [s.names() for s in sources]  # reads tar sources once, in the parent
     datasets = [name or p.name for p in profiles]
     layout: Layout = discover(names, profiles, datasets)
@@ -180,7 +240,7 @@ def ingest(
     results: dict[str, TakeResult] = {}
     todo: list[tuple[TakeFiles, str]] = []
     for tf in layout.takes.values():
-        fp = _fingerprint(tf, options)
+        fp = _fingerprint(tf, sources, options)
         rec = _done(tf, out, fp)
         if rec is not None:
             results[tf.take_id] = TakeResult(
@@ -192,36 +252,18 @@ def ingest(
     if on_progress:
         on_progress("total", len(results), total)
     jobs = max(1, min(jobs or os.cpu_count() or 1, len(todo) or 1))
-    if jobs == 1:
-        for tf, fp in todo:
-            r = _run_take(tf, out, options, fp)
-            results[tf.take_id] = r
+    finished = _take_results(todo, sources, out, options, jobs, mp_context or mp.get_context())
+    with closing(finished):
+        for r in finished:
+            results[r.take_id] = r
             if on_progress:
                 on_progress("take", len(results), total)
             if strict and r.status == "failed":
                 break
-    else:
-        ctx = mp.get_context("fork")
-        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_reset_worker) as pool:
-            pending: dict[Future, str] = {
-                pool.submit(_run_take, tf, out, options, fp): tf.take_id for tf, fp in todo
-            }
-            stop = False
-            while pending and not stop:
-                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    r = fut.result()
-                    results[pending.pop(fut)] = r
-                    if on_progress:
-                        on_progress("take", len(results), total)
-                    if strict and r.status == "failed":
-                        stop = True
-            for fut in pending:
-                fut.cancel()
     ordered = [results[k] for k in layout.takes if k in results]
     write_manifest(
         out,
-        [r for r in ordered if r.status == "failed"],
+        {r.take_id: r.error for r in ordered if r.status == "failed"},
         cam_norm=[
             (sources[si].describe(n), loads(sources[si].read(n), sources[si].describe(n)))
             for si, n in layout.cam_norm
