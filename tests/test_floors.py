@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -86,7 +87,7 @@ def test_balanced_accuracy_is_the_mean_recall():
 
 def test_validation_split_holds_out_a_person_never_the_test_one(real_store):
     st = real_store
-    tr, te = loso_takes(st, "zed/subject_3")
+    tr, _te = loso_takes(st, "zed/subject_3")
     takes = st.meta.takes
     fit, val, how = validation_takes(st, tr, "auto")  # three training subjects: nested LOSO
     assert "subject" in how
@@ -108,7 +109,7 @@ def test_lr_schedule_warms_up_then_decays_to_the_floor():
     total = 100
     f = [lr_factor(s, total, "cosine", 0.1, 0.05) for s in range(total)]
     assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
-    assert all(a >= b for a, b in zip(f[9:], f[10:]))  # non-increasing after warm-up
+    assert all(a >= b for a, b in itertools.pairwise(f))  # non-increasing after warm-up
     assert f[-1] == pytest.approx(0.05, abs=1e-3)
     assert lr_factor(50, total, "constant", 0.0) == 1.0
     with pytest.raises(ValueError, match="unknown schedule"):

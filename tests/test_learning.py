@@ -10,7 +10,7 @@ from __future__ import annotations
 import pytest
 
 from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
-from bimacs_pipeline.ingest import ingest
+from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.synth import SynthConfig, generate
 from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.training.floors import floor_metrics
