@@ -16,7 +16,7 @@ from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.training.floors import floor_metrics
 from taskgraph_models.training.trainer import TrainConfig, train_run
 
-EPOCHS = 3
+EPOCHS, STEPS = 3, 40  # 120 optimizer steps
 SMALL = {"d_mp": 32, "decoder": {"d_ff": 32, "mlp_hidden": 32, "motion_hidden": 16}}
 
 
@@ -28,7 +28,7 @@ def synth_store(tmp_path_factory):
         SynthConfig(subjects=3, takes=2, tasks=("task_1_k_cooking",), fps_15_fraction=0.0, seed=2),
     )
     ingest([root / "rel"], root / "ds", name="synth", jobs=1)
-    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4))
+    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4, mirror=False))
     return read_store(root / "sh")
 
 
@@ -38,12 +38,16 @@ def test_a_short_mpnn_run_beats_repeat_current_and_hold_position(synth_store, tm
     tr, te = loso_takes(st, subject)
     norm = st.meta.normalisation["folds"][subject]
     cfg = TrainConfig(epochs=EPOCHS, batch_size=64, lr=3e-3, seed=0, validation="none",
-                      patience=None, threads=2)  # fmt: skip
+                      patience=None, max_steps_per_epoch=STEPS)  # fmt: skip
     res = train_run(st, tr, te, "mpnn", tmp_path / "run", cfg, norm, SMALL)
     floors = floor_metrics(GraphWindows(st, tr, norm), GraphWindows(st, te, norm))
     rep = floors["repeat_hold"]
     m = res.metrics
-    assert m["motion_rmse_m"] < 0.9 * rep["motion_rmse_m"], (m, rep)
-    assert m["a_next"] >= rep["a_next"], (m, rep)
-    assert m["a_horizon"] > rep["a_horizon"], (m, rep)
-    assert m["a_future"] > floors["successor_velocity"]["a_future"] - 0.05, (m, floors)
+    shown = {k: (round(m[k], 3), round(rep[k], 3)) for k in rep if not k.endswith("_bal")}
+    # where repeating is what a short run can reach, never below it ...
+    for k in ("a_next", "a_horizon", "o_next", "o_horizon"):
+        assert m[k] >= rep[k], shown
+    # ... and clearly above it where the current label is the wrong answer, and for motion
+    assert m["a_future"] > rep["a_future"] + 0.3, shown
+    assert m["o_future"] > rep["o_future"] + 0.3, shown
+    assert m["motion_rmse_m"] < 0.9 * rep["motion_rmse_m"], shown

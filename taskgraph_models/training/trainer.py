@@ -50,7 +50,7 @@ class TrainConfig:
     """Training settings. ``paper`` marks the paper's values; every other default was chosen by
     measurement on the real recordings (docs/training.md names each departure)."""
 
-    epochs: int = 30  # a budget whose validation curve is flat (docs/training.md)
+    epochs: int = 8  # budget: validation peaks within it on the real recordings (docs/training.md)
     batch_size: int = 128  # paper
     lr: float = 1e-3  # AdamW (paper); the rate is not given
     weight_decay: float = 1e-2  # AdamW (paper); decay value not given
@@ -65,7 +65,7 @@ class TrainConfig:
     warmup: float = 0.05  # fraction of all steps
     validation: str = "auto"  # auto | subject | take | none (data.validation_takes)
     select_on: str = "loss"  # validation quantity that picks the best epoch ("loss" or a metric)
-    patience: int | None = 8  # epochs without validation improvement before stopping
+    patience: int | None = 2  # epochs without validation improvement before stopping
     device: str = "cpu"  # cpu | cuda | auto
     threads: int | None = None  # torch CPU threads (None: torch's default)
 

@@ -1,0 +1,78 @@
+"""Pinned results: a fixed-seed short training run gives the same metrics to the last printed
+digit, so that a refactor of the seams (batch, window, standardiser, bundle) that changes any
+number fails here. Re-pin only for a change that is meant to change results, and say so."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
+from bimacs_pipeline.ingest.run import ingest
+from bimacs_pipeline.synth import SynthConfig, generate
+from taskgraph_models.data import loso_takes
+from taskgraph_models.training.trainer import TrainConfig, train_run
+
+TINY = {"d_mp": 16, "decoder": {"d_ff": 16, "mlp_hidden": 16, "motion_hidden": 8}}
+
+PINNED = {
+    "mpnn": {
+        "a_next": 0.938811,
+        "a_next_bal": 0.903951,
+        "a_future": 0.527972,
+        "a_future_bal": 0.1875,
+        "a_horizon": 0.876038,
+        "a_horizon_bal": 0.805795,
+        "o_next": 0.960664,
+        "o_next_bal": 0.939643,
+        "o_future": 0.377622,
+        "o_future_bal": 0.342975,
+        "o_horizon": 0.920522,
+        "o_horizon_bal": 0.874924,
+        "motion_rmse_m": 0.0572743,
+    },
+    "decoder_only": {
+        "a_next": 0.938811,
+        "a_next_bal": 0.903951,
+        "a_future": 0.22028,
+        "a_future_bal": 0.156364,
+        "a_horizon": 0.876038,
+        "a_horizon_bal": 0.805795,
+        "o_next": 0.960664,
+        "o_next_bal": 0.939643,
+        "o_future": 0.36014,
+        "o_future_bal": 0.301653,
+        "o_horizon": 0.920522,
+        "o_horizon_bal": 0.874924,
+        "motion_rmse_m": 0.0579141,
+    },
+}
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pin")
+    generate(
+        root / "rel",
+        SynthConfig(subjects=2, takes=1, tasks=("task_1_k_cooking",), fps_15_fraction=0.0, seed=5),
+    )
+    ingest([root / "rel"], root / "ds", name="synth", jobs=1)
+    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4, mirror=False))
+    return read_store(root / "sh")
+
+
+@pytest.mark.parametrize("model", ["mpnn", "decoder_only"])
+def test_fixed_seed_training_metrics_are_pinned(store, tmp_path, model):
+    subject = store.meta.split["subjects"][0]
+    tr, te = loso_takes(store, subject)
+    threads = torch.get_num_threads()
+    try:
+        cfg = TrainConfig(
+            epochs=2, batch_size=32, max_steps_per_epoch=10, seed=3, lr=3e-3, threads=1
+        )
+        res = train_run(store, tr, te, model, tmp_path / model, cfg,
+                        store.meta.normalisation["folds"][subject], TINY)  # fmt: skip
+    finally:
+        torch.set_num_threads(threads)
+    got = {k: float(f"{v:.6g}") for k, v in res.metrics.items()}
+    assert got == PINNED[model]
