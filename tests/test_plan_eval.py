@@ -117,3 +117,57 @@ def test_expert_choices_with_promp_motions(library, tmp_path):
     assert (df["queries"] > 0).all() and df["success_rate"].between(0, 1).all()
     assert df["success_rate"].mean() > 0.5  # ProMP means reach the objects the expert picks
     assert "| expert_promp | clear_up |" in (tmp_path / "summary.md").read_text()
+
+
+# Pinned results: the refactoring of the simulator into ``tabletop_sim`` changed no trial outcome,
+# no robot demonstration byte and no ProMP. Written before the refactoring, on the old code.
+PINNED_LIBRARY = "1c43dac08769d74070aed210c7f236965a07a5bdf022744b7f429c4ec1956ade"
+PINNED_RELEASE = "3a8abe79b821a6b6c92b944d1e5e2cf494cfb58dc86bb8fb9cbe278f4e34642a"
+HEAD = "model,task,trial,success_rate,infeasibility_rate,motion_rmse_m,queries,failed,seconds\n"
+PINNED_TRIALS = {
+    ("clear_up", "expert", 4): "expert,clear_up,0,1.0,0.0,,0,False,30.033333333333335\n"
+    "expert,clear_up,1,1.0,0.0,,0,False,11.133333333333333\n",
+    ("cooking", "expert_promp", 3): "expert_promp,cooking,0,0.3333333333333333,"
+    "0.08823529411764706,,34,False,62.833333333333336\n"
+    "expert_promp,cooking,1,1.0,0.3125,,16,False,23.233333333333334\n",
+    ("clear_up", "expert_promp", 5): "expert_promp,clear_up,0,1.0,0.5384615384615384,,13,False,"
+    "17.266666666666666\nexpert_promp,clear_up,1,1.0,0.25806451612903225,,31,False,"
+    "21.566666666666666\n",
+}
+PINNED_MODEL_TRIALS = (
+    HEAD
+    + "mpnn,cooking,0,0.0,0.2777777777777778,0.2161240595976336,18,False,8.0\n"
+    + HEAD
+    + "mpnn,clear_up,0,0.0,0.5652173913043478,0.2963527269170827,23,False,8.066666666666666\n"
+)
+
+
+def test_pinned_library_and_robot_demos(library, tmp_path):
+    import hashlib
+
+    from taskgraph_models.planning.sim import robot_demonstrations, write_release
+
+    assert hashlib.sha256(library.read_bytes()).hexdigest() == PINNED_LIBRARY
+    rng = np.random.default_rng(0)
+    recs = robot_demonstrations("cooking", 2, rng) + robot_demonstrations("clear_up", 2, rng)
+    h = hashlib.sha256()
+    for f in write_release(recs, tmp_path / "rel"):
+        h.update(f.read_bytes())
+    assert h.hexdigest() == PINNED_RELEASE
+
+
+@pytest.mark.parametrize(("task", "policy", "seed"), list(PINNED_TRIALS))
+def test_pinned_reference_trials(library, tmp_path, task, policy, seed):
+    plan_eval(task, 2, ProMPLibrary.load(library), tmp_path, policy=policy, seed=seed)
+    assert (tmp_path / "trials.csv").read_text() == HEAD + PINNED_TRIALS[task, policy, seed]
+
+
+def test_pinned_model_trial(bundle, library, tmp_path):
+    from taskgraph_models.training.export import load_bundle
+
+    ck = load_bundle(bundle)
+    lib = ProMPLibrary.load(library)
+    plan_eval("cooking", 1, lib, tmp_path, ck.model, ck.meta, "mpnn", seed=1, max_seconds=8)
+    plan_eval("clear_up", 1, lib, tmp_path / "c", ck.model, ck.meta, "mpnn", seed=2, max_seconds=8)
+    got = (tmp_path / "trials.csv").read_text() + (tmp_path / "c" / "trials.csv").read_text()
+    assert got == PINNED_MODEL_TRIALS
