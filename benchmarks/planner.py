@@ -29,10 +29,10 @@ def main() -> None:
     from bimacs_pipeline.graphs import GraphConfig
     from bimacs_pipeline.relations import RelationConfig
     from bimacs_pipeline.vocab import DEFAULT_VOCABULARY, TASK_ID
+    from tabletop_sim import get_task
     from taskgraph_models.models import build_model
     from taskgraph_models.planning.evaluate import SimScene, build_library
     from taskgraph_models.planning.planner import Planner, PlannerConfig
-    from taskgraph_models.planning.sim import get_task
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default="mpnn")

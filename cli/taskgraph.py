@@ -254,7 +254,7 @@ def robot_demos(
     (ingest them with `bimacs ingest OUT --out DATASET --name robot` for finetuning)."""
     import numpy as np
 
-    from taskgraph_models.planning.sim import robot_demonstrations, write_release
+    from tabletop_sim import robot_demonstrations, write_release
 
     rng = np.random.default_rng(seed)
     recs = [r for t in task.split(",") for r in robot_demonstrations(t.strip(), n, rng)]

@@ -145,7 +145,7 @@ PINNED_MODEL_TRIALS = (
 def test_pinned_library_and_robot_demos(library, tmp_path):
     import hashlib
 
-    from taskgraph_models.planning.sim import robot_demonstrations, write_release
+    from tabletop_sim import robot_demonstrations, write_release
 
     assert hashlib.sha256(library.read_bytes()).hexdigest() == PINNED_LIBRARY
     rng = np.random.default_rng(0)

@@ -31,9 +31,7 @@ import pandas as pd
 from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.io import atomic_save_figure, atomic_write_bytes
 from bimacs_pipeline.vocab import ACTIONS, OBJECT_ID, TASK_ID
-from taskgraph_models.planning.library import ProMPLibrary
-from taskgraph_models.planning.planner import Planner, PlannerConfig
-from taskgraph_models.planning.sim import (
+from tabletop_sim import (
     TableTask,
     TabletopState,
     advance,
@@ -45,7 +43,9 @@ from taskgraph_models.planning.sim import (
     robot_demonstrations,
     start,
 )
-from taskgraph_models.planning.sim.motion import PrimitiveError
+from tabletop_sim.motion import PrimitiveError
+from taskgraph_models.planning.library import ProMPLibrary
+from taskgraph_models.planning.planner import Planner, PlannerConfig
 
 COLUMNS = ("success_rate", "infeasibility_rate", "motion_rmse_m")
 

@@ -29,8 +29,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
-from taskgraph_models.planning.sim.params import CARRY_ROTATION, POUR_INTO, STIR_IN, MotionParams
-from taskgraph_models.planning.sim.world import HandLike, TabletopState, hand_index, rotation
+from tabletop_sim.params import CARRY_ROTATION, POUR_INTO, STIR_IN, MotionParams
+from tabletop_sim.world import HandLike, TabletopState, hand_index, rotation
 
 
 class PrimitiveError(ValueError):

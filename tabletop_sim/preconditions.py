@@ -32,13 +32,13 @@ from __future__ import annotations
 import numpy as np
 
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS, OBJECT_ID, OBJECTS
-from taskgraph_models.planning.sim.motion import (
+from tabletop_sim.motion import (
     PRIMITIVE_LIBRARY,
     PrimitiveError,
     default_trajectory,
 )
-from taskgraph_models.planning.sim.params import POUR_FROM, POUR_INTO, STIR_IN, STIR_WITH
-from taskgraph_models.planning.sim.world import HandLike, TabletopState, hand_index
+from tabletop_sim.params import POUR_FROM, POUR_INTO, STIR_IN, STIR_WITH
+from tabletop_sim.world import HandLike, TabletopState, hand_index
 
 A = ACTION_ID
 N_ACTIONS, N_OBJECTS = len(ACTIONS), len(OBJECTS)

@@ -6,7 +6,7 @@ preconditions and physical feasibility checks for the planner, and scripted robo
 demonstrations exportable to the offline pipeline. See ``docs/simulation.md``.
 
 >>> import numpy as np
->>> from taskgraph_models.planning.sim import get_task, robot_demonstrations
+>>> from tabletop_sim import get_task, robot_demonstrations
 >>> rec = robot_demonstrations("cooking", 1, np.random.default_rng(0))[0]
 >>> rec.success_rate
 1.0
@@ -14,24 +14,24 @@ demonstrations exportable to the offline pipeline. See ``docs/simulation.md``.
 
 from __future__ import annotations
 
-from taskgraph_models.planning.sim.demos import robot_demonstrations, to_take_arrays, write_release
-from taskgraph_models.planning.sim.motion import (
+from tabletop_sim.demos import robot_demonstrations, to_take_arrays, write_release
+from tabletop_sim.motion import (
     PRIMITIVE_LIBRARY,
     PrimitiveError,
     default_trajectory,
 )
-from taskgraph_models.planning.sim.params import FPS, MOTION, ROBOT, MotionParams, RobotParams
-from taskgraph_models.planning.sim.preconditions import (
+from tabletop_sim.params import FPS, MOTION, ROBOT, MotionParams, RobotParams
+from tabletop_sim.preconditions import (
     allowed_targets,
     check_trajectory,
     feasible,
     precondition_mask,
     resolve_target,
 )
-from taskgraph_models.planning.sim.primitives import Rollout, advance, execute, start
-from taskgraph_models.planning.sim.recording import PrimitiveRecord, Recording, promp_demos, record
-from taskgraph_models.planning.sim.tasks import TASKS, ClearUp, Cooking, Step, TableTask, get_task
-from taskgraph_models.planning.sim.world import TabletopState, new_state, standing
+from tabletop_sim.primitives import Rollout, advance, execute, start
+from tabletop_sim.recording import PrimitiveRecord, Recording, promp_demos, record
+from tabletop_sim.tasks import TASKS, ClearUp, Cooking, Step, TableTask, get_task
+from tabletop_sim.world import TabletopState, new_state, standing
 
 __all__ = [
     "FPS",

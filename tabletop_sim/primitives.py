@@ -31,15 +31,15 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from bimacs_pipeline.vocab import ACTION_ID, OBJECT_ID
-from taskgraph_models.planning.sim.motion import default_trajectory
-from taskgraph_models.planning.sim.params import (
+from tabletop_sim.motion import default_trajectory
+from tabletop_sim.params import (
     HAND_EXTENTS,
     HOLD_MIN_S,
     POUR_MIN_S,
     POUR_MIN_TILT,
     STIR_MIN_S,
 )
-from taskgraph_models.planning.sim.world import (
+from tabletop_sim.world import (
     Arm,
     Grasp,
     HandLike,

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
-from taskgraph_models.planning.sim.primitives import Rollout, _advance, _start
-from taskgraph_models.planning.sim.tasks import Step, TableTask, get_task
-from taskgraph_models.planning.sim.world import TabletopState
+from tabletop_sim.primitives import Rollout, _advance, _start
+from tabletop_sim.tasks import Step, TableTask, get_task
+from tabletop_sim.world import TabletopState
 
 #: A policy: (state, hand index) -> Step, (hand, action, target, trajectory) or None.
 Policy = Callable[[TabletopState, int], "Step | tuple | None"]

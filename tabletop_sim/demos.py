@@ -33,9 +33,9 @@ from bimacs_pipeline.synth.script import Plan, Segment
 from bimacs_pipeline.synth.sensor import Observation, past_offset
 from bimacs_pipeline.takearrays import TakeArrays
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
-from taskgraph_models.planning.sim.recording import Recording, record
-from taskgraph_models.planning.sim.tasks import Step, TableTask, get_task
-from taskgraph_models.planning.sim.world import TabletopState
+from tabletop_sim.recording import Recording, record
+from tabletop_sim.tasks import Step, TableTask, get_task
+from tabletop_sim.world import TabletopState
 
 #: Relation threshold of the exported relations (the synthetic release's 5 mm).
 ZETA_M = 0.005
@@ -124,7 +124,7 @@ def to_take_arrays(recording: Recording, take_id: str, subject: str) -> TakeArra
         object_=recording.object_.astype(np.int64),
         target=recording.target.astype(np.int64),
         relations=release_relations(obs),
-        history=["robot demonstration: kinematic simulation (taskgraph_models.planning.sim)"],
+        history=["robot demonstration: kinematic simulation (tabletop_sim)"],
     )
 
 

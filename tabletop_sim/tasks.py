@@ -20,9 +20,9 @@ import numpy as np
 from bimacs_pipeline.synth.scene import Scene, clear_up_scene, cooking_scene
 from bimacs_pipeline.synth.style import SubjectStyle
 from bimacs_pipeline.vocab import ACTION_ID, resolve_task
-from taskgraph_models.planning.sim.params import MOTION, ROBOT, MotionParams, RobotParams
-from taskgraph_models.planning.sim.preconditions import check_trajectory
-from taskgraph_models.planning.sim.world import TabletopState, new_state
+from tabletop_sim.params import MOTION, ROBOT, MotionParams, RobotParams
+from tabletop_sim.preconditions import check_trajectory
+from tabletop_sim.world import TabletopState, new_state
 
 A = ACTION_ID
 LEFT, RIGHT = 0, 1

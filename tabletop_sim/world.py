@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from bimacs_pipeline.synth.catalogue import KINDS
 from bimacs_pipeline.vocab import ACTION_ID, HANDS, OBJECT_ID
-from taskgraph_models.planning.sim.params import (
+from tabletop_sim.params import (
     BOX_FLOOR,
     FIXED_CLASSES,
     FPS,

@@ -9,7 +9,7 @@ from bimacs_pipeline.ingest import ingest
 from bimacs_pipeline.manifest import read_manifest
 from bimacs_pipeline.takearrays import load_take
 from bimacs_pipeline.vocab import ACTION_ID, OBJECT_ID, OBJECTS
-from taskgraph_models.planning.sim import (
+from tabletop_sim import (
     PRIMITIVE_LIBRARY,
     TabletopState,
     default_trajectory,
@@ -24,9 +24,9 @@ from taskgraph_models.planning.sim import (
     to_take_arrays,
     write_release,
 )
-from taskgraph_models.planning.sim.params import HAND_EXTENTS
-from taskgraph_models.planning.sim.preconditions import NO_OBJECT, allowed_targets
-from taskgraph_models.planning.sim.recording import promp_demos
+from tabletop_sim.params import HAND_EXTENTS
+from tabletop_sim.preconditions import NO_OBJECT, allowed_targets
+from tabletop_sim.recording import promp_demos
 
 A = ACTION_ID
 LEFT, RIGHT = 0, 1
