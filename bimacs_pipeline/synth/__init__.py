@@ -15,12 +15,42 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from bimacs_pipeline.synth import writer as w
+from bimacs_pipeline.synth.catalogue import KINDS, KINDS_BY_NAME, ObjectKind
 from bimacs_pipeline.synth.config import SUPPORTED_TASKS, SynthConfig
-from bimacs_pipeline.synth.groundtruth import kit_json, objects_json
+from bimacs_pipeline.synth.groundtruth import GroundTruthChoice
+from bimacs_pipeline.synth.motion import min_jerk
+from bimacs_pipeline.synth.scene import Scene, draw_scene
+from bimacs_pipeline.synth.script import Plan, Segment
+from bimacs_pipeline.synth.sensor import Observation, past_offset
 from bimacs_pipeline.synth.style import SubjectStyle, draw_style
 from bimacs_pipeline.synth.take import SynthTake, simulate
+from bimacs_pipeline.synth.writer import WRITTEN_MASK, ReleaseTake, cam_norm_json, write_release
 
-__all__ = ["SUPPORTED_TASKS", "SynthConfig", "SynthTake", "generate", "iter_takes", "simulate"]
+# What the rest of the toolkit may use (the simulator's robot scenes and its release export
+# included); every other name is the generator's own.
+__all__ = [
+    "KINDS",
+    "KINDS_BY_NAME",
+    "SUPPORTED_TASKS",
+    "WRITTEN_MASK",
+    "GroundTruthChoice",
+    "ObjectKind",
+    "Observation",
+    "Plan",
+    "ReleaseTake",
+    "Scene",
+    "Segment",
+    "SynthConfig",
+    "SynthTake",
+    "cam_norm_json",
+    "draw_scene",
+    "generate",
+    "iter_takes",
+    "min_jerk",
+    "past_offset",
+    "simulate",
+    "write_release",
+]
 
 
 def _jobs(config: SynthConfig) -> list[tuple[SubjectStyle, str, int]]:
@@ -43,25 +73,6 @@ def _track(items: list, progress: bool) -> Iterable:
     return track(items, description="synthesising takes")
 
 
-def _write_take(sinks: dict[str, w.Sink], t: SynthTake) -> None:
-    derived = f"bimacs_derived_data/{t.key}"
-    for i, body in enumerate(w.objects_frames(t.plan.scene, t.observation)):
-        sinks[w.OBJECTS_ZIP].write(f"{derived}/3d_objects/frame_{i}.json", body)
-    for i, body in enumerate(w.relation_frames(t.masks, t.observation)):
-        sinks[w.RELATIONS_ZIP].write(f"{derived}/spatial_relations/frame_{i}.json", body)
-    sinks[w.GT_ZIP].write(
-        f"bimacs_rgbd_data_ground_truth/{t.key}.json", kit_json(t.plan, t.ground_truth)
-    )
-    if w.GT_OBJECTS_ZIP in sinks:
-        sinks[w.GT_OBJECTS_ZIP].write(
-            f"bimacs_rgbd_data_ground_truth_objects/{t.key}.json",
-            objects_json(t.plan, t.ground_truth),
-        )
-    sinks[w.METADATA_ZIP].write(
-        f"bimacs_rgbd_data/{t.key}/rgb/metadata.csv", w.metadata_csv(t.plan.fps, t.plan.n_frames)
-    )
-
-
 def generate(out: Path, config: SynthConfig = SynthConfig(), progress: bool = False) -> list[Path]:
     """Write the synthetic release below ``out``; returns the top-level files/folders written.
 
@@ -69,25 +80,12 @@ def generate(out: Path, config: SynthConfig = SynthConfig(), progress: bool = Fa
     of the same name is replaced (only the generator's own folder names are touched)."""
     config.validate()
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    archives = [w.OBJECTS_ZIP, w.RELATIONS_ZIP, w.GT_ZIP, w.METADATA_ZIP]
-    if config.object_labels:
-        archives.insert(3, w.GT_OBJECTS_ZIP)
     if config.format == "dir":
-        for name in archives:
+        for name in w.release_archives(config.object_labels):
             target = out / name.removesuffix(".zip")
             if target.is_dir():
                 shutil.rmtree(target)
-    sinks = {name: w.open_sink(out, name, config.format) for name in archives}
-    try:
-        for style, task, k in _track(_jobs(config), progress):
-            _write_take(sinks, simulate(task, style, k, config))
-    finally:
-        paths = [sink.close() for sink in sinks.values()]
-    cam = out / w.CAM_NORM
-    cam.write_bytes(
-        w.cam_norm_json(
-            config.seed, list(range(1, config.subjects + 1)), len(config.tasks) * config.takes
-        )
-    )
-    return [*paths, cam]
+    takes = (simulate(task, style, k, config) for style, task, k in _track(_jobs(config), progress))
+    subjects = list(range(1, config.subjects + 1))
+    cam = w.cam_norm_json(config.seed, subjects, len(config.tasks) * config.takes)
+    return write_release(out, takes, cam, config.format, config.object_labels)

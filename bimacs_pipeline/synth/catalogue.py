@@ -82,6 +82,9 @@ KINDS: dict[str, ObjectKind] = {
     )
 }
 
+#: Every class, keyed by canonical toolkit name (``cutting_board``, ``left_hand``).
+KINDS_BY_NAME: dict[str, ObjectKind] = {k.name: k for k in KINDS.values()}
+
 #: Hand kinds in the order of :data:`bimacs_pipeline.vocab.HANDS` (left, right).
 HAND_KINDS: tuple[ObjectKind, ObjectKind] = (KINDS["LeftHand"], KINDS["RightHand"])
 

@@ -12,7 +12,7 @@ are a random permutation of 1..N per take, so they are unique within a take but 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -138,3 +138,26 @@ def clear_up_scene(rng: np.random.Generator, style: SubjectStyle) -> Scene:
     scene.roles = {"box": 2}
     scene.to_clear = list(range(3, scene.n))
     return scene
+
+
+#: The style a scene without a demonstrator is drawn with (a robot's table): the scene functions
+#: read only ``clutter`` and the hands' rest poses from a style.
+_NEUTRAL = SubjectStyle(
+    subject=1, speed=1.0, amplitude=1.0, noise_mm=0.0, tremor_mm=0.0, stir_hz=1.0,
+    right_bias_mm=0.0, clutter=False, rest_x_mm=260.0, rest_z_mm=-1420.0,
+)  # fmt: skip
+
+
+def draw_scene(task: str, rng: np.random.Generator, clutter: bool = False) -> Scene:
+    """A scene of ``task`` (``task_1_k_cooking`` or ``task_10_s_clear_up``) by the placement
+    rules of the human takes, for a table without a demonstrator (e.g. the robot's).
+
+    Draws from ``rng`` exactly as :func:`cooking_scene` / :func:`clear_up_scene` do; ``clutter``
+    adds the cooking task's untouched cup and cereals. The hands (indices 0 and 1) rest at a
+    neutral pose; the objects follow in placement order."""
+    style = replace(_NEUTRAL, clutter=clutter)
+    if task == "task_1_k_cooking":
+        return cooking_scene(rng, style)
+    if task == "task_10_s_clear_up":
+        return clear_up_scene(rng, style)
+    raise ValueError(f"no scene for task {task!r}")

@@ -27,13 +27,16 @@ from __future__ import annotations
 import json
 import math
 import zipfile
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
 from bimacs_pipeline.relations import BOX_AXES
+from bimacs_pipeline.synth.groundtruth import GroundTruthChoice, kit_json, objects_json
 from bimacs_pipeline.synth.scene import Scene
+from bimacs_pipeline.synth.script import Plan
 from bimacs_pipeline.synth.sensor import Observation
 from bimacs_pipeline.vocab import RELATION_ID, RELATIONS
 
@@ -213,3 +216,70 @@ def cam_norm_json(seed: int, subjects: list[int], takes_per_subject: int) -> byt
             "offset_d": round(float(rng.uniform(1120.0, 1220.0)), 1),
         }
     return (json.dumps({"key_indices": keys, "map": table}, indent=2) + "\n").encode()
+
+
+class ReleaseTake(Protocol):
+    """What the writer needs of one take: a synthetic take, or a recording exported to the
+    release format (the robot demonstrations of :mod:`tabletop_sim`)."""
+
+    @property
+    def key(self) -> str: ...  # "<subject>/<task>/<take>"
+    @property
+    def plan(self) -> Plan: ...  # scene and per-hand ground-truth segments
+    @property
+    def observation(self) -> Observation: ...  # detector output, millimetres
+    @property
+    def masks(self) -> np.ndarray: ...  # (T, N, N) uint16 relation masks, canonical order
+    @property
+    def ground_truth(self) -> GroundTruthChoice: ...
+
+
+def write_take(sinks: dict[str, Sink], t: ReleaseTake) -> None:
+    """Every file of one take into the open archives (the object-labelled ground truth only
+    when its archive is among ``sinks``)."""
+    derived = f"bimacs_derived_data/{t.key}"
+    for i, body in enumerate(objects_frames(t.plan.scene, t.observation)):
+        sinks[OBJECTS_ZIP].write(f"{derived}/3d_objects/frame_{i}.json", body)
+    for i, body in enumerate(relation_frames(t.masks, t.observation)):
+        sinks[RELATIONS_ZIP].write(f"{derived}/spatial_relations/frame_{i}.json", body)
+    sinks[GT_ZIP].write(
+        f"bimacs_rgbd_data_ground_truth/{t.key}.json", kit_json(t.plan, t.ground_truth)
+    )
+    if GT_OBJECTS_ZIP in sinks:
+        sinks[GT_OBJECTS_ZIP].write(
+            f"bimacs_rgbd_data_ground_truth_objects/{t.key}.json",
+            objects_json(t.plan, t.ground_truth),
+        )
+    sinks[METADATA_ZIP].write(
+        f"bimacs_rgbd_data/{t.key}/rgb/metadata.csv", metadata_csv(t.plan.fps, t.plan.n_frames)
+    )
+
+
+def release_archives(object_labels: bool = True) -> list[str]:
+    """The archive names of a release, in writing order."""
+    names = [OBJECTS_ZIP, RELATIONS_ZIP, GT_ZIP, METADATA_ZIP]
+    if object_labels:
+        names.insert(3, GT_OBJECTS_ZIP)
+    return names
+
+
+def write_release(
+    out: Path,
+    takes: Iterable[ReleaseTake],
+    cam_norm: bytes,
+    fmt: str = "zip",
+    object_labels: bool = True,
+) -> list[Path]:
+    """Write ``takes`` (consumed in order) in the release format below ``out``, plus the
+    ``cam_norm`` file (:func:`cam_norm_json`); returns the top-level files / folders written."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sinks = {name: open_sink(out, name, fmt) for name in release_archives(object_labels)}
+    try:
+        for t in takes:
+            write_take(sinks, t)
+    finally:
+        paths = [sink.close() for sink in sinks.values()]
+    cam = out / CAM_NORM
+    cam.write_bytes(cam_norm)
+    return [*paths, cam]
