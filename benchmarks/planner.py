@@ -29,9 +29,9 @@ def main() -> None:
     from bimacs_pipeline.graphs import GraphConfig
     from bimacs_pipeline.relations import RelationConfig
     from bimacs_pipeline.vocab import DEFAULT_VOCABULARY, TASK_ID
-    from tabletop_sim import get_task
+    from tabletop_sim import TabletopScene, get_task
     from taskgraph_models.models import build_model
-    from taskgraph_models.planning.evaluate import SimScene, build_library
+    from taskgraph_models.planning.evaluate import build_library
     from taskgraph_models.planning.planner import Planner, PlannerConfig
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -61,7 +61,7 @@ def main() -> None:
     )
     for _ in range(100):  # fill the history (10 model calls)
         planner.observe(state.boxes())
-    scene = SimScene(state)
+    scene = TabletopScene(state)
     hands = [state.node_index(a.instance) for a in state.arms]
     batch = planner.builder.batch(planner.history)
     fwd, qry = [], []

@@ -2,24 +2,27 @@
 
 Two arms with 6D end-effector poses and grippers, objects with canonical boxes, the paper's two
 robot tasks (cooking, clear up) with sub-task checks and scripted experts, symbolic
-preconditions and physical feasibility checks for the planner, and scripted robot
-demonstrations exportable to the offline pipeline. See ``docs/simulation.md``.
+preconditions and physical feasibility checks for a planner, and scripted robot
+demonstrations exportable to the offline pipeline. It depends on the dataset pipeline's
+vocabulary and synthetic generator only (never on ``taskgraph_models``). See
+``docs/simulation.md``.
 
->>> import numpy as np
->>> from tabletop_sim import get_task, robot_demonstrations
->>> rec = robot_demonstrations("cooking", 1, np.random.default_rng(0))[0]
->>> rec.success_rate
+>>> env = TabletopEnv("cooking")
+>>> obs, info = env.reset(seed=0)
+>>> while True:
+...     steps = [env.expert_step(h) for h in (0, 1) if not obs.busy[h]]
+...     obs, reward, terminated, truncated, info = env.step([s for s in steps if s])
+...     if terminated or truncated:
+...         break
+>>> info["success_rate"]
 1.0
 """
 
 from __future__ import annotations
 
-from tabletop_sim.demos import robot_demonstrations, to_take_arrays, write_release
-from tabletop_sim.motion import (
-    PRIMITIVE_LIBRARY,
-    PrimitiveError,
-    default_trajectory,
-)
+from tabletop_sim.env import Observation, TabletopEnv, TabletopScene
+from tabletop_sim.export import to_take_arrays, write_release
+from tabletop_sim.motion import PRIMITIVE_LIBRARY, PrimitiveError, default_trajectory
 from tabletop_sim.params import FPS, MOTION, ROBOT, MotionParams, RobotParams
 from tabletop_sim.preconditions import (
     allowed_targets,
@@ -29,9 +32,15 @@ from tabletop_sim.preconditions import (
     resolve_target,
 )
 from tabletop_sim.primitives import Rollout, advance, execute, start
-from tabletop_sim.recording import PrimitiveRecord, Recording, promp_demos, record
+from tabletop_sim.recording import (
+    PrimitiveRecord,
+    Recording,
+    promp_demos,
+    record,
+    robot_demonstrations,
+)
 from tabletop_sim.tasks import TASKS, ClearUp, Cooking, Step, TableTask, get_task
-from tabletop_sim.world import TabletopState, new_state, standing
+from tabletop_sim.world import InvalidActionError, TabletopState, new_state, standing
 
 __all__ = [
     "FPS",
@@ -41,7 +50,9 @@ __all__ = [
     "TASKS",
     "ClearUp",
     "Cooking",
+    "InvalidActionError",
     "MotionParams",
+    "Observation",
     "PrimitiveError",
     "PrimitiveRecord",
     "Recording",
@@ -49,6 +60,8 @@ __all__ = [
     "Rollout",
     "Step",
     "TableTask",
+    "TabletopEnv",
+    "TabletopScene",
     "TabletopState",
     "advance",
     "allowed_targets",

@@ -28,19 +28,21 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from bimacs_pipeline.synth import min_jerk  # (n,) phases at 1/n .. 1, the start excluded
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
 from tabletop_sim.params import CARRY_ROTATION, POUR_INTO, STIR_IN, MotionParams
-from tabletop_sim.world import HandLike, TabletopState, hand_index, rotation
+from tabletop_sim.world import (
+    HandLike,
+    InvalidActionError,
+    TabletopState,
+    action_index,
+    hand_index,
+    rotation,
+)
 
 
-class PrimitiveError(ValueError):
+class PrimitiveError(InvalidActionError):
     """The default generator cannot script this primitive in this state."""
-
-
-def min_jerk(n: int) -> np.ndarray:
-    """(n,) minimum-jerk phases at tau = 1/n .. 1 (the start point excluded)."""
-    tau = np.arange(1, n + 1) / n
-    return tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
 
 
 class Path:
@@ -224,7 +226,7 @@ def default_trajectory(
     Raises :class:`PrimitiveError` when the action has no scripted primitive or cannot be
     scripted in this state (placing with an empty hand, stirring in a cup, ...)."""
     h = hand_index(hand)
-    a = ACTION_ID[action] if isinstance(action, str) else int(action)
+    a = action_index(action)
     if a not in _GENERATORS:
         raise PrimitiveError(f"no primitive for {ACTIONS[a]!r}")
     path = Path(state.arms[h].state7(), params or state.motion, state.fps)

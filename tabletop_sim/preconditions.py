@@ -38,7 +38,14 @@ from tabletop_sim.motion import (
     default_trajectory,
 )
 from tabletop_sim.params import POUR_FROM, POUR_INTO, STIR_IN, STIR_WITH
-from tabletop_sim.world import HandLike, TabletopState, hand_index
+from tabletop_sim.world import (
+    HandLike,
+    InvalidActionError,
+    TabletopState,
+    action_index,
+    as_trajectory,
+    hand_index,
+)
 
 A = ACTION_ID
 N_ACTIONS, N_OBJECTS = len(ACTIONS), len(OBJECTS)
@@ -55,13 +62,9 @@ TOOLS: dict[int, frozenset[str]] = {
 _RETREAT_AFTER = frozenset({A["approach"], A["place"], A["hold"]})
 
 
-def _action(action: int | str) -> int:
-    return A[action] if isinstance(action, str) else int(action)
-
-
 def allowed_targets(state: TabletopState, hand: HandLike, action: int | str) -> list[str | None]:
     """Target instances (None = no object) that satisfy the preconditions of ``action``."""
-    h, a = hand_index(hand), _action(action)
+    h, a = hand_index(hand), action_index(action)
     arm, other = state.arms[h], state.arms[1 - h]
     held = arm.held
     free = [n for n in state.objects if state.graspable(n) and state.held_by(n) is None]
@@ -118,10 +121,10 @@ def resolve_target(
     if object_id == NO_OBJECT:
         if None in names:
             return None
-        raise ValueError(f"{ACTIONS[_action(action)]} needs an object")
+        raise ValueError(f"{ACTIONS[action_index(action)]} needs an object")
     cands = [n for n in names if n is not None and OBJECT_ID[state.objects[n].cls] == object_id]
     if not cands:
-        raise ValueError(f"no {OBJECTS[object_id]} qualifies for {ACTIONS[_action(action)]}")
+        raise ValueError(f"no {OBJECTS[object_id]} qualifies for {ACTIONS[action_index(action)]}")
     p = state.arms[hand_index(hand)].position
     return min(cands, key=lambda n: float(np.linalg.norm(state.objects[n].centre - p)))
 
@@ -133,9 +136,10 @@ def check_trajectory(state: TabletopState, hand: HandLike, trajectory: np.ndarra
     -side_limit``: the left arm may not cross far into the right side and vice versa), reach
     sphere around the shoulder; then the gripper range [0, 1]."""
     h = hand_index(hand)
-    traj = np.asarray(trajectory, dtype=np.float64)
-    if traj.ndim != 2 or traj.shape[1] != 7 or len(traj) == 0 or not np.isfinite(traj).all():
-        return f"trajectory: expected a finite (T >= 1, 7) array, got {traj.shape}"
+    try:
+        traj = as_trajectory(trajectory)
+    except InvalidActionError as e:
+        return str(e)
     p, arm, ws = traj[:, :3], state.robot.arm(h), state.workspace
     name = ("left", "right")[h]
     out = np.flatnonzero(((p < ws[0::2]) | (p > ws[1::2])).any(axis=1))
@@ -171,7 +175,7 @@ def feasible(
     robot's ``library``), ``unknown target``, ``no trajectory`` (the default one cannot be
     scripted here), ``trajectory``, ``workspace``, ``side``, ``reach``, ``gripper``. The
     symbolic preconditions are not re-checked (see :func:`precondition_mask`)."""
-    a = _action(action)
+    a = action_index(action)
     if a not in library:
         return False, f"missing primitive: no {ACTIONS[a]!r} primitive"
     if target is not None and target not in state.objects:

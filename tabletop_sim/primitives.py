@@ -18,9 +18,11 @@ mean the planner supplies, or :func:`motion.default_trajectory`), one row per si
   to its pre-grasp point) is within ``at_tol`` of the EE.
 
 Both arms can run primitives at once (asynchronous boundaries): :func:`start` a primitive on a
-free arm, :func:`advance` until the first running primitive ends. :func:`execute` is the
-one-call form: start one primitive and run until it ends (a primitive already running on the
-other arm continues meanwhile; an arm with nothing to do stands still, labelled idle).
+free arm, :func:`advance` until the first running primitive ends (both change the state in
+place: the loops of :class:`tabletop_sim.env.TabletopEnv` and :func:`recording.record`).
+:func:`execute` is the one-call form on a copy: start one primitive and run until it ends (a
+primitive already running on the other arm continues meanwhile; an arm with nothing to do
+stands still, labelled idle).
 """
 
 from __future__ import annotations
@@ -43,8 +45,11 @@ from tabletop_sim.world import (
     Arm,
     Grasp,
     HandLike,
+    InvalidActionError,
     Motion,
     TabletopState,
+    action_index,
+    as_trajectory,
     hand_index,
     rotation,
     to_boxes,
@@ -86,27 +91,25 @@ class Rollout:
 _ARRAYS = ("boxes", "action", "object_", "target", "ee")
 
 
-def _start(
+def prepare(
     state: TabletopState,
     hand: HandLike,
     action: int | str,
     target: str | None,
-    trajectory: np.ndarray | None,
-) -> None:
-    h = hand_index(hand)
-    a = A[action] if isinstance(action, str) else int(action)
+    trajectory: np.ndarray | None = None,
+) -> tuple[int, Motion]:
+    """Check a command and build its primitive, ``(hand index, motion)``, leaving ``state``
+    alone; :class:`InvalidActionError` for an unknown hand, action or target, a busy arm, a bad
+    trajectory or (``trajectory=None``) a default that cannot be scripted."""
+    h, a = hand_index(hand), action_index(action)
     arm = state.arms[h]
     if arm.motion is not None:
-        raise RuntimeError(f"{arm.instance} is still executing a primitive")
+        raise InvalidActionError(f"{arm.instance} is still executing a primitive")
     if target is not None and target not in state.objects:
-        raise ValueError(f"unknown target {target!r}")
+        raise InvalidActionError(f"unknown target {target!r}")
     if trajectory is None:
-        traj = default_trajectory(state, h, a, target)
-    else:
-        traj = np.array(trajectory, dtype=np.float64)
-        if traj.ndim != 2 or traj.shape[1] != 7 or len(traj) == 0 or not np.isfinite(traj).all():
-            raise ValueError(f"a trajectory must be a finite (T >= 1, 7) array, got {traj.shape}")
-    arm.motion = Motion(a, target, traj, state.frame)
+        return h, Motion(a, target, default_trajectory(state, h, a, target), state.frame)
+    return h, Motion(a, target, as_trajectory(trajectory), state.frame)
 
 
 def start(
@@ -115,11 +118,10 @@ def start(
     action: int | str,
     target: str | None,
     trajectory: np.ndarray | None = None,
-) -> TabletopState:
-    """A copy of ``state`` with the primitive started on ``hand`` (which must be free)."""
-    new = state.copy()
-    _start(new, hand, action, target, trajectory)
-    return new
+) -> None:
+    """In place: start the primitive on ``hand`` (which must be free); see :func:`prepare`."""
+    h, motion = prepare(state, hand, action, target, trajectory)
+    state.arms[h].motion = motion
 
 
 def _contact(state: TabletopState, arm: Arm) -> str | None:
@@ -245,8 +247,8 @@ def _finish(state: TabletopState, arm: Arm) -> None:
     arm.contact = _contact(state, arm)
 
 
-def _advance(state: TabletopState) -> Rollout:
-    """In place: run until the first running primitive ends."""
+def advance(state: TabletopState) -> Rollout:
+    """In place: run until the first running primitive ends; what happened meanwhile."""
     arms = [a for a in state.arms if a.motion is not None]
     parts: list[Rollout] = []
     if not arms:
@@ -280,12 +282,6 @@ def _advance(state: TabletopState) -> Rollout:
     return result
 
 
-def advance(state: TabletopState) -> tuple[TabletopState, Rollout]:
-    """Run until the first running primitive ends: (new state, what happened)."""
-    new = state.copy()
-    return new, _advance(new)
-
-
 def execute(
     state: TabletopState,
     hand: HandLike,
@@ -299,9 +295,9 @@ def execute(
     scripts the default one. ``info`` holds per-frame labels and EE poses, grasps, releases."""
     new = state.copy()
     h = hand_index(hand)
-    _start(new, h, action, target, trajectory)
+    start(new, h, action, target, trajectory)
     parts = []
     while new.arms[h].motion is not None:
-        parts.append(_advance(new))
+        parts.append(advance(new))
     info = Rollout.concat(parts, len(new.instances))
     return new, info.boxes, info

@@ -4,7 +4,10 @@
 free the policy is asked for that arm's next primitive, then the simulation advances until the
 first running primitive ends. The result is a :class:`Recording`: per-frame canonical boxes,
 per-hand labels (action, object id, target node) and every executed primitive with its
-end-effector trajectory (for fitting one ProMP per action).
+end-effector trajectory (for fitting one ProMP per action). :func:`robot_demonstrations`
+records the scripted expert with the robot's motion style (the default primitives of
+:mod:`motion`: straight, slower, with a pre-grasp above the object; speed, heights and
+durations varied per demonstration) after a short random idle per hand.
 """
 
 from __future__ import annotations
@@ -15,11 +18,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
-from tabletop_sim.primitives import Rollout, _advance, _start
+from tabletop_sim.primitives import Rollout, advance, start
 from tabletop_sim.tasks import Step, TableTask, get_task
-from tabletop_sim.world import TabletopState
+from tabletop_sim.world import TabletopState, action_index
 
-#: A policy: (state, hand index) -> Step, (hand, action, target, trajectory) or None.
+#: A policy: (state, hand index) -> Step (or a plain (hand, action, target[, trajectory])
+#: tuple), None when the hand has nothing (more) to do.
 Policy = Callable[[TabletopState, int], "Step | tuple | None"]
 
 
@@ -76,8 +80,7 @@ class Recording:
 
     def primitives_of(self, action: int | str) -> list[PrimitiveRecord]:
         """The executed primitives of one action (e.g. to fit its ProMP)."""
-        a = ACTION_ID[action] if isinstance(action, str) else action
-        return [p for p in self.primitives if p.action == a]
+        return [p for p in self.primitives if p.action == action_index(action)]
 
 
 def promp_demos(recordings: list[Recording]) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
@@ -90,11 +93,11 @@ def promp_demos(recordings: list[Recording]) -> dict[str, list[tuple[np.ndarray,
     return out
 
 
-def _command(cmd: Step | tuple, hand: int) -> tuple[int, str | None, np.ndarray | None]:
-    h, action, target, *rest = cmd
-    if h != hand:
-        raise ValueError(f"the policy was asked for hand {hand} but answered for hand {h}")
-    return int(action), target, (rest[0] if rest else None)
+def _command(cmd: Step | tuple, hand: int) -> Step:
+    step = Step(*cmd)
+    if step.hand != hand:
+        raise ValueError(f"the policy was asked for hand {hand} but answered for hand {step.hand}")
+    return step
 
 
 def record(
@@ -121,18 +124,18 @@ def record(
             cmd = policy(s, h)
             if cmd is None:
                 continue
-            action, target, traj = _command(cmd, h)
+            _, action, target, traj = _command(cmd, h)
             centre = s.objects[target].centre.copy() if target else np.full(3, np.nan)
             starts[h] = (s.arms[h].state7(), centre)
-            _start(s, h, action, target, traj)
+            start(s, h, action, target, traj)
         if all(a.motion is None for a in s.arms):
             if tail or tail_s <= 0:
                 break
             tail = True  # both done: a last idle stretch, like the end of a human take
             n = max(1, round(tail_s * s.fps))
             for a in s.arms:
-                _start(s, a.hand, ACTION_ID["idle"], None, np.repeat(a.state7()[None], n, 0))
-        part = _advance(s)
+                start(s, a.hand, ACTION_ID["idle"], None, np.repeat(a.state7()[None], n, 0))
+        part = advance(s)
         parts.append(part)
         for h, mo in part.finished:
             pose, centre = starts.pop(h, (mo.trajectory[0], np.full(3, np.nan)))
@@ -162,3 +165,39 @@ def record(
         completed=task.check(s),
     )
     return s, rec
+
+
+def robot_demonstrations(
+    task: TableTask | str,
+    n: int,
+    rng: np.random.Generator,
+    noise_m: float = 0.0,
+    idle_s: tuple[float, float] = (0.2, 1.0),
+) -> list[Recording]:
+    """``n`` scripted robot demonstrations of ``task`` in fresh random scenes.
+
+    Per demonstration: a new scene (``task.reset``), the motion style varied
+    (:meth:`MotionParams.jitter`), a random idle of ``idle_s`` seconds per hand at the start,
+    then the expert. ``noise_m`` adds Gaussian tracking noise (sd, metres) to the recorded
+    boxes (not to the trajectories). Deterministic given ``rng``."""
+    task = get_task(task) if isinstance(task, str) else task
+    out = []
+    for _ in range(n):
+        state = task.reset(rng)
+        state.motion = state.motion.jitter(rng)
+        waits = {h: max(1, round(float(rng.uniform(*idle_s)) * state.fps)) for h in (0, 1)}
+
+        def policy(s: TabletopState, h: int, waits: dict[int, int] = waits) -> Step | None:
+            if h in waits:  # the first command of each hand: stand still a moment
+                still = np.repeat(s.arms[h].state7()[None], waits.pop(h), axis=0)
+                return Step(h, ACTION_ID["idle"], None, still)
+            return task.expert_step(s, h)
+
+        _, rec = record(task, state, policy)
+        if noise_m > 0:
+            b = rec.boxes + rng.normal(0.0, noise_m, size=rec.boxes.shape)
+            lo, hi = np.minimum(b[..., 0::2], b[..., 1::2]), np.maximum(b[..., 0::2], b[..., 1::2])
+            b[..., 0::2], b[..., 1::2] = lo, hi
+            rec.boxes = b
+        out.append(rec)
+    return out

@@ -17,8 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from bimacs_pipeline.synth.scene import Scene, clear_up_scene, cooking_scene
-from bimacs_pipeline.synth.style import SubjectStyle
+from bimacs_pipeline.synth import draw_scene
 from bimacs_pipeline.vocab import ACTION_ID, resolve_task
 from tabletop_sim.params import MOTION, ROBOT, MotionParams, RobotParams
 from tabletop_sim.preconditions import check_trajectory
@@ -30,19 +29,18 @@ RETREATED = "hands retreated"
 
 
 class Step(NamedTuple):
-    """One primitive command: hand index, action id, target instance (None: no object)."""
+    """One primitive command: hand index, action id, target instance (None: no object) and the
+    (T, 7) trajectory to follow (None: the scripted default of :mod:`motion`)."""
 
     hand: int
     action: int
     target: str | None
+    trajectory: np.ndarray | None = None
 
 
-def _style(clutter: bool) -> SubjectStyle:
-    """The synth scene functions take a subject style; only ``clutter`` matters here."""
-    return SubjectStyle(1, 1.0, 1.0, 0.0, 0.0, 1.0, 0.0, clutter, 260.0, -1420.0)
-
-
-def _objects(scene: Scene) -> list[tuple[str, np.ndarray]]:
+def _objects(task: str, rng: np.random.Generator, clutter: bool) -> list[tuple[str, np.ndarray]]:
+    """(class, centre in metres) of the objects the human generator places for ``task``."""
+    scene = draw_scene(task, rng, clutter)
     return [(k.name, c / 1000.0) for k, c in zip(scene.kinds[2:], scene.rest[2:], strict=True)]
 
 
@@ -109,9 +107,7 @@ class Cooking(TableTask):
     def reset(
         self, rng: np.random.Generator, robot: RobotParams = ROBOT, motion: MotionParams = MOTION
     ) -> TabletopState:
-        state = new_state(
-            self.name, _objects(cooking_scene(rng, _style(self.clutter))), robot, motion
-        )
+        state = new_state(self.name, _objects(self.name, rng, self.clutter), robot, motion)
         state.roles = {"bowl": "bowl_1", "whisk": "whisk_1", "bottle": "bottle_1"}
         return state
 
@@ -176,7 +172,7 @@ class ClearUp(TableTask):
     def reset(
         self, rng: np.random.Generator, robot: RobotParams = ROBOT, motion: MotionParams = MOTION
     ) -> TabletopState:
-        state = new_state(self.name, _objects(clear_up_scene(rng, _style(False))), robot, motion)
+        state = new_state(self.name, _objects(self.name, rng, False), robot, motion)
         box = next(o for o in state.objects.values() if o.cls == "box")
         state.roles = {"box": box.name}
         items = sorted(

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from bimacs_pipeline.synth.catalogue import KINDS
-from bimacs_pipeline.vocab import ACTION_ID, HANDS, OBJECT_ID
+from bimacs_pipeline.synth import KINDS_BY_NAME
+from bimacs_pipeline.vocab import ACTION_ID, ACTIONS, HANDS, OBJECT_ID
 from tabletop_sim.params import (
     BOX_FLOOR,
     FIXED_CLASSES,
@@ -40,21 +40,47 @@ from tabletop_sim.params import (
 
 #: Object sizes (m) by canonical class name, from the synthetic generator's catalogue.
 OBJECT_SIZES: dict[str, tuple[float, float, float]] = {
-    k.name: tuple(v / 1000.0 for v in k.rest) for k in KINDS.values()
+    name: tuple(v / 1000.0 for v in k.rest) for name, k in KINDS_BY_NAME.items()
 }
 HandLike = int | str
+
+
+class InvalidActionError(ValueError):
+    """A command the simulation cannot run: unknown hand, action or target, a busy arm, a
+    trajectory that is not a finite (T, 7) array, or a primitive that cannot be scripted."""
 
 
 def hand_index(hand: HandLike) -> int:
     """0 / ``"left_hand"`` / ``"left"`` -> 0, 1 / ``"right_hand"`` / ``"right"`` -> 1."""
     if isinstance(hand, (int, np.integer)):
         if hand not in (0, 1):
-            raise ValueError(f"hand index must be 0 (left) or 1 (right), got {hand}")
+            raise InvalidActionError(f"hand index must be 0 (left) or 1 (right), got {hand}")
         return int(hand)
     name = hand if hand.endswith("_hand") else f"{hand}_hand"
     if name not in HANDS:
-        raise ValueError(f"unknown hand {hand!r}; expected one of {HANDS}")
+        raise InvalidActionError(f"unknown hand {hand!r}; expected one of {HANDS}")
     return HANDS.index(name)
+
+
+def action_index(action: int | str) -> int:
+    """Vocabulary action id of an id or a name (``"approach"``)."""
+    if isinstance(action, str):
+        if action not in ACTION_ID:
+            raise InvalidActionError(f"unknown action {action!r}; expected one of {ACTIONS}")
+        return ACTION_ID[action]
+    if not 0 <= int(action) < len(ACTIONS):
+        raise InvalidActionError(f"action id must lie in [0, {len(ACTIONS)}), got {action}")
+    return int(action)
+
+
+def as_trajectory(trajectory: np.ndarray) -> np.ndarray:
+    """A (T, 7) float64 copy of ``trajectory``; :class:`InvalidActionError` unless it is finite with
+    T >= 1 rows of EE position, rotation vector and gripper opening."""
+    traj = np.array(trajectory, dtype=np.float64)
+    if traj.ndim != 2 or traj.shape[1] != 7 or len(traj) == 0 or not np.isfinite(traj).all():
+        shape = traj.shape
+        raise InvalidActionError(f"trajectory: expected a finite (T >= 1, 7) array, got {shape}")
+    return traj
 
 
 def rotation(rotvec: np.ndarray) -> np.ndarray:

@@ -30,76 +30,22 @@ import pandas as pd
 
 from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.io import atomic_save_figure, atomic_write_bytes
-from bimacs_pipeline.vocab import ACTIONS, OBJECT_ID, TASK_ID
-from tabletop_sim import (
-    TableTask,
-    TabletopState,
-    advance,
-    default_trajectory,
-    feasible,
-    get_task,
-    precondition_mask,
-    promp_demos,
-    robot_demonstrations,
-    start,
-)
-from tabletop_sim.motion import PrimitiveError
+from bimacs_pipeline.vocab import ACTIONS, TASK_ID
+from tabletop_sim import TabletopEnv, promp_demos, robot_demonstrations
 from taskgraph_models.planning.library import ProMPLibrary
-from taskgraph_models.planning.planner import Planner, PlannerConfig
+from taskgraph_models.planning.planner import Planner, PlannerConfig, conditioned_promp
+from taskgraph_models.planning.scene import Bench, Command
 
 COLUMNS = ("success_rate", "infeasibility_rate", "motion_rmse_m")
-
-
-class SimScene:
-    """:class:`taskgraph_models.planning.planner.Scene` over a simulated state."""
-
-    def __init__(self, state: TabletopState) -> None:
-        self.state = state
-
-    def instances(self) -> list[str]:
-        return self.state.instances
-
-    def object_ids(self) -> np.ndarray:
-        return self.state.object_ids()
-
-    def hand_state(self, hand: int) -> np.ndarray:
-        return self.state.arms[hand].state7()
-
-    def target_xyz(self, instance: str) -> np.ndarray:
-        i = self.state.node_index(instance)
-        b = self.state.boxes()[i]
-        return 0.5 * (b[0::2] + b[1::2])
-
-    def goal_xyz(self, hand: int, action: str, instance: str | None) -> np.ndarray | None:
-        """Where the robot's own primitive would end (the scripted trajectory's last point)."""
-        try:
-            return default_trajectory(self.state, hand, ACTIONS.index(action), instance)[-1, :3]
-        except PrimitiveError:
-            return None if instance is None else self.target_xyz(instance)
-
-    def precondition_mask(self, hand: int) -> np.ndarray:
-        return precondition_mask(self.state, hand)
-
-    def feasible(self, hand: int, action: str, target: str | None, trajectory: np.ndarray
-                 ) -> tuple[bool, str]:  # fmt: skip
-        return feasible(self.state, hand, action, target, trajectory)
 
 
 def build_library(tasks: Sequence[str], n_demos: int, seed: int = 0,
                   n_weights_per_dim: int = 10) -> ProMPLibrary:  # fmt: skip
     """One ProMP per action from scripted robot demonstrations of ``tasks`` in the simulation."""
+
     rng = np.random.default_rng(seed)
     recs = [r for t in tasks for r in robot_demonstrations(t, n_demos, rng)]
     return ProMPLibrary(n_dims=7, n_weights_per_dim=n_weights_per_dim).fit(promp_demos(recs))
-
-
-def _promp_trajectory(library: ProMPLibrary, state: TabletopState, hand: int, action: int,
-                      target: str | None, fps: float = 30.0) -> np.ndarray:  # fmt: skip
-    """The action's ProMP conditioned on the hand's state and the primitive's goal: its mean."""
-    name = ACTIONS[action]
-    goal = SimScene(state).goal_xyz(hand, name, target)
-    promp = library.condition_on_target(name, goal, state.arms[hand].state7())
-    return promp.mean_trajectory(np.linspace(0.0, 1.0, max(2, round(library.duration(name) * fps))))
 
 
 @dataclass
@@ -126,44 +72,44 @@ class TrialResult:
         return float(np.sqrt(self.sq_err / self.n_err)) if self.n_err else float("nan")
 
 
-def run_trial(task: TableTask, rng: np.random.Generator, library: ProMPLibrary,
-              model: object | None = None, meta: dict | None = None,
-              cfg: PlannerConfig = PlannerConfig(), policy: str = "model",
-              max_seconds: float = 60.0) -> TrialResult:  # fmt: skip
-    """One trial (see the module docstring)."""
-    state = task.reset(rng)
-    fps = state.fps
+def run_trial(bench: Bench, library: ProMPLibrary, model: object | None = None,
+              meta: dict | None = None, cfg: PlannerConfig = PlannerConfig(),
+              policy: str = "model", seed: int | None = None,
+              task_id: int | None = None) -> TrialResult:  # fmt: skip
+    """One trial on a fresh scene of ``bench`` (``reset(seed=seed)``; see the module
+    docstring). The planner needs the task's vocabulary id ``task_id``."""
+    obs, info = bench.reset(seed=seed)
     planner = None
     if policy == "model":
-        assert model is not None and meta is not None
+        assert model is not None and meta is not None and task_id is not None
         # the simulation emits KIT-style camera boxes: the "kit" profile's relation settings
         rs = GraphConfig.from_dict(meta["graph_config"]).relation_settings
-        rc = rs.engine_config("kit", fps)
-        planner = Planner(model, meta, library, state.object_ids(), TASK_ID[task.name], rc, cfg)
-        planner.observe(state.boxes())
-    hand_nodes = [state.node_index(a.instance) for a in state.arms]
-    res = TrialResult(0.0, 0, 0, False, 0.0, 0, 0, instances=list(state.instances))
+        rc = rs.engine_config("kit", bench.fps)
+        planner = Planner(model, meta, library, obs.object_ids, task_id, rc, cfg)
+        planner.observe(obs.boxes)
+    res = TrialResult(0.0, 0, 0, False, 0.0, 0, 0, instances=list(obs.instances))
     done = [False, False]
-    n_sub = len(task.subtasks(state))
-    while res.frames < max_seconds * fps:
-        free = [h for h in (0, 1) if state.arms[h].motion is None and not done[h]]
-        commands: list[tuple[int, int, str | None, np.ndarray | None]] = []
+    while True:
+        free = [h for h in (0, 1) if not obs.busy[h] and not done[h]]
+        commands: list[Command] = []
         if planner is None:
             for h in free:
-                step = task.expert_step(state, h)
+                step = bench.expert_step(h)
                 if step is None:
                     done[h] = True
                     continue
-                traj = None
+                _, action, target, traj = step
                 if policy == "expert_promp":
-                    traj = _promp_trajectory(library, state, h, step.action, step.target)
+                    scene, name = bench.scene, ACTIONS[action]
+                    promp, n = conditioned_promp(library, scene, h, name, target, fps=bench.fps)
+                    traj = promp.mean_trajectory(np.linspace(0.0, 1.0, n))
                     res.queries += 1
-                    if not feasible(state, h, int(step.action), step.target, traj)[0]:
+                    if not scene.feasible(h, name, target, traj)[0]:
                         res.infeasible += 1
                         traj = None
-                commands.append((h, step.action, step.target, traj))
+                commands.append((h, action, target, traj))
         elif free:  # every free hand queried independently, in one batched forward
-            for q in planner.query_hands(SimScene(state), [(h, hand_nodes[h]) for h in free]):
+            for q in planner.query_hands(bench.scene, [(h, obs.hand_nodes[h]) for h in free]):
                 res.queries += 1
                 res.infeasible += len(q.rejected)
                 if q.failed or q.decision is None:
@@ -171,17 +117,16 @@ def run_trial(task: TableTask, rng: np.random.Generator, library: ProMPLibrary,
                     break
                 d = q.decision
                 commands.append((q.hand, d.action, d.target, d.trajectory))
-        for h, action, target, traj in [] if res.failed else commands:
-            state = start(state, h, int(action), target, traj)
-            res.timeline.append((h, int(state.frame), int(action), target))
-            if planner is not None:
-                oid = -1 if target is None else OBJECT_ID[state.cls(target)]
-                tnode = -1 if target is None else state.node_index(target)
-                planner.executed(h, int(action), oid, tnode)
-        if res.failed or all(done) or all(a.motion is None for a in state.arms):
+        if res.failed or all(done) or not (commands or any(obs.busy)):
             break
-        state, roll = advance(state)
-        for frame_boxes in roll.boxes:
+        for h, action, target, _ in commands:
+            res.timeline.append((h, obs.frame, int(action), target))
+            if planner is not None:
+                oid = -1 if target is None else int(obs.object_ids[obs.instances.index(target)])
+                tnode = -1 if target is None else obs.instances.index(target)
+                planner.executed(h, int(action), oid, tnode)
+        obs, _, terminated, truncated, info = bench.step(commands)
+        for frame_boxes in obs.frames:
             res.frames += 1
             if planner is None:
                 continue
@@ -196,9 +141,9 @@ def run_trial(task: TableTask, rng: np.random.Generator, library: ProMPLibrary,
                     res.trace_t.append(planner.frame)
                     res.trace_pred.append(np.where(ok[:, None], pred, np.nan))
                     res.trace_true.append(true)
-        if len(task.check(state)) == n_sub:
+        if terminated or truncated:
             break
-    res.success_rate = task.success_rate(state)
+    res.success_rate = info["success_rate"]
     return res
 
 
@@ -206,13 +151,15 @@ def plan_eval(task_name: str, trials: int, library: ProMPLibrary, out: Path,
               model: object | None = None, meta: dict | None = None, label: str = "model",
               cfg: PlannerConfig = PlannerConfig(), seed: int = 0, policy: str = "model",
               max_seconds: float = 60.0) -> pd.DataFrame:  # fmt: skip
-    """``trials`` trials; writes ``trials.csv``, ``summary.md`` and ``trial0.png`` to ``out``."""
-    task = get_task(task_name)
-    rng = np.random.default_rng(seed)
+    """``trials`` trials in the simulated tabletop (one generator of scenes seeded with
+    ``seed``); writes ``trials.csv``, ``summary.md`` and ``trial0.png`` to ``out``."""
+    env = TabletopEnv(task_name, max_seconds=max_seconds)
+    task, task_id = env.task, TASK_ID[env.task.name]
     label = label if policy == "model" else policy
     rows, first = [], None
     for i in range(trials):
-        r = run_trial(task, rng, library, model, meta, cfg, policy, max_seconds)
+        s = seed if i == 0 else None  # later scenes continue the first trial's generator
+        r = run_trial(env, library, model, meta, cfg, policy, s, task_id)
         first = first or r
         rows.append({"model": label, "task": task.short, "trial": i,
                      "success_rate": r.success_rate, "infeasibility_rate": r.infeasibility_rate,

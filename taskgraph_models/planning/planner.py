@@ -20,14 +20,13 @@ After each executed primitive, per hand independently (bimanual boundaries are a
    candidate is excluded and the planner re-queried; ``max_rejections`` (10) rejections in a row
    fail the query.
 
-The scene protocol (:class:`Scene`) is what a real robot loop implements too; the simulated
-tabletop implements it in ``taskgraph_models.planning.evaluate``.
+The scene protocol (:class:`taskgraph_models.planning.scene.Scene`) is what a real robot loop
+implements too; the simulated tabletop implements it (``tabletop_sim.TabletopScene``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 import torch
@@ -38,20 +37,18 @@ from taskgraph_models.data import WindowSpec
 from taskgraph_models.planning.ensemble import TemporalEnsemble
 from taskgraph_models.planning.library import ProMPLibrary
 from taskgraph_models.planning.online import ActionHistory, OnlineGraphBuilder
+from taskgraph_models.planning.promp import ProMP
+from taskgraph_models.planning.scene import Scene
 
 
-class Scene(Protocol):
-    """What the planner needs from the world (simulated or real)."""
-
-    def instances(self) -> list[str]: ...
-    def object_ids(self) -> np.ndarray: ...
-    def hand_state(self, hand: int) -> np.ndarray: ...  # (7,) pose xyz + rotvec + gripper
-    def target_xyz(self, instance: str) -> np.ndarray: ...  # (3,) object centre
-    def goal_xyz(self, hand: int, action: str, instance: str | None
-                 ) -> np.ndarray | None: ...  # (3,) where the primitive should end  # fmt: skip
-    def precondition_mask(self, hand: int) -> np.ndarray: ...  # (A, O + 1) bool
-    def feasible(self, hand: int, action: str, target: str | None, trajectory: np.ndarray
-                 ) -> tuple[bool, str]: ...  # fmt: skip
+def conditioned_promp(library: ProMPLibrary, scene: Scene, hand: int, action: str,
+                      target: str | None, duration_s: float = 1.5, fps: float = 30.0
+                      ) -> tuple[ProMP, int]:  # fmt: skip
+    """``action``'s ProMP conditioned on the hand's state (phase 0) and the primitive's goal
+    point (phase 1), and its length in frames (the median demonstration duration)."""
+    n_frames = max(round(library.duration(action, duration_s) * fps), 2)
+    goal = scene.goal_xyz(hand, action, target)
+    return library.condition_on_target(action, goal, scene.hand_state(hand)), n_frames
 
 
 @dataclass(frozen=True)
@@ -217,11 +214,10 @@ class Planner:
             if name not in self.library:
                 c.motion_score, c.trajectory = 0.0, None  # missing primitive
                 continue
-            n_frames = max(round(self.library.duration(name, cfg.duration_s) * cfg.fps), 2)
-            T = np.linspace(0.0, 1.0, n_frames)
-            goal = scene.goal_xyz(hand, name, c.target)
-            promp = self.library.condition_on_target(name, goal, state)
-            c.trajectory = promp.mean_trajectory(T)
+            promp, n_frames = conditioned_promp(
+                self.library, scene, hand, name, c.target, cfg.duration_s, cfg.fps
+            )
+            c.trajectory = promp.mean_trajectory(np.linspace(0.0, 1.0, n_frames))
             # the rollout covers steps 1..L of the model grid: its phase within the primitive
             z = np.arange(1, len(roll) + 1) * self.spec.stride / n_frames
             keep = z <= 1.0
