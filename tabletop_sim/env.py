@@ -2,25 +2,14 @@
 
 ``reset(seed=...) -> (observation, info)`` draws a fresh scene of the task;
 ``step(action) -> (observation, reward, terminated, truncated, info)`` starts the given
-primitives (an action is a :class:`Step` or a sequence of them, at most one per free arm) and
-simulates until the first running primitive ends (the two arms' boundaries are asynchronous,
-so a step returns whenever *some* arm becomes free). The reward is the gain in success rate
-(the fraction of sub-tasks completed), so an episode's rewards add up to its success rate;
-``terminated``: every sub-task is complete; ``truncated``: ``max_seconds`` have passed.
+primitives (one :class:`Step` or a sequence, at most one per free arm) and simulates until the
+first running primitive ends (the arms' boundaries are asynchronous). Reward: the gain in
+success rate, so an episode's rewards add up to it; ``terminated``: every sub-task complete;
+``truncated``: ``max_seconds`` passed. gymnasium is not imported: observations are one
+:class:`Observation`, not a ``gymnasium.spaces`` value, as the node count varies per scene.
 
-gymnasium is not imported (nor required): the class follows its API (``reset`` / ``step``
-signatures and return tuples, ``np_random``, ``metadata``), but its observations are one
-:class:`Observation` rather than a ``gymnasium.spaces`` value, because the number of nodes
-changes from scene to scene (see ``docs/simulation.md``).
-
-:class:`TabletopScene` is the planner's view of the current state
-(``taskgraph_models.planning.scene.Scene``: instances, hand states, goal points, the
-precondition mask and the feasibility check), ``env.scene``.
-
->>> env = TabletopEnv("clear_up")
->>> obs, info = env.reset(seed=0)
->>> obs.boxes.shape == (len(obs.instances), 6)
-True
+:class:`TabletopScene` is the planner's view of the current state (the protocol
+``taskgraph_models.planning.scene.Scene``), ``env.scene``.
 """
 
 from __future__ import annotations

@@ -118,13 +118,9 @@ class ReleaseTake:
         return ReleaseTake(key, plan, obs, release_relations(obs))
 
 
-def write_release(
-    recordings: list[Recording],
-    out_dir: str | Path,
-    subject: str = "subject_1",
-    fmt: str = "zip",
-    seed: int = 0,
-) -> list[Path]:
+def write_release(recordings: list[Recording], out_dir: str | Path,
+                  subject: str = "subject_1", fmt: str = "zip", seed: int = 0
+                  ) -> list[Path]:  # fmt: skip
     """Write ``recordings`` as one subject's takes in the KIT release format below
     ``out_dir`` (``take_0``, ``take_1``, ... per task, in the given order); returns the
     top-level files / folders written."""

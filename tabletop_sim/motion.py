@@ -4,21 +4,9 @@ A trajectory is a (T, 7) array per frame (30 fps): EE position (3), rotation vec
 opening (1). The defaults are the *robot's* style, unlike the human recordings: straight
 minimum-jerk segments between waypoints (no arcs), a constant mean speed
 (:attr:`MotionParams.speed`), a pre-grasp :attr:`MotionParams.approach_height` above the grip
-point, vertical descents and lifts. Rows start one frame after the current pose (the current
-pose itself is not repeated), so consecutive primitives join without a duplicate frame.
-
-- approach: to the pre-grasp above the target (rotation 0, gripper open).
-- lift: descend to the grip point, close, raise the object by ``lift_height``; the whisk is then
-  turned upright (:data:`params.CARRY_ROTATION`) while rising by what keeps its bottom there.
-- place: rise to the carry height, move over the destination (``state.destinations``: the box
-  slot in clear up, else the object's start position) while turning the object back, lower it
-  onto its support, open, rise to the pre-grasp height.
-- retreat: back to the rest pose. hold: descend onto the grip point and stay. idle: stay.
-- stir: over the bowl, lower the tool into it, small circles, raise it out.
-- pour: beside the bowl upright, tilt about z towards it while moving the mouth over it, stay,
-  tilt back.
-
-Only the loop over a primitive's few waypoints is Python; every segment is vectorised.
+point, vertical descents and lifts (per action: ``docs/simulation.md``). Rows start one frame
+after the current pose, so consecutive primitives join without a duplicate frame. Only the loop
+over a primitive's few waypoints is Python; every segment is vectorised.
 """
 
 from __future__ import annotations
@@ -53,13 +41,8 @@ class Path:
         self.last = np.asarray(start7, dtype=np.float64).copy()
         self.p, self.fps = params, fps
 
-    def to(
-        self,
-        pos: np.ndarray | None = None,
-        rot: np.ndarray | None = None,
-        grip: float | None = None,
-        duration: float | None = None,
-    ) -> Path:
+    def to(self, pos: np.ndarray | None = None, rot: np.ndarray | None = None,
+           grip: float | None = None, duration: float | None = None) -> Path:  # fmt: skip
         """A minimum-jerk segment to the given position / rotation vector / gripper value."""
         p0, r0, g0 = self.last[:3], self.last[3:6], self.last[6]
         p1 = p0 if pos is None else np.asarray(pos, dtype=np.float64)
@@ -214,13 +197,9 @@ _GENERATORS: dict[int, Callable[[TabletopState, int, str | None, Path], None]] =
 PRIMITIVE_LIBRARY: frozenset[int] = frozenset(_GENERATORS)
 
 
-def default_trajectory(
-    state: TabletopState,
-    hand: HandLike,
-    action: int | str,
-    target: str | None,
-    params: MotionParams | None = None,
-) -> np.ndarray:
+def default_trajectory(state: TabletopState, hand: HandLike, action: int | str,
+                       target: str | None, params: MotionParams | None = None
+                       ) -> np.ndarray:  # fmt: skip
     """(T, 7) scripted trajectory of ``action`` on ``target`` from the arm's current pose.
 
     Raises :class:`PrimitiveError` when the action has no scripted primitive or cannot be

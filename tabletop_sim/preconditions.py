@@ -2,29 +2,12 @@
 
 The planner first zeroes the action-object pairs that :func:`precondition_mask` rules out in the
 current state, then checks the chosen candidate with :func:`feasible` before executing it; a
-candidate that passes the mask but fails the check counts towards the infeasibility rate.
+candidate that passes the mask but fails the check counts towards the infeasibility rate. The
+precondition table (a *free* object is graspable and held by neither hand) is in
+``docs/simulation.md``; :func:`allowed_targets` is its code.
 
-Precondition table (``h`` the hand, ``o`` the target; a *free* object is graspable (not a hand,
-not the box) and not grasped by either hand; *empty*: ``h`` holds nothing; *at*: ``h``'s
-contact, the object it last approached / holds / grasped):
-
-==========  ============================================================================
-idle        always; no object
-approach    h empty; o free, not in the box, not h's contact, not the other hand's contact
-retreat     h empty, not at rest, last action approach, place or hold; o = last target
-lift        h empty; o = h's contact, free, not in the box, not the other hand's contact
-place       h holds o
-hold        as lift (h at o; o free, not in the box, the other hand not at o)
-pour        h holds a bottle or cup; o a bowl or cup, not held
-stir        h holds a whisk or knife; o a bowl, not held
-cut ...     cut / hammer / saw / screw / wipe: h holds the tool (knife, hammer, saw,
-            screwdriver, sponge); o any other graspable object not held
-drink       h holds a cup or bottle; o = the held object
-==========  ============================================================================
-
-The mask has one column per vocabulary object id plus a last "no object" column (the object
-classes of :class:`taskgraph_models.models.configuration`); a class column is true when some
-instance of the class qualifies. Idle is the only action with "no object".
+The mask has one column per vocabulary object id plus a last "no object" column; a class column
+is true when some instance of the class qualifies. Idle is the only action with "no object".
 """
 
 from __future__ import annotations
@@ -112,23 +95,6 @@ def precondition_mask(state: TabletopState, hand: HandLike) -> np.ndarray:
     return mask
 
 
-def resolve_target(
-    state: TabletopState, hand: HandLike, action: int | str, object_id: int
-) -> str | None:
-    """The instance of class ``object_id`` the pair refers to: the qualifying one nearest the
-    EE (None for "no object"); raises ``ValueError`` when no instance qualifies."""
-    names = allowed_targets(state, hand, action)
-    if object_id == NO_OBJECT:
-        if None in names:
-            return None
-        raise ValueError(f"{ACTIONS[action_index(action)]} needs an object")
-    cands = [n for n in names if n is not None and OBJECT_ID[state.objects[n].cls] == object_id]
-    if not cands:
-        raise ValueError(f"no {OBJECTS[object_id]} qualifies for {ACTIONS[action_index(action)]}")
-    p = state.arms[hand_index(hand)].position
-    return min(cands, key=lambda n: float(np.linalg.norm(state.objects[n].centre - p)))
-
-
 def check_trajectory(state: TabletopState, hand: HandLike, trajectory: np.ndarray) -> str:
     """Why the EE path violates the workspace, the arm's side or its reach ("" if it doesn't).
 
@@ -161,14 +127,9 @@ def check_trajectory(state: TabletopState, hand: HandLike, trajectory: np.ndarra
     return ""
 
 
-def feasible(
-    state: TabletopState,
-    hand: HandLike,
-    action: int | str,
-    target: str | None,
-    trajectory: np.ndarray | None = None,
-    library: frozenset[int] = PRIMITIVE_LIBRARY,
-) -> tuple[bool, str]:
+def feasible(state: TabletopState, hand: HandLike, action: int | str,
+             target: str | None, trajectory: np.ndarray | None = None,
+             library: frozenset[int] = PRIMITIVE_LIBRARY) -> tuple[bool, str]:  # fmt: skip
     """Physical feasibility: ``(True, "ok")`` or ``(False, reason)``.
 
     Reasons start with their category: ``missing primitive`` (the action is not in the

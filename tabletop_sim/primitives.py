@@ -2,20 +2,10 @@
 
 A primitive ``(hand, action, target)`` runs along a (T, 7) trajectory (the conditioned ProMP
 mean the planner supplies, or :func:`motion.default_trajectory`), one row per simulation step
-(30 fps), one frame of boxes per step. The physics is purely kinematic:
-
-- **grasp**: when the gripper closes (opening falls below 0.5) and the EE is within
-  ``grasp_tol`` of a free object's grip point, the object is attached rigidly (nearest such
-  object, the primitive's target first); **release**: when it opens again the object drops
-  vertically onto its support (a container's floor or the table; no stacking, no collisions).
-- **events** (``state.events``, used by the sub-task checks): a stir counts when the held tool's
-  centre stayed over the bowl with its bottom below the rim for ``STIR_MIN_S``; a pour when the
-  held object's up axis was tilted by >= ``POUR_MIN_TILT`` with the EE over the receptacle for
-  ``POUR_MIN_S``; a hold when the empty hand stayed within ``contact_tol`` of the grip point
-  for ``HOLD_MIN_S``.
-- when a primitive ends: ``last_action`` / ``last_target`` (idle excluded) and ``contact``: the
-  held object, else the nearest free object whose *approach zone* (the segment from its centre
-  to its pre-grasp point) is within ``at_tol`` of the EE.
+(30 fps), one frame of boxes per step. The physics is purely kinematic (``docs/simulation.md``):
+a closing gripper near a free object's grip point grasps it rigidly, an opening one drops it
+onto its support; stir / pour / hold events count when their condition held long enough; when
+a primitive ends, ``last_action`` / ``last_target`` and the hand's ``contact`` are updated.
 
 Both arms can run primitives at once (asynchronous boundaries): :func:`start` a primitive on a
 free arm, :func:`advance` until the first running primitive ends (both change the state in
@@ -71,10 +61,6 @@ class Rollout:
     grasped: list[tuple[int, str, int]] = field(default_factory=list)  # (hand, object, frame)
     released: list[tuple[int, str, int]] = field(default_factory=list)
 
-    @property
-    def n_frames(self) -> int:
-        return self.boxes.shape[0]
-
     @staticmethod
     def concat(parts: list[Rollout], n_nodes: int) -> Rollout:
         if not parts:
@@ -91,13 +77,9 @@ class Rollout:
 _ARRAYS = ("boxes", "action", "object_", "target", "ee")
 
 
-def prepare(
-    state: TabletopState,
-    hand: HandLike,
-    action: int | str,
-    target: str | None,
-    trajectory: np.ndarray | None = None,
-) -> tuple[int, Motion]:
+def prepare(state: TabletopState, hand: HandLike, action: int | str,
+            target: str | None, trajectory: np.ndarray | None = None
+            ) -> tuple[int, Motion]:  # fmt: skip
     """Check a command and build its primitive, ``(hand index, motion)``, leaving ``state``
     alone; :class:`InvalidActionError` for an unknown hand, action or target, a busy arm, a bad
     trajectory or (``trajectory=None``) a default that cannot be scripted."""
@@ -112,13 +94,8 @@ def prepare(
     return h, Motion(a, target, as_trajectory(trajectory), state.frame)
 
 
-def start(
-    state: TabletopState,
-    hand: HandLike,
-    action: int | str,
-    target: str | None,
-    trajectory: np.ndarray | None = None,
-) -> None:
+def start(state: TabletopState, hand: HandLike, action: int | str, target: str | None,
+          trajectory: np.ndarray | None = None) -> None:  # fmt: skip
     """In place: start the primitive on ``hand`` (which must be free); see :func:`prepare`."""
     h, motion = prepare(state, hand, action, target, trajectory)
     state.arms[h].motion = motion
@@ -282,13 +259,9 @@ def advance(state: TabletopState) -> Rollout:
     return result
 
 
-def execute(
-    state: TabletopState,
-    hand: HandLike,
-    action: int | str,
-    target: str | None,
-    trajectory: np.ndarray | None = None,
-) -> tuple[TabletopState, np.ndarray, Rollout]:
+def execute(state: TabletopState, hand: HandLike, action: int | str,
+            target: str | None, trajectory: np.ndarray | None = None
+            ) -> tuple[TabletopState, np.ndarray, Rollout]:  # fmt: skip
     """Run one primitive to its end: ``(new_state, frames (T, N, 6), info)``.
 
     ``trajectory`` (T, 7) is the EE path to follow (position, rotation vector, gripper); None

@@ -20,7 +20,7 @@ import numpy as np
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
 from tabletop_sim.primitives import Rollout, advance, start
 from tabletop_sim.tasks import Step, TableTask, get_task
-from tabletop_sim.world import TabletopState, action_index
+from tabletop_sim.world import TabletopState
 
 #: A policy: (state, hand index) -> Step (or a plain (hand, action, target[, trajectory])
 #: tuple), None when the hand has nothing (more) to do.
@@ -40,11 +40,6 @@ class PrimitiveRecord:
     start_pose: np.ndarray  # (7,) EE pose + gripper just before the first row
     target_centre: np.ndarray  # (3,) target object centre at the start (NaN: none)
     target_end: np.ndarray  # (3,) target object centre at the end (place: where it was put)
-
-    @property
-    def goal(self) -> np.ndarray:
-        """(3,) where the EE ended."""
-        return self.trajectory[-1, :3]
 
     def promp_sample(self, fps: float) -> tuple[np.ndarray, np.ndarray]:
         """``(t, Y)`` for :meth:`ProMPLibrary.fit`: times (s) and the rows with the start pose
@@ -71,16 +66,8 @@ class Recording:
     completed: set[str] = field(default_factory=set)
 
     @property
-    def n_frames(self) -> int:
-        return self.boxes.shape[0]
-
-    @property
     def success_rate(self) -> float:
         return len(self.completed) / len(self.subtasks) if self.subtasks else 0.0
-
-    def primitives_of(self, action: int | str) -> list[PrimitiveRecord]:
-        """The executed primitives of one action (e.g. to fit its ProMP)."""
-        return [p for p in self.primitives if p.action == action_index(action)]
 
 
 def promp_demos(recordings: list[Recording]) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
@@ -100,13 +87,9 @@ def _command(cmd: Step | tuple, hand: int) -> Step:
     return step
 
 
-def record(
-    task: TableTask | str,
-    state: TabletopState,
-    policy: Policy | None = None,
-    max_seconds: float = 180.0,
-    tail_s: float = 0.5,
-) -> tuple[TabletopState, Recording]:
+def record(task: TableTask | str, state: TabletopState, policy: Policy | None = None,
+           max_seconds: float = 180.0, tail_s: float = 0.5
+           ) -> tuple[TabletopState, Recording]:  # fmt: skip
     """Run ``policy`` (default: the task's expert) from ``state`` until every hand is done
     (or ``max_seconds``), then ``tail_s`` of idle; returns the final state and the recording."""
     task = get_task(task) if isinstance(task, str) else task
@@ -167,13 +150,9 @@ def record(
     return s, rec
 
 
-def robot_demonstrations(
-    task: TableTask | str,
-    n: int,
-    rng: np.random.Generator,
-    noise_m: float = 0.0,
-    idle_s: tuple[float, float] = (0.2, 1.0),
-) -> list[Recording]:
+def robot_demonstrations(task: TableTask | str, n: int, rng: np.random.Generator,
+                         noise_m: float = 0.0,
+                         idle_s: tuple[float, float] = (0.2, 1.0)) -> list[Recording]:  # fmt: skip
     """``n`` scripted robot demonstrations of ``task`` in fresh random scenes.
 
     Per demonstration: a new scene (``task.reset``), the motion style varied

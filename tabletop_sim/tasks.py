@@ -53,9 +53,8 @@ class TableTask:
     def short(self) -> str:
         return self.name.split("_", 3)[-1]
 
-    def reset(
-        self, rng: np.random.Generator, robot: RobotParams = ROBOT, motion: MotionParams = MOTION
-    ) -> TabletopState:
+    def reset(self, rng: np.random.Generator, robot: RobotParams = ROBOT,
+              motion: MotionParams = MOTION) -> TabletopState:  # fmt: skip
         """A fresh randomised scene, both arms at rest."""
         raise NotImplementedError
 
@@ -72,11 +71,6 @@ class TableTask:
     def expert_step(self, state: TabletopState, hand: int) -> Step | None:
         """The expert's next primitive for ``hand`` (None: nothing left to do)."""
         raise NotImplementedError
-
-    def expert_plan(self, state: TabletopState) -> tuple[Step | None, Step | None]:
-        """Next primitive per hand (left, right); None for a busy hand or one that is done."""
-        free = [a.motion is None for a in state.arms]
-        return tuple(self.expert_step(state, h) if free[h] else None for h in (0, 1))  # type: ignore[return-value]
 
     @staticmethod
     def _finish_hand(state: TabletopState, hand: int) -> Step | None:
@@ -104,9 +98,8 @@ class Cooking(TableTask):
     def __init__(self, clutter: bool = False) -> None:
         self.clutter = clutter  # an untouched cup and cereals box near the camera
 
-    def reset(
-        self, rng: np.random.Generator, robot: RobotParams = ROBOT, motion: MotionParams = MOTION
-    ) -> TabletopState:
+    def reset(self, rng: np.random.Generator, robot: RobotParams = ROBOT,
+              motion: MotionParams = MOTION) -> TabletopState:  # fmt: skip
         state = new_state(self.name, _objects(self.name, rng, self.clutter), robot, motion)
         state.roles = {"bowl": "bowl_1", "whisk": "whisk_1", "bottle": "bottle_1"}
         return state
@@ -169,9 +162,8 @@ class ClearUp(TableTask):
 
     name = resolve_task("clear_up")
 
-    def reset(
-        self, rng: np.random.Generator, robot: RobotParams = ROBOT, motion: MotionParams = MOTION
-    ) -> TabletopState:
+    def reset(self, rng: np.random.Generator, robot: RobotParams = ROBOT,
+              motion: MotionParams = MOTION) -> TabletopState:  # fmt: skip
         state = new_state(self.name, _objects(self.name, rng, False), robot, motion)
         box = next(o for o in state.objects.values() if o.cls == "box")
         state.roles = {"box": box.name}

@@ -297,12 +297,9 @@ class TabletopState:
         return a.held is None and bool(near)
 
 
-def new_state(
-    task: str,
-    objects: list[tuple[str, np.ndarray]],
-    robot: RobotParams = ROBOT,
-    motion: MotionParams = MOTION,
-) -> TabletopState:
+def new_state(task: str, objects: list[tuple[str, np.ndarray]],
+              robot: RobotParams = ROBOT, motion: MotionParams = MOTION
+              ) -> TabletopState:  # fmt: skip
     """A state with both arms at rest and ``objects`` (class, centre) standing upright.
 
     Instances are numbered per class in the given order (``cup_1``, ``cup_2``); the hands are
