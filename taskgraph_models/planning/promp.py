@@ -239,25 +239,15 @@ class ProMP:
         r = Y.T.ravel() - Phi @ self.weight_mean  # dim-major residual
         return r, self._cholesky(C)
 
-    def mahalanobis(
-        self,
-        Y: np.ndarray,
-        T: np.ndarray,
-        dims: Sequence[int] | None = None,
-        normalize: bool = True,
-    ) -> float:
+    def mahalanobis(self, Y: np.ndarray, T: np.ndarray, dims: Sequence[int] | None = None,
+                    normalize: bool = True) -> float:  # fmt: skip
         """Mahalanobis distance sqrt(r^T C^-1 r) of trajectory Y (len(T), |dims|) under
         N(Phi mu_w, Phi Sigma_w Phi^T + Sigma_y), restricted to ``dims`` (all if None)."""
         r, factor = self._gaussian(Y, T, dims, normalize)
         return float(np.sqrt(max(r @ cho_solve(factor, r), 0.0)))
 
-    def log_likelihood(
-        self,
-        Y: np.ndarray,
-        T: np.ndarray,
-        dims: Sequence[int] | None = None,
-        normalize: bool = True,
-    ) -> float:
+    def log_likelihood(self, Y: np.ndarray, T: np.ndarray, dims: Sequence[int] | None = None,
+                       normalize: bool = True) -> float:  # fmt: skip
         """log N(Y; Phi mu_w, Phi Sigma_w Phi^T + Sigma_y) of the whole trajectory."""
         r, factor = self._gaussian(Y, T, dims, normalize)
         logdet = 2.0 * np.log(np.diag(factor[0])).sum()
