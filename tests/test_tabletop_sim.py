@@ -1,4 +1,4 @@
-"""The kinematic robot test bench (planning.sim): tasks, physics, checks and export."""
+"""The kinematic robot test bench (tabletop_sim): tasks, physics, checks and export."""
 
 from __future__ import annotations
 
