@@ -106,7 +106,7 @@ def check_trajectory(state: TabletopState, hand: HandLike, trajectory: np.ndarra
         traj = as_trajectory(trajectory)
     except InvalidActionError as e:
         return str(e)
-    p, arm, ws = traj[:, :3], state.robot.arm(h), state.workspace
+    p, arm, ws = traj[:, :3], state.robot.arm(h), np.asarray(state.robot.workspace)
     name = ("left", "right")[h]
     out = np.flatnonzero(((p < ws[0::2]) | (p > ws[1::2])).any(axis=1))
     if len(out):

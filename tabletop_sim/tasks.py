@@ -38,16 +38,11 @@ class Step(NamedTuple):
     trajectory: np.ndarray | None = None
 
 
-def _objects(task: str, rng: np.random.Generator, clutter: bool) -> list[tuple[str, np.ndarray]]:
-    """(class, centre in metres) of the objects the human generator places for ``task``."""
-    scene = draw_scene(task, rng, clutter)
-    return [(k.name, c / 1000.0) for k, c in zip(scene.kinds[2:], scene.rest[2:], strict=True)]
-
-
 class TableTask:
     """A task: scene sampler, sub-tasks, checks and scripted expert."""
 
     name: str = ""
+    clutter: bool = False  # cooking: an untouched cup and cereals box near the camera
 
     @property
     def short(self) -> str:
@@ -55,8 +50,16 @@ class TableTask:
 
     def reset(self, rng: np.random.Generator, robot: RobotParams = ROBOT,
               motion: MotionParams = MOTION) -> TabletopState:  # fmt: skip
-        """A fresh randomised scene, both arms at rest."""
-        raise NotImplementedError
+        """A fresh randomised scene, both arms at rest: the objects where the human generator
+        places them (:func:`bimacs_pipeline.synth.draw_scene`, in metres), then the roles."""
+        scene = draw_scene(self.name, rng, self.clutter)
+        objects = [(k.name, c / 1000.0) for k, c in zip(scene.kinds[2:], scene.rest[2:])]
+        state = new_state(self.name, objects, robot, motion)
+        self._arrange(state)
+        return state
+
+    def _arrange(self, state: TabletopState) -> None:
+        """Task roles and place destinations of a fresh scene."""
 
     def subtasks(self, state: TabletopState) -> list[str]:
         raise NotImplementedError
@@ -96,13 +99,10 @@ class Cooking(TableTask):
     )
 
     def __init__(self, clutter: bool = False) -> None:
-        self.clutter = clutter  # an untouched cup and cereals box near the camera
+        self.clutter = clutter
 
-    def reset(self, rng: np.random.Generator, robot: RobotParams = ROBOT,
-              motion: MotionParams = MOTION) -> TabletopState:  # fmt: skip
-        state = new_state(self.name, _objects(self.name, rng, self.clutter), robot, motion)
+    def _arrange(self, state: TabletopState) -> None:
         state.roles = {"bowl": "bowl_1", "whisk": "whisk_1", "bottle": "bottle_1"}
-        return state
 
     def subtasks(self, state: TabletopState) -> list[str]:
         return list(self.SUBTASKS)
@@ -162,22 +162,14 @@ class ClearUp(TableTask):
 
     name = resolve_task("clear_up")
 
-    def reset(self, rng: np.random.Generator, robot: RobotParams = ROBOT,
-              motion: MotionParams = MOTION) -> TabletopState:  # fmt: skip
-        state = new_state(self.name, _objects(self.name, rng, False), robot, motion)
+    def _arrange(self, state: TabletopState) -> None:
         box = next(o for o in state.objects.values() if o.cls == "box")
         state.roles = {"box": box.name}
-        items = sorted(
-            (n for n in state.objects if n != box.name), key=lambda n: state.objects[n].home[0]
-        )
-        xs = (
-            box.centre[0] + np.linspace(-0.07, 0.07, len(items))
-            if len(items) > 1
-            else [box.centre[0]]
-        )
-        for n, x in zip(items, xs, strict=True):  # box slots ordered like the objects' x
+        items = sorted((n for n in state.objects if n != box.name),
+                       key=lambda n: state.objects[n].home[0])  # fmt: skip
+        dx = np.linspace(-0.07, 0.07, len(items)) if len(items) > 1 else np.zeros(1)
+        for n, x in zip(items, box.centre[0] + dx, strict=True):  # slots in the objects' x order
             state.destinations[n] = np.array([x, box.centre[1], box.centre[2]])
-        return state
 
     def items(self, state: TabletopState) -> list[str]:
         """The objects to clear, in instance order."""

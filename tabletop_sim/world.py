@@ -198,11 +198,6 @@ class TabletopState:
     events: set[tuple[str, ...]] = field(default_factory=set)  # ("stirred", tool, bowl), ...
 
     @property
-    def workspace(self) -> np.ndarray:
-        """(6,) the EE workspace box ``[x0, x1, y0, y1, z0, z1]``."""
-        return np.asarray(self.robot.workspace, dtype=np.float64)
-
-    @property
     def instances(self) -> list[str]:
         """Node names in ingest order: object id, then instance number (hands included)."""
         names = [*self.objects, *(a.instance for a in self.arms)]

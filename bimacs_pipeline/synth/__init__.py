@@ -29,28 +29,11 @@ from bimacs_pipeline.synth.writer import WRITTEN_MASK, ReleaseTake, cam_norm_jso
 # What the rest of the toolkit may use (the simulator's robot scenes and its release export
 # included); every other name is the generator's own.
 __all__ = [
-    "KINDS",
-    "KINDS_BY_NAME",
-    "SUPPORTED_TASKS",
-    "WRITTEN_MASK",
-    "GroundTruthChoice",
-    "ObjectKind",
-    "Observation",
-    "Plan",
-    "ReleaseTake",
-    "Scene",
-    "Segment",
-    "SynthConfig",
-    "SynthTake",
-    "cam_norm_json",
-    "draw_scene",
-    "generate",
-    "iter_takes",
-    "min_jerk",
-    "past_offset",
-    "simulate",
-    "write_release",
-]
+    "KINDS", "KINDS_BY_NAME", "SUPPORTED_TASKS", "WRITTEN_MASK", "GroundTruthChoice",
+    "ObjectKind", "Observation", "Plan", "ReleaseTake", "Scene", "Segment", "SynthConfig",
+    "SynthTake", "cam_norm_json", "draw_scene", "generate", "iter_takes", "min_jerk",
+    "past_offset", "simulate", "write_release",
+]  # fmt: skip
 
 
 def _jobs(config: SynthConfig) -> list[tuple[SubjectStyle, str, int]]:
