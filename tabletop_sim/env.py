@@ -24,7 +24,7 @@ from bimacs_pipeline.vocab import ACTIONS
 from tabletop_sim.motion import PrimitiveError, default_trajectory
 from tabletop_sim.params import MOTION, ROBOT, MotionParams, RobotParams
 from tabletop_sim.preconditions import feasible, precondition_mask
-from tabletop_sim.primitives import Rollout, advance, prepare
+from tabletop_sim.primitives import advance, prepare
 from tabletop_sim.tasks import Step, TableTask, get_task
 from tabletop_sim.world import InvalidActionError, TabletopState
 
@@ -139,7 +139,7 @@ class TabletopEnv:
         reward = (len(self._done) - before) / n_sub
         terminated = len(self._done) == n_sub
         truncated = state.frame >= self.max_seconds * state.fps
-        return self._observe(roll.boxes), reward, terminated, truncated, self._info(roll)
+        return self._observe(roll.boxes), reward, terminated, truncated, self._info(rollout=roll)
 
     def _observe(self, frames: np.ndarray) -> Observation:
         s = self.state
@@ -154,12 +154,7 @@ class TabletopEnv:
             busy=(s.arms[0].motion is not None, s.arms[1].motion is not None),
         )
 
-    def _info(self, rollout: Rollout | None = None) -> dict[str, Any]:
-        """``success_rate``, ``completed`` sub-tasks and (after a step) the ``rollout``."""
-        info: dict[str, Any] = {
-            "success_rate": self.task.success_rate(self.state),
-            "completed": set(self._done),
-        }
-        if rollout is not None:
-            info["rollout"] = rollout
-        return info
+    def _info(self, **extra: Any) -> dict[str, Any]:
+        """``success_rate``, ``completed`` sub-tasks (after a step also the ``rollout``)."""
+        done = {"success_rate": self.task.success_rate(self.state), "completed": set(self._done)}
+        return done | extra

@@ -80,13 +80,6 @@ def promp_demos(recordings: list[Recording]) -> dict[str, list[tuple[np.ndarray,
     return out
 
 
-def _command(cmd: Step | tuple, hand: int) -> Step:
-    step = Step(*cmd)
-    if step.hand != hand:
-        raise ValueError(f"the policy was asked for hand {hand} but answered for hand {step.hand}")
-    return step
-
-
 def record(task: TableTask | str, state: TabletopState, policy: Policy | None = None,
            max_seconds: float = 180.0, tail_s: float = 0.5
            ) -> tuple[TabletopState, Recording]:  # fmt: skip
@@ -107,7 +100,9 @@ def record(task: TableTask | str, state: TabletopState, policy: Policy | None = 
             cmd = policy(s, h)
             if cmd is None:
                 continue
-            _, action, target, traj = _command(cmd, h)
+            hand, action, target, traj = Step(*cmd)
+            if hand != h:
+                raise ValueError(f"the policy was asked for hand {h} but answered for {hand}")
             centre = s.objects[target].centre.copy() if target else np.full(3, np.nan)
             starts[h] = (s.arms[h].state7(), centre)
             start(s, h, action, target, traj)

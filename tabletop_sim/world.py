@@ -237,9 +237,6 @@ class TabletopState:
     def graspable(self, obj: str) -> bool:
         return obj in self.objects and self.objects[obj].cls not in FIXED_CLASSES
 
-    def containers(self) -> list[SimObject]:
-        return [o for o in self.objects.values() if o.cls == "box"]
-
     def grip_point(self, obj: str, hand: HandLike) -> np.ndarray:
         """(3,) where the EE grasps ``obj``: on top of it, or for a bowl on its rim on the
         arm's side; the hand's box overlaps the object's by :data:`GRIP_OVERLAP`."""
@@ -256,7 +253,7 @@ class TabletopState:
 
     def container_at(self, x: float, z: float) -> SimObject | None:
         """The container whose footprint contains (x, z), if any."""
-        for c in self.containers():
+        for c in (o for o in self.objects.values() if o.cls == "box"):
             b = c.box()
             if b[0] < x < b[1] and b[4] < z < b[5]:
                 return c
@@ -271,15 +268,9 @@ class TabletopState:
     def in_container(self, obj: str) -> bool:
         """``obj`` is not held, its centre lies over a container's footprint and its bottom
         below the container's top."""
-        if self.held_by(obj) is not None:
-            return False
         o = self.objects[obj]
-        ob = o.box()
-        for c in self.containers():
-            b = c.box()
-            if b[0] < o.centre[0] < b[1] and b[4] < o.centre[2] < b[5] and ob[2] < b[3]:
-                return True
-        return False
+        c = None if self.held_by(obj) is not None else self.container_at(o.centre[0], o.centre[2])
+        return c is not None and bool(o.box()[2] < c.box()[3])
 
     def on_table(self, obj: str, tol: float = 0.01) -> bool:
         """``obj`` is not held and rests on the table surface."""
