@@ -2,29 +2,12 @@
 
 The planner first zeroes the action-object pairs that :func:`precondition_mask` rules out in the
 current state, then checks the chosen candidate with :func:`feasible` before executing it; a
-candidate that passes the mask but fails the check counts towards the infeasibility rate.
+candidate that passes the mask but fails the check counts towards the infeasibility rate. The
+precondition table (a *free* object is graspable and held by neither hand) is in
+``docs/simulation.md``; :func:`allowed_targets` is its code.
 
-Precondition table (``h`` the hand, ``o`` the target; a *free* object is graspable (not a hand,
-not the box) and not grasped by either hand; *empty*: ``h`` holds nothing; *at*: ``h``'s
-contact, the object it last approached / holds / grasped):
-
-==========  ============================================================================
-idle        always; no object
-approach    h empty; o free, not in the box, not h's contact, not the other hand's contact
-retreat     h empty, not at rest, last action approach, place or hold; o = last target
-lift        h empty; o = h's contact, free, not in the box, not the other hand's contact
-place       h holds o
-hold        as lift (h at o; o free, not in the box, the other hand not at o)
-pour        h holds a bottle or cup; o a bowl or cup, not held
-stir        h holds a whisk or knife; o a bowl, not held
-cut ...     cut / hammer / saw / screw / wipe: h holds the tool (knife, hammer, saw,
-            screwdriver, sponge); o any other graspable object not held
-drink       h holds a cup or bottle; o = the held object
-==========  ============================================================================
-
-The mask has one column per vocabulary object id plus a last "no object" column (the object
-classes of :class:`taskgraph_models.models.configuration`); a class column is true when some
-instance of the class qualifies. Idle is the only action with "no object".
+The mask has one column per vocabulary object id plus a last "no object" column; a class column
+is true when some instance of the class qualifies. Idle is the only action with "no object".
 """
 
 from __future__ import annotations
@@ -32,13 +15,20 @@ from __future__ import annotations
 import numpy as np
 
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS, OBJECT_ID, OBJECTS
-from taskgraph_models.planning.sim.motion import (
+from tabletop_sim.motion import (
     PRIMITIVE_LIBRARY,
     PrimitiveError,
     default_trajectory,
 )
-from taskgraph_models.planning.sim.params import POUR_FROM, POUR_INTO, STIR_IN, STIR_WITH
-from taskgraph_models.planning.sim.world import HandLike, TabletopState, hand_index
+from tabletop_sim.params import POUR_FROM, POUR_INTO, STIR_IN, STIR_WITH
+from tabletop_sim.world import (
+    HandLike,
+    InvalidActionError,
+    TabletopState,
+    action_index,
+    as_trajectory,
+    hand_index,
+)
 
 A = ACTION_ID
 N_ACTIONS, N_OBJECTS = len(ACTIONS), len(OBJECTS)
@@ -55,13 +45,9 @@ TOOLS: dict[int, frozenset[str]] = {
 _RETREAT_AFTER = frozenset({A["approach"], A["place"], A["hold"]})
 
 
-def _action(action: int | str) -> int:
-    return A[action] if isinstance(action, str) else int(action)
-
-
 def allowed_targets(state: TabletopState, hand: HandLike, action: int | str) -> list[str | None]:
     """Target instances (None = no object) that satisfy the preconditions of ``action``."""
-    h, a = hand_index(hand), _action(action)
+    h, a = hand_index(hand), action_index(action)
     arm, other = state.arms[h], state.arms[1 - h]
     held = arm.held
     free = [n for n in state.objects if state.graspable(n) and state.held_by(n) is None]
@@ -109,23 +95,6 @@ def precondition_mask(state: TabletopState, hand: HandLike) -> np.ndarray:
     return mask
 
 
-def resolve_target(
-    state: TabletopState, hand: HandLike, action: int | str, object_id: int
-) -> str | None:
-    """The instance of class ``object_id`` the pair refers to: the qualifying one nearest the
-    EE (None for "no object"); raises ``ValueError`` when no instance qualifies."""
-    names = allowed_targets(state, hand, action)
-    if object_id == NO_OBJECT:
-        if None in names:
-            return None
-        raise ValueError(f"{ACTIONS[_action(action)]} needs an object")
-    cands = [n for n in names if n is not None and OBJECT_ID[state.objects[n].cls] == object_id]
-    if not cands:
-        raise ValueError(f"no {OBJECTS[object_id]} qualifies for {ACTIONS[_action(action)]}")
-    p = state.arms[hand_index(hand)].position
-    return min(cands, key=lambda n: float(np.linalg.norm(state.objects[n].centre - p)))
-
-
 def check_trajectory(state: TabletopState, hand: HandLike, trajectory: np.ndarray) -> str:
     """Why the EE path violates the workspace, the arm's side or its reach ("" if it doesn't).
 
@@ -133,10 +102,11 @@ def check_trajectory(state: TabletopState, hand: HandLike, trajectory: np.ndarra
     -side_limit``: the left arm may not cross far into the right side and vice versa), reach
     sphere around the shoulder; then the gripper range [0, 1]."""
     h = hand_index(hand)
-    traj = np.asarray(trajectory, dtype=np.float64)
-    if traj.ndim != 2 or traj.shape[1] != 7 or len(traj) == 0 or not np.isfinite(traj).all():
-        return f"trajectory: expected a finite (T >= 1, 7) array, got {traj.shape}"
-    p, arm, ws = traj[:, :3], state.robot.arm(h), state.workspace
+    try:
+        traj = as_trajectory(trajectory)
+    except InvalidActionError as e:
+        return str(e)
+    p, arm, ws = traj[:, :3], state.robot.arm(h), np.asarray(state.robot.workspace)
     name = ("left", "right")[h]
     out = np.flatnonzero(((p < ws[0::2]) | (p > ws[1::2])).any(axis=1))
     if len(out):
@@ -157,21 +127,16 @@ def check_trajectory(state: TabletopState, hand: HandLike, trajectory: np.ndarra
     return ""
 
 
-def feasible(
-    state: TabletopState,
-    hand: HandLike,
-    action: int | str,
-    target: str | None,
-    trajectory: np.ndarray | None = None,
-    library: frozenset[int] = PRIMITIVE_LIBRARY,
-) -> tuple[bool, str]:
+def feasible(state: TabletopState, hand: HandLike, action: int | str,
+             target: str | None, trajectory: np.ndarray | None = None,
+             library: frozenset[int] = PRIMITIVE_LIBRARY) -> tuple[bool, str]:  # fmt: skip
     """Physical feasibility: ``(True, "ok")`` or ``(False, reason)``.
 
     Reasons start with their category: ``missing primitive`` (the action is not in the
     robot's ``library``), ``unknown target``, ``no trajectory`` (the default one cannot be
     scripted here), ``trajectory``, ``workspace``, ``side``, ``reach``, ``gripper``. The
     symbolic preconditions are not re-checked (see :func:`precondition_mask`)."""
-    a = _action(action)
+    a = action_index(action)
     if a not in library:
         return False, f"missing primitive: no {ACTIONS[a]!r} primitive"
     if target is not None and target not in state.objects:

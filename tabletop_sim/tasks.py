@@ -17,12 +17,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from bimacs_pipeline.synth.scene import Scene, clear_up_scene, cooking_scene
-from bimacs_pipeline.synth.style import SubjectStyle
+from bimacs_pipeline.synth import draw_scene
 from bimacs_pipeline.vocab import ACTION_ID, resolve_task
-from taskgraph_models.planning.sim.params import MOTION, ROBOT, MotionParams, RobotParams
-from taskgraph_models.planning.sim.preconditions import check_trajectory
-from taskgraph_models.planning.sim.world import TabletopState, new_state
+from tabletop_sim.params import MOTION, ROBOT, MotionParams, RobotParams
+from tabletop_sim.preconditions import check_trajectory
+from tabletop_sim.world import TabletopState, new_state
 
 A = ACTION_ID
 LEFT, RIGHT = 0, 1
@@ -30,36 +29,37 @@ RETREATED = "hands retreated"
 
 
 class Step(NamedTuple):
-    """One primitive command: hand index, action id, target instance (None: no object)."""
+    """One primitive command: hand index, action id, target instance (None: no object) and the
+    (T, 7) trajectory to follow (None: the scripted default of :mod:`motion`)."""
 
     hand: int
     action: int
     target: str | None
-
-
-def _style(clutter: bool) -> SubjectStyle:
-    """The synth scene functions take a subject style; only ``clutter`` matters here."""
-    return SubjectStyle(1, 1.0, 1.0, 0.0, 0.0, 1.0, 0.0, clutter, 260.0, -1420.0)
-
-
-def _objects(scene: Scene) -> list[tuple[str, np.ndarray]]:
-    return [(k.name, c / 1000.0) for k, c in zip(scene.kinds[2:], scene.rest[2:], strict=True)]
+    trajectory: np.ndarray | None = None
 
 
 class TableTask:
     """A task: scene sampler, sub-tasks, checks and scripted expert."""
 
     name: str = ""
+    clutter: bool = False  # cooking: an untouched cup and cereals box near the camera
 
     @property
     def short(self) -> str:
         return self.name.split("_", 3)[-1]
 
-    def reset(
-        self, rng: np.random.Generator, robot: RobotParams = ROBOT, motion: MotionParams = MOTION
-    ) -> TabletopState:
-        """A fresh randomised scene, both arms at rest."""
-        raise NotImplementedError
+    def reset(self, rng: np.random.Generator, robot: RobotParams = ROBOT,
+              motion: MotionParams = MOTION) -> TabletopState:  # fmt: skip
+        """A fresh randomised scene, both arms at rest: the objects where the human generator
+        places them (:func:`bimacs_pipeline.synth.draw_scene`, in metres), then the roles."""
+        scene = draw_scene(self.name, rng, self.clutter)
+        objects = [(k.name, c / 1000.0) for k, c in zip(scene.kinds[2:], scene.rest[2:])]
+        state = new_state(self.name, objects, robot, motion)
+        self._arrange(state)
+        return state
+
+    def _arrange(self, state: TabletopState) -> None:
+        """Task roles and place destinations of a fresh scene."""
 
     def subtasks(self, state: TabletopState) -> list[str]:
         raise NotImplementedError
@@ -74,11 +74,6 @@ class TableTask:
     def expert_step(self, state: TabletopState, hand: int) -> Step | None:
         """The expert's next primitive for ``hand`` (None: nothing left to do)."""
         raise NotImplementedError
-
-    def expert_plan(self, state: TabletopState) -> tuple[Step | None, Step | None]:
-        """Next primitive per hand (left, right); None for a busy hand or one that is done."""
-        free = [a.motion is None for a in state.arms]
-        return tuple(self.expert_step(state, h) if free[h] else None for h in (0, 1))  # type: ignore[return-value]
 
     @staticmethod
     def _finish_hand(state: TabletopState, hand: int) -> Step | None:
@@ -104,16 +99,10 @@ class Cooking(TableTask):
     )
 
     def __init__(self, clutter: bool = False) -> None:
-        self.clutter = clutter  # an untouched cup and cereals box near the camera
+        self.clutter = clutter
 
-    def reset(
-        self, rng: np.random.Generator, robot: RobotParams = ROBOT, motion: MotionParams = MOTION
-    ) -> TabletopState:
-        state = new_state(
-            self.name, _objects(cooking_scene(rng, _style(self.clutter))), robot, motion
-        )
+    def _arrange(self, state: TabletopState) -> None:
         state.roles = {"bowl": "bowl_1", "whisk": "whisk_1", "bottle": "bottle_1"}
-        return state
 
     def subtasks(self, state: TabletopState) -> list[str]:
         return list(self.SUBTASKS)
@@ -173,23 +162,14 @@ class ClearUp(TableTask):
 
     name = resolve_task("clear_up")
 
-    def reset(
-        self, rng: np.random.Generator, robot: RobotParams = ROBOT, motion: MotionParams = MOTION
-    ) -> TabletopState:
-        state = new_state(self.name, _objects(clear_up_scene(rng, _style(False))), robot, motion)
+    def _arrange(self, state: TabletopState) -> None:
         box = next(o for o in state.objects.values() if o.cls == "box")
         state.roles = {"box": box.name}
-        items = sorted(
-            (n for n in state.objects if n != box.name), key=lambda n: state.objects[n].home[0]
-        )
-        xs = (
-            box.centre[0] + np.linspace(-0.07, 0.07, len(items))
-            if len(items) > 1
-            else [box.centre[0]]
-        )
-        for n, x in zip(items, xs, strict=True):  # box slots ordered like the objects' x
+        items = sorted((n for n in state.objects if n != box.name),
+                       key=lambda n: state.objects[n].home[0])  # fmt: skip
+        dx = np.linspace(-0.07, 0.07, len(items)) if len(items) > 1 else np.zeros(1)
+        for n, x in zip(items, box.centre[0] + dx, strict=True):  # slots in the objects' x order
             state.destinations[n] = np.array([x, box.centre[1], box.centre[2]])
-        return state
 
     def items(self, state: TabletopState) -> list[str]:
         """The objects to clear, in instance order."""

@@ -2,25 +2,17 @@
 
 A primitive ``(hand, action, target)`` runs along a (T, 7) trajectory (the conditioned ProMP
 mean the planner supplies, or :func:`motion.default_trajectory`), one row per simulation step
-(30 fps), one frame of boxes per step. The physics is purely kinematic:
-
-- **grasp**: when the gripper closes (opening falls below 0.5) and the EE is within
-  ``grasp_tol`` of a free object's grip point, the object is attached rigidly (nearest such
-  object, the primitive's target first); **release**: when it opens again the object drops
-  vertically onto its support (a container's floor or the table; no stacking, no collisions).
-- **events** (``state.events``, used by the sub-task checks): a stir counts when the held tool's
-  centre stayed over the bowl with its bottom below the rim for ``STIR_MIN_S``; a pour when the
-  held object's up axis was tilted by >= ``POUR_MIN_TILT`` with the EE over the receptacle for
-  ``POUR_MIN_S``; a hold when the empty hand stayed within ``contact_tol`` of the grip point
-  for ``HOLD_MIN_S``.
-- when a primitive ends: ``last_action`` / ``last_target`` (idle excluded) and ``contact``: the
-  held object, else the nearest free object whose *approach zone* (the segment from its centre
-  to its pre-grasp point) is within ``at_tol`` of the EE.
+(30 fps), one frame of boxes per step. The physics is purely kinematic (``docs/simulation.md``):
+a closing gripper near a free object's grip point grasps it rigidly, an opening one drops it
+onto its support; stir / pour / hold events count when their condition held long enough; when
+a primitive ends, ``last_action`` / ``last_target`` and the hand's ``contact`` are updated.
 
 Both arms can run primitives at once (asynchronous boundaries): :func:`start` a primitive on a
-free arm, :func:`advance` until the first running primitive ends. :func:`execute` is the
-one-call form: start one primitive and run until it ends (a primitive already running on the
-other arm continues meanwhile; an arm with nothing to do stands still, labelled idle).
+free arm, :func:`advance` until the first running primitive ends (both change the state in
+place: the loops of :class:`tabletop_sim.env.TabletopEnv` and :func:`recording.record`).
+:func:`execute` is the one-call form on a copy: start one primitive and run until it ends (a
+primitive already running on the other arm continues meanwhile; an arm with nothing to do
+stands still, labelled idle).
 """
 
 from __future__ import annotations
@@ -31,20 +23,23 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from bimacs_pipeline.vocab import ACTION_ID, OBJECT_ID
-from taskgraph_models.planning.sim.motion import default_trajectory
-from taskgraph_models.planning.sim.params import (
+from tabletop_sim.motion import default_trajectory
+from tabletop_sim.params import (
     HAND_EXTENTS,
     HOLD_MIN_S,
     POUR_MIN_S,
     POUR_MIN_TILT,
     STIR_MIN_S,
 )
-from taskgraph_models.planning.sim.world import (
+from tabletop_sim.world import (
     Arm,
     Grasp,
     HandLike,
+    InvalidActionError,
     Motion,
     TabletopState,
+    action_index,
+    as_trajectory,
     hand_index,
     rotation,
     to_boxes,
@@ -66,10 +61,6 @@ class Rollout:
     grasped: list[tuple[int, str, int]] = field(default_factory=list)  # (hand, object, frame)
     released: list[tuple[int, str, int]] = field(default_factory=list)
 
-    @property
-    def n_frames(self) -> int:
-        return self.boxes.shape[0]
-
     @staticmethod
     def concat(parts: list[Rollout], n_nodes: int) -> Rollout:
         if not parts:
@@ -86,40 +77,28 @@ class Rollout:
 _ARRAYS = ("boxes", "action", "object_", "target", "ee")
 
 
-def _start(
-    state: TabletopState,
-    hand: HandLike,
-    action: int | str,
-    target: str | None,
-    trajectory: np.ndarray | None,
-) -> None:
-    h = hand_index(hand)
-    a = A[action] if isinstance(action, str) else int(action)
+def prepare(state: TabletopState, hand: HandLike, action: int | str,
+            target: str | None, trajectory: np.ndarray | None = None
+            ) -> tuple[int, Motion]:  # fmt: skip
+    """Check a command and build its primitive, ``(hand index, motion)``, leaving ``state``
+    alone; :class:`InvalidActionError` for an unknown hand, action or target, a busy arm, a bad
+    trajectory or (``trajectory=None``) a default that cannot be scripted."""
+    h, a = hand_index(hand), action_index(action)
     arm = state.arms[h]
     if arm.motion is not None:
-        raise RuntimeError(f"{arm.instance} is still executing a primitive")
+        raise InvalidActionError(f"{arm.instance} is still executing a primitive")
     if target is not None and target not in state.objects:
-        raise ValueError(f"unknown target {target!r}")
+        raise InvalidActionError(f"unknown target {target!r}")
     if trajectory is None:
-        traj = default_trajectory(state, h, a, target)
-    else:
-        traj = np.array(trajectory, dtype=np.float64)
-        if traj.ndim != 2 or traj.shape[1] != 7 or len(traj) == 0 or not np.isfinite(traj).all():
-            raise ValueError(f"a trajectory must be a finite (T >= 1, 7) array, got {traj.shape}")
-    arm.motion = Motion(a, target, traj, state.frame)
+        return h, Motion(a, target, default_trajectory(state, h, a, target), state.frame)
+    return h, Motion(a, target, as_trajectory(trajectory), state.frame)
 
 
-def start(
-    state: TabletopState,
-    hand: HandLike,
-    action: int | str,
-    target: str | None,
-    trajectory: np.ndarray | None = None,
-) -> TabletopState:
-    """A copy of ``state`` with the primitive started on ``hand`` (which must be free)."""
-    new = state.copy()
-    _start(new, hand, action, target, trajectory)
-    return new
+def start(state: TabletopState, hand: HandLike, action: int | str, target: str | None,
+          trajectory: np.ndarray | None = None) -> None:  # fmt: skip
+    """In place: start the primitive on ``hand`` (which must be free); see :func:`prepare`."""
+    h, motion = prepare(state, hand, action, target, trajectory)
+    state.arms[h].motion = motion
 
 
 def _contact(state: TabletopState, arm: Arm) -> str | None:
@@ -245,8 +224,8 @@ def _finish(state: TabletopState, arm: Arm) -> None:
     arm.contact = _contact(state, arm)
 
 
-def _advance(state: TabletopState) -> Rollout:
-    """In place: run until the first running primitive ends."""
+def advance(state: TabletopState) -> Rollout:
+    """In place: run until the first running primitive ends; what happened meanwhile."""
     arms = [a for a in state.arms if a.motion is not None]
     parts: list[Rollout] = []
     if not arms:
@@ -280,28 +259,18 @@ def _advance(state: TabletopState) -> Rollout:
     return result
 
 
-def advance(state: TabletopState) -> tuple[TabletopState, Rollout]:
-    """Run until the first running primitive ends: (new state, what happened)."""
-    new = state.copy()
-    return new, _advance(new)
-
-
-def execute(
-    state: TabletopState,
-    hand: HandLike,
-    action: int | str,
-    target: str | None,
-    trajectory: np.ndarray | None = None,
-) -> tuple[TabletopState, np.ndarray, Rollout]:
+def execute(state: TabletopState, hand: HandLike, action: int | str,
+            target: str | None, trajectory: np.ndarray | None = None
+            ) -> tuple[TabletopState, np.ndarray, Rollout]:  # fmt: skip
     """Run one primitive to its end: ``(new_state, frames (T, N, 6), info)``.
 
     ``trajectory`` (T, 7) is the EE path to follow (position, rotation vector, gripper); None
     scripts the default one. ``info`` holds per-frame labels and EE poses, grasps, releases."""
     new = state.copy()
     h = hand_index(hand)
-    _start(new, h, action, target, trajectory)
+    start(new, h, action, target, trajectory)
     parts = []
     while new.arms[h].motion is not None:
-        parts.append(_advance(new))
+        parts.append(advance(new))
     info = Rollout.concat(parts, len(new.instances))
     return new, info.boxes, info

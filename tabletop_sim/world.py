@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from bimacs_pipeline.synth.catalogue import KINDS
-from bimacs_pipeline.vocab import ACTION_ID, HANDS, OBJECT_ID
-from taskgraph_models.planning.sim.params import (
+from bimacs_pipeline.synth import KINDS_BY_NAME
+from bimacs_pipeline.vocab import ACTION_ID, ACTIONS, HANDS, OBJECT_ID
+from tabletop_sim.params import (
     BOX_FLOOR,
     FIXED_CLASSES,
     FPS,
@@ -40,21 +40,47 @@ from taskgraph_models.planning.sim.params import (
 
 #: Object sizes (m) by canonical class name, from the synthetic generator's catalogue.
 OBJECT_SIZES: dict[str, tuple[float, float, float]] = {
-    k.name: tuple(v / 1000.0 for v in k.rest) for k in KINDS.values()
+    name: tuple(v / 1000.0 for v in k.rest) for name, k in KINDS_BY_NAME.items()
 }
 HandLike = int | str
+
+
+class InvalidActionError(ValueError):
+    """A command the simulation cannot run: unknown hand, action or target, a busy arm, a
+    trajectory that is not a finite (T, 7) array, or a primitive that cannot be scripted."""
 
 
 def hand_index(hand: HandLike) -> int:
     """0 / ``"left_hand"`` / ``"left"`` -> 0, 1 / ``"right_hand"`` / ``"right"`` -> 1."""
     if isinstance(hand, (int, np.integer)):
         if hand not in (0, 1):
-            raise ValueError(f"hand index must be 0 (left) or 1 (right), got {hand}")
+            raise InvalidActionError(f"hand index must be 0 (left) or 1 (right), got {hand}")
         return int(hand)
     name = hand if hand.endswith("_hand") else f"{hand}_hand"
     if name not in HANDS:
-        raise ValueError(f"unknown hand {hand!r}; expected one of {HANDS}")
+        raise InvalidActionError(f"unknown hand {hand!r}; expected one of {HANDS}")
     return HANDS.index(name)
+
+
+def action_index(action: int | str) -> int:
+    """Vocabulary action id of an id or a name (``"approach"``)."""
+    if isinstance(action, str):
+        if action not in ACTION_ID:
+            raise InvalidActionError(f"unknown action {action!r}; expected one of {ACTIONS}")
+        return ACTION_ID[action]
+    if not 0 <= int(action) < len(ACTIONS):
+        raise InvalidActionError(f"action id must lie in [0, {len(ACTIONS)}), got {action}")
+    return int(action)
+
+
+def as_trajectory(trajectory: np.ndarray) -> np.ndarray:
+    """A (T, 7) float64 copy of ``trajectory``; :class:`InvalidActionError` unless it is finite with
+    T >= 1 rows of EE position, rotation vector and gripper opening."""
+    traj = np.array(trajectory, dtype=np.float64)
+    if traj.ndim != 2 or traj.shape[1] != 7 or len(traj) == 0 or not np.isfinite(traj).all():
+        shape = traj.shape
+        raise InvalidActionError(f"trajectory: expected a finite (T >= 1, 7) array, got {shape}")
+    return traj
 
 
 def rotation(rotvec: np.ndarray) -> np.ndarray:
@@ -172,11 +198,6 @@ class TabletopState:
     events: set[tuple[str, ...]] = field(default_factory=set)  # ("stirred", tool, bowl), ...
 
     @property
-    def workspace(self) -> np.ndarray:
-        """(6,) the EE workspace box ``[x0, x1, y0, y1, z0, z1]``."""
-        return np.asarray(self.robot.workspace, dtype=np.float64)
-
-    @property
     def instances(self) -> list[str]:
         """Node names in ingest order: object id, then instance number (hands included)."""
         names = [*self.objects, *(a.instance for a in self.arms)]
@@ -216,9 +237,6 @@ class TabletopState:
     def graspable(self, obj: str) -> bool:
         return obj in self.objects and self.objects[obj].cls not in FIXED_CLASSES
 
-    def containers(self) -> list[SimObject]:
-        return [o for o in self.objects.values() if o.cls == "box"]
-
     def grip_point(self, obj: str, hand: HandLike) -> np.ndarray:
         """(3,) where the EE grasps ``obj``: on top of it, or for a bowl on its rim on the
         arm's side; the hand's box overlaps the object's by :data:`GRIP_OVERLAP`."""
@@ -235,7 +253,7 @@ class TabletopState:
 
     def container_at(self, x: float, z: float) -> SimObject | None:
         """The container whose footprint contains (x, z), if any."""
-        for c in self.containers():
+        for c in (o for o in self.objects.values() if o.cls == "box"):
             b = c.box()
             if b[0] < x < b[1] and b[4] < z < b[5]:
                 return c
@@ -250,15 +268,9 @@ class TabletopState:
     def in_container(self, obj: str) -> bool:
         """``obj`` is not held, its centre lies over a container's footprint and its bottom
         below the container's top."""
-        if self.held_by(obj) is not None:
-            return False
         o = self.objects[obj]
-        ob = o.box()
-        for c in self.containers():
-            b = c.box()
-            if b[0] < o.centre[0] < b[1] and b[4] < o.centre[2] < b[5] and ob[2] < b[3]:
-                return True
-        return False
+        c = None if self.held_by(obj) is not None else self.container_at(o.centre[0], o.centre[2])
+        return c is not None and bool(o.box()[2] < c.box()[3])
 
     def on_table(self, obj: str, tol: float = 0.01) -> bool:
         """``obj`` is not held and rests on the table surface."""
@@ -271,12 +283,9 @@ class TabletopState:
         return a.held is None and bool(near)
 
 
-def new_state(
-    task: str,
-    objects: list[tuple[str, np.ndarray]],
-    robot: RobotParams = ROBOT,
-    motion: MotionParams = MOTION,
-) -> TabletopState:
+def new_state(task: str, objects: list[tuple[str, np.ndarray]],
+              robot: RobotParams = ROBOT, motion: MotionParams = MOTION
+              ) -> TabletopState:  # fmt: skip
     """A state with both arms at rest and ``objects`` (class, centre) standing upright.
 
     Instances are numbered per class in the given order (``cup_1``, ``cup_2``); the hands are

@@ -4,7 +4,10 @@
 free the policy is asked for that arm's next primitive, then the simulation advances until the
 first running primitive ends. The result is a :class:`Recording`: per-frame canonical boxes,
 per-hand labels (action, object id, target node) and every executed primitive with its
-end-effector trajectory (for fitting one ProMP per action).
+end-effector trajectory (for fitting one ProMP per action). :func:`robot_demonstrations`
+records the scripted expert with the robot's motion style (the default primitives of
+:mod:`motion`: straight, slower, with a pre-grasp above the object; speed, heights and
+durations varied per demonstration) after a short random idle per hand.
 """
 
 from __future__ import annotations
@@ -15,11 +18,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS
-from taskgraph_models.planning.sim.primitives import Rollout, _advance, _start
-from taskgraph_models.planning.sim.tasks import Step, TableTask, get_task
-from taskgraph_models.planning.sim.world import TabletopState
+from tabletop_sim.primitives import Rollout, advance, start
+from tabletop_sim.tasks import Step, TableTask, get_task
+from tabletop_sim.world import TabletopState
 
-#: A policy: (state, hand index) -> Step, (hand, action, target, trajectory) or None.
+#: A policy: (state, hand index) -> Step (or a plain (hand, action, target[, trajectory])
+#: tuple), None when the hand has nothing (more) to do.
 Policy = Callable[[TabletopState, int], "Step | tuple | None"]
 
 
@@ -36,11 +40,6 @@ class PrimitiveRecord:
     start_pose: np.ndarray  # (7,) EE pose + gripper just before the first row
     target_centre: np.ndarray  # (3,) target object centre at the start (NaN: none)
     target_end: np.ndarray  # (3,) target object centre at the end (place: where it was put)
-
-    @property
-    def goal(self) -> np.ndarray:
-        """(3,) where the EE ended."""
-        return self.trajectory[-1, :3]
 
     def promp_sample(self, fps: float) -> tuple[np.ndarray, np.ndarray]:
         """``(t, Y)`` for :meth:`ProMPLibrary.fit`: times (s) and the rows with the start pose
@@ -67,17 +66,8 @@ class Recording:
     completed: set[str] = field(default_factory=set)
 
     @property
-    def n_frames(self) -> int:
-        return self.boxes.shape[0]
-
-    @property
     def success_rate(self) -> float:
         return len(self.completed) / len(self.subtasks) if self.subtasks else 0.0
-
-    def primitives_of(self, action: int | str) -> list[PrimitiveRecord]:
-        """The executed primitives of one action (e.g. to fit its ProMP)."""
-        a = ACTION_ID[action] if isinstance(action, str) else action
-        return [p for p in self.primitives if p.action == a]
 
 
 def promp_demos(recordings: list[Recording]) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
@@ -90,20 +80,9 @@ def promp_demos(recordings: list[Recording]) -> dict[str, list[tuple[np.ndarray,
     return out
 
 
-def _command(cmd: Step | tuple, hand: int) -> tuple[int, str | None, np.ndarray | None]:
-    h, action, target, *rest = cmd
-    if h != hand:
-        raise ValueError(f"the policy was asked for hand {hand} but answered for hand {h}")
-    return int(action), target, (rest[0] if rest else None)
-
-
-def record(
-    task: TableTask | str,
-    state: TabletopState,
-    policy: Policy | None = None,
-    max_seconds: float = 180.0,
-    tail_s: float = 0.5,
-) -> tuple[TabletopState, Recording]:
+def record(task: TableTask | str, state: TabletopState, policy: Policy | None = None,
+           max_seconds: float = 180.0, tail_s: float = 0.5
+           ) -> tuple[TabletopState, Recording]:  # fmt: skip
     """Run ``policy`` (default: the task's expert) from ``state`` until every hand is done
     (or ``max_seconds``), then ``tail_s`` of idle; returns the final state and the recording."""
     task = get_task(task) if isinstance(task, str) else task
@@ -121,18 +100,20 @@ def record(
             cmd = policy(s, h)
             if cmd is None:
                 continue
-            action, target, traj = _command(cmd, h)
+            hand, action, target, traj = Step(*cmd)
+            if hand != h:
+                raise ValueError(f"the policy was asked for hand {h} but answered for {hand}")
             centre = s.objects[target].centre.copy() if target else np.full(3, np.nan)
             starts[h] = (s.arms[h].state7(), centre)
-            _start(s, h, action, target, traj)
+            start(s, h, action, target, traj)
         if all(a.motion is None for a in s.arms):
             if tail or tail_s <= 0:
                 break
             tail = True  # both done: a last idle stretch, like the end of a human take
             n = max(1, round(tail_s * s.fps))
             for a in s.arms:
-                _start(s, a.hand, ACTION_ID["idle"], None, np.repeat(a.state7()[None], n, 0))
-        part = _advance(s)
+                start(s, a.hand, ACTION_ID["idle"], None, np.repeat(a.state7()[None], n, 0))
+        part = advance(s)
         parts.append(part)
         for h, mo in part.finished:
             pose, centre = starts.pop(h, (mo.trajectory[0], np.full(3, np.nan)))
@@ -162,3 +143,35 @@ def record(
         completed=task.check(s),
     )
     return s, rec
+
+
+def robot_demonstrations(task: TableTask | str, n: int, rng: np.random.Generator,
+                         noise_m: float = 0.0,
+                         idle_s: tuple[float, float] = (0.2, 1.0)) -> list[Recording]:  # fmt: skip
+    """``n`` scripted robot demonstrations of ``task`` in fresh random scenes.
+
+    Per demonstration: a new scene (``task.reset``), the motion style varied
+    (:meth:`MotionParams.jitter`), a random idle of ``idle_s`` seconds per hand at the start,
+    then the expert. ``noise_m`` adds Gaussian tracking noise (sd, metres) to the recorded
+    boxes (not to the trajectories). Deterministic given ``rng``."""
+    task = get_task(task) if isinstance(task, str) else task
+    out = []
+    for _ in range(n):
+        state = task.reset(rng)
+        state.motion = state.motion.jitter(rng)
+        waits = {h: max(1, round(float(rng.uniform(*idle_s)) * state.fps)) for h in (0, 1)}
+
+        def policy(s: TabletopState, h: int, waits: dict[int, int] = waits) -> Step | None:
+            if h in waits:  # the first command of each hand: stand still a moment
+                still = np.repeat(s.arms[h].state7()[None], waits.pop(h), axis=0)
+                return Step(h, ACTION_ID["idle"], None, still)
+            return task.expert_step(s, h)
+
+        _, rec = record(task, state, policy)
+        if noise_m > 0:
+            b = rec.boxes + rng.normal(0.0, noise_m, size=rec.boxes.shape)
+            lo, hi = np.minimum(b[..., 0::2], b[..., 1::2]), np.maximum(b[..., 0::2], b[..., 1::2])
+            b[..., 0::2], b[..., 1::2] = lo, hi
+            rec.boxes = b
+        out.append(rec)
+    return out
