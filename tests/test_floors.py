@@ -109,7 +109,7 @@ def test_lr_schedule_warms_up_then_decays_to_the_floor():
     total = 100
     f = [lr_factor(s, total, "cosine", 0.1, 0.05) for s in range(total)]
     assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
-    assert all(a >= b for a, b in itertools.pairwise(f))  # non-increasing after warm-up
+    assert all(a >= b for a, b in itertools.pairwise(f[9:]))  # non-increasing after warm-up
     assert f[-1] == pytest.approx(0.05, abs=1e-3)
     assert lr_factor(50, total, "constant", 0.0) == 1.0
     with pytest.raises(ValueError, match="unknown schedule"):

@@ -134,11 +134,13 @@ PINNED_TRIALS = {
     "17.266666666666666\nexpert_promp,clear_up,1,1.0,0.25806451612903225,,31,False,"
     "21.566666666666666\n",
 }
+# re-pinned once, for the intended change of the models and training (issue 13: copy skip,
+# residual motion, beta_MSE on metres, validation); the seams must not move it again
 PINNED_MODEL_TRIALS = (
     HEAD
-    + "mpnn,cooking,0,0.0,0.2777777777777778,0.2161240595976336,18,False,8.0\n"
+    + "mpnn,cooking,0,0.0,0.08695652173913043,0.047667691361096574,23,False,8.0\n"
     + HEAD
-    + "mpnn,clear_up,0,0.0,0.5652173913043478,0.2963527269170827,23,False,8.066666666666666\n"
+    + "mpnn,clear_up,0,0.0,0.043478260869565216,0.04249050905021627,23,False,8.0\n"
 )
 
 
