@@ -66,6 +66,9 @@ class TrainConfig:
     validation: str = "auto"  # auto | subject | take | none (data.validation_takes)
     select_on: str = "loss"  # validation quantity that picks the best epoch ("loss" or a metric)
     patience: int | None = 2  # epochs without validation improvement before stopping
+    #: augmentation: std (metres) of a random translation of the whole scene per training
+    #: sample, history and targets alike (0: off)
+    translate_m: float = 0.0
     device: str = "cpu"  # cpu | cuda | auto
     threads: int | None = None  # torch CPU threads (None: torch's default)
 
@@ -123,6 +126,16 @@ def _score(entry: dict, select_on: str) -> float:
     """Lower is better: the validation loss, the RMSE, or minus an accuracy."""
     v = entry["val"][select_on]
     return v if select_on in ("loss", "motion_rmse_m") else -v
+
+
+def translated(batch: dict[str, torch.Tensor], sigma: np.ndarray,
+               rng: np.random.Generator) -> dict[str, torch.Tensor]:  # fmt: skip
+    """The batch with every sample's scene shifted by one random offset ~ N(0, sigma^2) per
+    axis (standardised units, (3,)): the history positions and the motion targets alike, so a
+    displacement target is unchanged and only where the scene lies moves."""
+    B = batch["pos"].shape[0]
+    d = torch.from_numpy((rng.standard_normal((B, 1, 1, 3)) * sigma).astype(np.float32))
+    return batch | {"pos": batch["pos"] + d, "motion": batch["motion"] + d}  # (B, 1, 1, 3)
 
 
 def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
@@ -244,6 +257,8 @@ def train_run(
                 g["lr"] = cfg.lr * lr_factor(
                     epoch * steps_per_epoch + step, total_steps, cfg.schedule, cfg.warmup
                 )
+            if cfg.translate_m:
+                batch = translated(batch, cfg.translate_m / train_ds.std, rng)
             batch = _to(batch, device)
             with autocast:
                 out = model(batch)
