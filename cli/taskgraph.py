@@ -70,6 +70,9 @@ ValidationOpt = Annotated[
 PatienceOpt = Annotated[
     int, typer.Option(help="early stopping: epochs without validation improvement (0: never)")
 ]
+TranslateOpt = Annotated[
+    float, typer.Option(help="augmentation: std (m) of a random scene translation per sample")
+]
 PaperOpt = Annotated[
     bool,
     typer.Option(
@@ -90,12 +93,14 @@ def _train_cfg(
     validation: Validation = Validation.auto,
     patience: int = _DEFAULT.patience or 0,
     paper: bool = False,
+    translate_m: float = _DEFAULT.translate_m,
 ) -> TrainConfig:
     common = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed,
               "max_steps_per_epoch": max_steps, "device": device.value}  # fmt: skip
     if paper:
         return TrainConfig.paper(**common)
-    return TrainConfig(**common, validation=validation.value, patience=patience or None)
+    return TrainConfig(**common, validation=validation.value, patience=patience or None,
+                       translate_m=translate_m)  # fmt: skip
 
 
 def _models(chosen: list[ModelName]) -> list[str]:
@@ -174,6 +179,7 @@ def cv(
     device: DeviceOpt = Device.cpu,
     validation: ValidationOpt = Validation.auto,
     patience: PatienceOpt = _DEFAULT.patience or 0,
+    translate_m: TranslateOpt = _DEFAULT.translate_m,
     paper_settings: PaperOpt = False,
 ) -> None:
     """Leave-one-subject-out cross-validation over subjects and seeds, beside the trivial
@@ -185,7 +191,7 @@ def cv(
     try:
         store = read_store(shards)
         cfg = _train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
-                         paper_settings)  # fmt: skip
+                         paper_settings, translate_m)  # fmt: skip
         with _rich_progress() as prog:
             bar = prog.add_task("cv", total=n_runs(store, names, seeds, task, subject))
             label = ["cv"]
@@ -247,7 +253,7 @@ def baselines(
         raise typer.Exit(2)
     if out is not None:
         write_results(df, out, "Trivial floors (LOSO test splits)")
-    by_fold = df.assign(row=df["model"] + " | " + df["subject"])
+    by_fold = df.assign(row=df["model"] + " @ " + df["subject"])
     console.print(markdown(summarise(by_fold, by="row")), soft_wrap=True, markup=False)
 
 
@@ -265,6 +271,7 @@ def train(
     device: DeviceOpt = Device.cpu,
     validation: ValidationOpt = Validation.auto,
     patience: PatienceOpt = _DEFAULT.patience or 0,
+    translate_m: TranslateOpt = _DEFAULT.translate_m,
     paper_settings: PaperOpt = False,
 ) -> None:
     """Train one model (resumes from OUT/last when present); selects the best validation
@@ -283,7 +290,7 @@ def train(
             else store.meta.normalisation["all"]
         )
         cfg = _train_cfg(epochs, batch, lr, seed, max_steps, device, validation, patience,
-                         paper_settings)  # fmt: skip
+                         paper_settings, translate_m)  # fmt: skip
         with _rich_progress() as prog:
             bar = prog.add_task(name, total=cfg.epochs)
             step_cb = _epoch_printer(prog, bar, name)

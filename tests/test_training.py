@@ -208,6 +208,10 @@ def test_every_model_forward_backward_on_a_real_batch(real_shards, name):
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
 
 
+def store_subjects(shards):
+    return read_store(shards).meta.split["subjects"]
+
+
 def test_cli_models_and_cv(tiny_shards, tmp_path):
     r = CliRunner().invoke(app, ["models"])
     assert r.exit_code == 0, r.output
@@ -235,6 +239,13 @@ def test_cli_models_and_cv(tiny_shards, tmp_path):
     )
     assert r.exit_code == 0, r.output
     assert (tmp_path / "c" / "results.png").exists()
+    r = CliRunner().invoke(
+        app, ["baselines", "--shards", str(tiny_shards), "--out", str(tmp_path / "b")]
+    )
+    assert r.exit_code == 0, r.output
+    for s in store_subjects(tiny_shards):
+        assert f"floor:repeat_hold @ {s}" in r.output
+    assert (tmp_path / "b" / "results.csv").read_text().count("floor:") == 4
     r = CliRunner().invoke(
         app, ["cv", "--shards", str(tiny_shards), "--out", str(tmp_path / "x"), "--model", "nope"]
     )
