@@ -10,7 +10,7 @@ whole batch at once with numpy fancy indexing:
   steps past the take's end are masked (``horizon_mask``);
 * per hand the ``n_past`` most recent action segments up to and including the current one.
 
-Coordinates are standardised with the statistics of the fold's training split
+Coordinates are standardised with the fold's :class:`~bimacs_pipeline.preprocess.Standardiser`
 (``shards.json["normalisation"]``); :meth:`GraphWindows.destandardise` undoes it (RMSE in metres).
 Object targets use class ``n_objects`` for "no object" (idle); -1 marks unlabelled (ignored).
 """
@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from bimacs_pipeline.graphs.store import GraphStore
+from bimacs_pipeline.preprocess.standardise import Standardiser
 
 IGNORE = -1
 
@@ -128,11 +129,11 @@ class GraphWindows(torch.utils.data.Dataset):
         self.store = store
         self.spec = WindowSpec.from_config(store.meta.config)
         self.n_objects = len(store.meta.vocabulary["objects"])
-        self.mean = np.asarray(normalisation["mean"], np.float32)
-        self.std = np.asarray(normalisation["std"], np.float32)
-        self.pos = np.where(store.valid[..., None], (store.pos - self.mean) / self.std, 0.0).astype(
-            np.float32
-        )  # (F, N, 3) standardised once
+        self.standardiser = Standardiser.from_dict(normalisation)
+        self.std = np.asarray(self.standardiser.std, np.float32)  # (3,) metres per unit
+        self.pos = np.where(
+            store.valid[..., None], self.standardiser.transform(store.pos.astype(np.float32)), 0.0
+        ).astype(np.float32)  # (F, N, 3) standardised once
         take_of = store.take_of_frame
         local = np.arange(len(take_of)) - store.take_offset[take_of]
         keep = np.isin(take_of, takes) & (local >= min_history)
@@ -157,9 +158,7 @@ class GraphWindows(torch.utils.data.Dataset):
 
     def destandardise(self, xyz: Tensor) -> Tensor:
         """(..., 3) standardised coordinates -> canonical metres."""
-        return xyz * torch.as_tensor(self.std, device=xyz.device) + torch.as_tensor(
-            self.mean, device=xyz.device
-        )
+        return self.standardiser.inverse(xyz)
 
     def _object_class(self, obj: np.ndarray, act: np.ndarray) -> np.ndarray:
         return object_class(obj, act, self.n_objects)

@@ -135,12 +135,14 @@ PINNED_TRIALS = {
     "21.566666666666666\n",
 }
 # re-pinned once, for the intended change of the models and training (issue 13: copy skip,
-# residual motion, beta_MSE on metres, validation); the seams must not move it again
+# residual motion, beta_MSE on metres, validation); and once for the one Standardiser: the
+# online builder now standardises float32 centres exactly as the offline windows do (the
+# RMSEs moved in their 8th digit); the seams must not move it again
 PINNED_MODEL_TRIALS = (
     HEAD
-    + "mpnn,cooking,0,0.0,0.08695652173913043,0.047667691361096574,23,False,8.0\n"
+    + "mpnn,cooking,0,0.0,0.08695652173913043,0.04766769536346036,23,False,8.0\n"
     + HEAD
-    + "mpnn,clear_up,0,0.0,0.043478260869565216,0.04249050905021627,23,False,8.0\n"
+    + "mpnn,clear_up,0,0.0,0.043478260869565216,0.042490514959654224,23,False,8.0\n"
 )
 
 

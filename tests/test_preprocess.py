@@ -18,6 +18,7 @@ from bimacs_pipeline.preprocess import (
     STAGES,
     BackgroundConfig,
     GapConfig,
+    Moments,
     PreprocessConfig,
     ResampleConfig,
     SmoothConfig,
@@ -473,3 +474,14 @@ def test_outlier_literal_spike_is_removed_then_filled() -> None:
     filled = fill_gaps(out)
     assert filled.valid[5, 0]
     np.testing.assert_allclose(filled.boxes[5, 0], (take.boxes[4, 0] + take.boxes[6, 0]) / 2)
+
+
+def test_pooled_moments_equal_one_pass_over_everything():
+    rng = np.random.default_rng(0)
+    parts = [rng.normal(5.0, 0.1, size=(n, 3)) + 1e4 for n in (1, 7, 300, 0, 50)]
+    s = Standardiser.pooled([Moments.of(p) for p in parts])
+    allx = np.concatenate(parts)
+    assert np.allclose(s.mean, allx.mean(0), rtol=0, atol=1e-9)
+    assert np.allclose(s.std, allx.std(0), rtol=1e-9)  # no cancellation at an offset of 1e4
+    with pytest.raises(ValueError, match="no valid node"):
+        Standardiser.pooled([Moments.of(np.zeros((0, 3)))])

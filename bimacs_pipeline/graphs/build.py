@@ -25,7 +25,7 @@ from bimacs_pipeline.graphs.take_graph import take_graph
 from bimacs_pipeline.graphs.writer import ShardWriter
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.takearrays import TakeArrays, load_take
-from bimacs_pipeline.preprocess import augment, preprocess
+from bimacs_pipeline.preprocess import Moments, Standardiser, augment, preprocess
 from bimacs_pipeline.targets import apply_inferred_targets
 from bimacs_pipeline.vocab import DEFAULT_VOCABULARY, TASK_ID
 
@@ -55,23 +55,18 @@ def _variants(take: TakeArrays, cfg: GraphConfig) -> list[tuple[str, TakeArrays]
     return out
 
 
-def split_and_normalisation(summaries: list[dict], stats_by_take: dict[str, dict]) -> tuple:
-    """LOSO folds over subject keys and per-fold statistics from pooled per-take sums."""
+def split_and_normalisation(
+    summaries: list[dict], moments_by_take: dict[str, Moments]
+) -> tuple[dict, dict]:
+    """LOSO folds over subject keys and per-fold statistics pooled from per-take moments."""
     subjects = sorted({t["subject_key"] for t in summaries})
     folds = {s: {"test": s, "train": [x for x in subjects if x != s]} for s in subjects}
 
     def pooled(keys: set[str]) -> dict[str, list[float]]:
-        rows = [stats_by_take[t["take_id"]] for t in summaries if t["subject_key"] in keys]
-        n = sum(r["n"] for r in rows)
-        if n == 0:
-            return {"mean": [0.0] * 3, "std": [1.0] * 3}
-        s = np.sum([r["sum"] for r in rows], axis=0)
-        ss = np.sum([r["sumsq"] for r in rows], axis=0)
-        mean = s / n
-        return {
-            "mean": mean.tolist(),
-            "std": np.maximum(np.sqrt(np.maximum(ss / n - mean**2, 0)), 1e-6).tolist(),
-        }
+        parts = [moments_by_take[t["take_id"]] for t in summaries if t["subject_key"] in keys]
+        if not sum(p.n for p in parts):
+            return Standardiser().to_dict()  # identity: no valid node to fit on
+        return Standardiser.pooled(parts).to_dict()
 
     norm = {
         "all": pooled(set(subjects)),
@@ -115,7 +110,7 @@ def build_graphs(
     t0 = time.perf_counter()
     writer = ShardWriter(out, formats)
     summaries: list[dict] = []
-    stats_by_take: dict[str, dict] = {}
+    moments_by_take: dict[str, Moments] = {}
     report_takes = []
     try:
         for i, rec in enumerate(manifest.takes):
@@ -138,8 +133,7 @@ def build_graphs(
                     "instances": g.instances, "object_ids": g.object_ids.tolist(),
                     "samples": samples,
                 })  # fmt: skip
-                p = g.pos[g.valid].astype(np.float64)
-                stats_by_take[g.take_id] = {"n": len(p), "sum": p.sum(0), "sumsq": (p**2).sum(0)}
+                moments_by_take[g.take_id] = Moments.of(g.pos[g.valid])
             report_takes.append({
                 "take_id": take.take_id, "nodes_in": n_in, "nodes_kept": take.n_nodes,
                 "instances": take.instances, "frames": take.n_frames, "fps": take.fps,
@@ -151,7 +145,7 @@ def build_graphs(
         writer.close(commit=False)
         raise
     written = writer.close()
-    split, norm = split_and_normalisation(summaries, stats_by_take)
+    split, norm = split_and_normalisation(summaries, moments_by_take)
     sizes = {
         p.name: (
             sum(f.stat().st_size for f in p.rglob("*") if f.is_file())

@@ -16,12 +16,13 @@ from bimacs_pipeline.preprocess.mirror import mirror, mirror_boxes
 from bimacs_pipeline.preprocess.pipeline import STAGES, PreprocessConfig, augment, preprocess
 from bimacs_pipeline.preprocess.resample import ResampleConfig, resample, resample_speed
 from bimacs_pipeline.preprocess.smooth import SmoothConfig, smooth
-from bimacs_pipeline.preprocess.standardise import Standardiser
+from bimacs_pipeline.preprocess.standardise import Moments, Standardiser
 
 __all__ = [
     "STAGES",
     "BackgroundConfig",
     "GapConfig",
+    "Moments",
     "PreprocessConfig",
     "ResampleConfig",
     "SmoothConfig",

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bimacs_pipeline.preprocess.standardise import Standardiser
 from bimacs_pipeline.relations import RelationConfig, compute_relations
 from taskgraph_models.data import IGNORE, WindowSpec, object_class
 
@@ -62,8 +63,7 @@ class OnlineGraphBuilder:
         if relation_config.past_offset is None:
             raise ValueError("relation_config.past_offset must be set for streaming")
         self.rc = relation_config
-        self.mean = np.asarray(normalisation["mean"], np.float32)
-        self.std = np.asarray(normalisation["std"], np.float32)
+        self.standardiser = Standardiser.from_dict(normalisation)
         self.cap = max((spec.H - 1) * spec.S, relation_config.past_offset) + 1
         self.boxes = np.zeros((self.cap, self.N, 6))
         self.valid = np.zeros((self.cap, self.N), bool)
@@ -105,7 +105,9 @@ class OnlineGraphBuilder:
         centres = 0.5 * (self.boxes[slots][..., 0::2] + self.boxes[slots][..., 1::2])  # (H, N, 3)
         seen = self.valid[slots]  # (H, N); steps before the start repeat the first frame
         pos = np.zeros((sp.H, Np, 3), np.float32)
-        pos[:, :N] = np.where(seen[..., None], (centres - self.mean) / self.std, 0.0)
+        pos[:, :N] = np.where(
+            seen[..., None], self.standardiser.transform(centres.astype(np.float32)), 0.0
+        )  # as offline: float32 centres
         pv = np.zeros((sp.H, Np), bool)
         pv[:, :N] = seen & hist_mask[:, None]
         edges = np.zeros((sp.H, Np, Np), np.int32)

@@ -104,8 +104,7 @@ class Planner:
         self.act_ens = [TemporalEnsemble(P, cfg.ensemble_k, probabilities=True) for _ in range(2)]
         self.obj_ens = [TemporalEnsemble(P, cfg.ensemble_k, probabilities=True) for _ in range(2)]
         self.motion_ens = TemporalEnsemble(P, cfg.ensemble_k)
-        self.std = np.asarray(self.norm["std"])
-        self.mean = np.asarray(self.norm["mean"])
+        self.metres = self.builder.standardiser.inverse  # standardised -> metres
         self.frame = -1
         self.forwards = 0
 
@@ -123,7 +122,7 @@ class Planner:
         for h in range(2):
             self.act_ens[h].add(step, out["horizon_action"][0, h].softmax(-1).numpy())
             self.obj_ens[h].add(step, out["horizon_object"][0, h].softmax(-1).numpy())
-        motion = out["motion"][0].permute(1, 0, 2).numpy() * self.std + self.mean  # (P, N, 3)
+        motion = self.metres(out["motion"][0].permute(1, 0, 2).double().numpy())  # (P, N, 3)
         self.motion_ens.add(
             step, motion, self.builder.batch_node_valid()[None].repeat(self.spec.P, 0)
         )
@@ -176,7 +175,7 @@ class Planner:
         out = self.model.decoder(enc, batch)
         self.forwards += 1
         nodes = torch.tensor([node for _, node, _ in rows])
-        xyz = out["motion"][torch.arange(B), nodes].numpy() * self.std + self.mean  # (B, P, 3)
+        xyz = self.metres(out["motion"][torch.arange(B), nodes].double().numpy())  # (B, P, 3)
         H, P, stride = self.spec.H, self.spec.P, self.spec.stride
         for _ in range(self.cfg.rollout_steps - 1):
             # bootstrap: the predicted window becomes the newest history (positions valid,
@@ -200,7 +199,7 @@ class Planner:
             }
             out = self.model(batch)
             self.forwards += 1
-            more = out["motion"][torch.arange(B), nodes].numpy() * self.std + self.mean
+            more = self.metres(out["motion"][torch.arange(B), nodes].double().numpy())
             xyz = np.concatenate([xyz, more], axis=1)  # (B, L, 3)
         split = np.cumsum([len(c) for _, _, c in requests])[:-1]
         return np.split(xyz, split)
