@@ -71,6 +71,9 @@ class DecoderConfig:
     #: it would hand geometry to an encoder that must not see it
     motion_residual: bool = True
     dropout: float = 0.0  # silent
+    #: silent: dropout on the pooled scene summary mean_H g_u where the stage-1/2 classifiers
+    #: read it (0: off)
+    stage_dropout: float = 0.0
 
 
 @dataclass(frozen=True)

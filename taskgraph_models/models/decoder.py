@@ -53,6 +53,7 @@ class MultiStageDecoder(nn.Module):
         self.horizon_object = MLP(D, hid, 2 * O1)
         self.motion_mix = ConcatLinear([D, D], cfg.motion_hidden)  # [slot out; h_v] per object
         self.motion_out = nn.Linear(cfg.motion_hidden, 3)
+        self.stage_dropout = nn.Dropout(cfg.stage_dropout)  # on g_bar before stages 1 and 2
         if cfg.copy_skip:  # logit gains on the current pair: a_{t+1}, o_{t+1}, then P steps each
             self.copy_gain = nn.Parameter(torch.full((2, 1 + cfg.P), cfg.copy_init))
 
@@ -83,6 +84,7 @@ class MultiStageDecoder(nn.Module):
         """Stages 1 and 2 from ``g_bar`` (B, D): their logits, and the next and future pairs
         as the queries see them (B, 2, A + O1)."""
         A, O1, B = self.A, self.O1, g_bar.shape[0]
+        g_bar = self.stage_dropout(g_bar)
         cur = torch.cat([one_hot(batch["action"], A), one_hot(batch["object"], O1)], -1)
         x1 = torch.cat([cur.flatten(1), g_bar], -1)  # (B, 2 (A + O1) + D)
         next_a = self.next_action(x1).view(B, 2, A)  # (B, 2 A) -> (B, 2, A)
