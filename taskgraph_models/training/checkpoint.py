@@ -16,9 +16,10 @@ built from the stored config, and refuses a mismatch with a message naming both 
 
 from __future__ import annotations
 
+import functools
+import importlib.metadata
 import os
 import shutil
-import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,17 +40,12 @@ class CheckpointError(BimacsError):
     """A checkpoint that cannot be used as asked (version, vocabulary or shape mismatch)."""
 
 
+@functools.cache
 def code_version() -> str:
+    """The installed distribution's version (package metadata), read once per process."""
     try:
-        rev = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            cwd=Path(__file__).parent,
-            timeout=5,
-        )
-        return f"{__version__}+{rev.stdout.strip()}" if rev.returncode == 0 else __version__
-    except (OSError, subprocess.SubprocessError):
+        return importlib.metadata.version("bimacs-taskgraph")
+    except importlib.metadata.PackageNotFoundError:
         return __version__
 
 
