@@ -114,3 +114,28 @@ def test_lr_schedule_warms_up_then_decays_to_the_floor():
     assert lr_factor(50, total, "constant", 0.0) == 1.0
     with pytest.raises(ValueError, match="unknown schedule"):
         lr_factor(0, 10, "linear")
+
+
+def test_translation_augmentation_keeps_displacements(real_store):
+    from taskgraph_models.training.trainer import translated
+
+    train, _ = _fold(real_store)
+    b = train.batch(np.arange(16))
+    t = translated(b, np.array([1.0, 2.0, 3.0]), np.random.default_rng(0))
+    shift = t["pos"] - b["pos"]  # (B, N, H, 3): one offset per sample
+    assert torch.allclose(shift, shift[:, :1, :1].expand_as(shift))
+    assert shift.abs().sum() > 0
+    disp = t["motion"] - t["pos"][:, :, -1:]
+    assert torch.allclose(disp, b["motion"] - b["pos"][:, :, -1:], atol=1e-5)
+
+
+def test_device_is_resolved_or_refused_clearly():
+    from taskgraph_models.training.trainer import resolve_device
+
+    assert resolve_device("cpu").type == "cpu"
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA"):
+            resolve_device("cuda")
+    with pytest.raises(ValueError, match="use auto, cpu or cuda"):
+        resolve_device("tpu")

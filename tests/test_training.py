@@ -250,3 +250,34 @@ def test_cli_models_and_cv(tiny_shards, tmp_path):
         app, ["cv", "--shards", str(tiny_shards), "--out", str(tmp_path / "x"), "--model", "nope"]
     )
     assert r.exit_code == 2 and "nope" in r.output
+
+
+@pytest.fixture(scope="module")
+def two_take_shards(tmp_path_factory):
+    root = tmp_path_factory.mktemp("two")
+    generate(
+        root / "rel",
+        SynthConfig(subjects=2, takes=2, tasks=("task_1_k_cooking",), fps_15_fraction=0.0, seed=4),
+    )
+    ingest([root / "rel"], root / "ds", name="synth", jobs=1)
+    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4, mirror=False))
+    return read_store(root / "sh")
+
+
+def test_best_validation_epoch_is_final_and_early_stopping_ends_the_run(two_take_shards, tmp_path):
+    st = two_take_shards
+    tr, te, norm = _fold(st)
+    cfg = TrainConfig(epochs=6, batch_size=16, max_steps_per_epoch=3, seed=1, lr=3e-2,
+                      validation="take", patience=1)  # fmt: skip
+    res = train_run(st, tr, te, "decoder_only", tmp_path / "r", cfg, norm, TINY)
+    m = orjson.loads((tmp_path / "r" / "metrics.json").read_bytes())
+    val_loss = [h["val"]["loss"] for h in m["history"]]
+    assert res.best_epoch == int(np.argmin(val_loss)) == m["best_epoch"]
+    assert len(val_loss) == min(6, res.best_epoch + 2)  # stopped 1 epoch after the last gain
+    assert "validation takes" in m["validation"] and m["val_floors"]["repeat_hold"]
+    meta = orjson.loads((tmp_path / "r" / "final" / "checkpoint.json").read_bytes())
+    assert meta["train"]["epoch"] == res.best_epoch
+    val_ids = set(meta["shards"]["validation_take_ids"])
+    assert val_ids and not val_ids & set(meta["shards"]["take_ids"])
+    assert (tmp_path / "r" / "curves.png").stat().st_size > 0
+    assert not (tmp_path / "r" / "best").exists()
