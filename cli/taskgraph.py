@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 from enum import Enum, StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import typer
 from rich.console import Console
@@ -107,6 +107,11 @@ def _models(chosen: list[ModelName]) -> list[str]:
     """The chosen names, every registered model for ``all``, in registry order."""
     names = [m.value for m in chosen]
     return list(MODELS) if "all" in names else list(dict.fromkeys(names))
+
+
+def _fail(message: str) -> NoReturn:
+    console.print(f"[red]error:[/red] {message}", soft_wrap=True)
+    raise typer.Exit(2)
 
 
 def _print_summary(path: Path) -> None:
@@ -218,11 +223,9 @@ def cv(
                 on_step=on_step,
             )
     except (BimacsError, ValueError, KeyError) as e:
-        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-        raise typer.Exit(2) from None
+        _fail(str(e))
     if not len(df):
-        console.print("[red]error:[/red] no fold has both training and test takes")
-        raise typer.Exit(2)
+        _fail("no fold has both training and test takes")
     _print_summary(out / "summary.md")
     console.print(f"tables: {out}/results.csv, results.json, summary.md; plot: {out}/results.png")
 
@@ -246,11 +249,9 @@ def baselines(
         store = read_store(shards)
         df = pd.DataFrame(floor_rows(store, task, subject))
     except (BimacsError, ValueError, KeyError) as e:
-        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-        raise typer.Exit(2) from None
+        _fail(str(e))
     if not len(df):
-        console.print("[red]error:[/red] no fold has both training and test takes")
-        raise typer.Exit(2)
+        _fail("no fold has both training and test takes")
     if out is not None:
         write_results(df, out, "Trivial floors (LOSO test splits)")
     by_fold = df.assign(row=df["model"] + " @ " + df["subject"])
@@ -301,8 +302,7 @@ def train(
 
             res = train_run(store, tr, te, name, out, cfg, norm, on_step=on_step)
     except (BimacsError, ValueError, KeyError, FloatingPointError) as e:
-        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-        raise typer.Exit(2) from None
+        _fail(str(e))
     if res.resumed_from is not None:
         console.print(f"resumed from epoch {res.resumed_from}")
     console.print(
@@ -369,8 +369,7 @@ def finetune(
                 f"{how}; finetuned checkpoint: {out}/final; metrics {res.metrics}", soft_wrap=True
             )
     except BimacsError as e:
-        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-        raise typer.Exit(2) from None
+        _fail(str(e))
 
 
 @app.command()
@@ -384,8 +383,7 @@ def export(
     try:
         path = export_bundle(checkpoint, out)
     except BimacsError as e:
-        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-        raise typer.Exit(2) from None
+        _fail(str(e))
     console.print(f"bundle: {path}")
 
 
@@ -489,8 +487,7 @@ def plan_eval_cmd(
             max_seconds,
         )
     except BimacsError as e:
-        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-        raise typer.Exit(2) from None
+        _fail(str(e))
     _print_summary(out / "summary.md")
     console.print(f"trials: {out}/trials.csv; one trial: {out}/trial0.png")
 

@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import pytest
 
-from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
-from bimacs_pipeline.ingest.run import ingest
-from bimacs_pipeline.synth import SynthConfig, generate
+from bimacs_pipeline.graphs import read_store
 from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.training.floors import floor_metrics
 from taskgraph_models.training.trainer import TrainConfig, train_run
+from tests._synth import synth_shards
 
 EPOCHS, STEPS = 3, 40  # 120 optimizer steps
 SMALL = {"d_mp": 32, "decoder": {"d_ff": 32, "mlp_hidden": 32, "motion_hidden": 16}}
@@ -23,13 +22,7 @@ SMALL = {"d_mp": 32, "decoder": {"d_ff": 32, "mlp_hidden": 32, "motion_hidden": 
 @pytest.fixture(scope="module")
 def synth_store(tmp_path_factory):
     root = tmp_path_factory.mktemp("learn")
-    generate(
-        root / "rel",
-        SynthConfig(subjects=3, takes=2, tasks=("task_1_k_cooking",), fps_15_fraction=0.0, seed=2),
-    )
-    ingest([root / "rel"], root / "ds", name="synth", jobs=1)
-    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4, mirror=False))
-    return read_store(root / "sh")
+    return read_store(synth_shards(root, 3, 2, 2))
 
 
 def test_a_short_mpnn_run_beats_repeat_current_and_hold_position(synth_store, tmp_path):

@@ -7,11 +7,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
-from bimacs_pipeline.ingest.run import ingest
-from bimacs_pipeline.synth import SynthConfig, generate
+from bimacs_pipeline.graphs import read_store
 from taskgraph_models.data import loso_takes
 from taskgraph_models.training.trainer import TrainConfig, train_run
+from tests._synth import synth_shards
 
 TINY = {"d_mp": 16, "decoder": {"d_ff": 16, "mlp_hidden": 16, "motion_hidden": 8}}
 
@@ -52,13 +51,7 @@ PINNED = {
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     root = tmp_path_factory.mktemp("pin")
-    generate(
-        root / "rel",
-        SynthConfig(subjects=2, takes=1, tasks=("task_1_k_cooking",), fps_15_fraction=0.0, seed=5),
-    )
-    ingest([root / "rel"], root / "ds", name="synth", jobs=1)
-    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4, mirror=False))
-    return read_store(root / "sh")
+    return read_store(synth_shards(root, 2, 1, 5))
 
 
 @pytest.mark.parametrize("model", ["mpnn", "decoder_only"])

@@ -11,8 +11,6 @@ import torch
 from typer.testing import CliRunner
 
 from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
-from bimacs_pipeline.ingest.run import ingest
-from bimacs_pipeline.synth import SynthConfig, generate
 from bimacs_taskgraph_cli.taskgraph import app
 from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.models import MODELS, build_model
@@ -22,6 +20,7 @@ from taskgraph_models.training.export import export_bundle, load_bundle
 from taskgraph_models.training.finetune import finetune
 from taskgraph_models.training.loss import TaskLoss, inverse_frequency
 from taskgraph_models.training.trainer import TrainConfig, train_run, window_overrides
+from tests._synth import synth_shards
 
 TINY = {"d_mp": 16, "decoder": {"d_ff": 16, "mlp_hidden": 16, "motion_hidden": 8}}
 QUICK = TrainConfig(epochs=2, batch_size=16, max_steps_per_epoch=2, seed=3)
@@ -30,13 +29,7 @@ QUICK = TrainConfig(epochs=2, batch_size=16, max_steps_per_epoch=2, seed=3)
 @pytest.fixture(scope="module")
 def tiny_shards(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny")
-    generate(
-        root / "rel",
-        SynthConfig(subjects=2, takes=1, tasks=("task_1_k_cooking",), fps_15_fraction=0.0, seed=5),
-    )
-    ingest([root / "rel"], root / "ds", name="synth", jobs=1)
-    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4, mirror=False))
-    return root / "sh"
+    return synth_shards(root, 2, 1, 5)
 
 
 @pytest.fixture(scope="module")
@@ -255,13 +248,7 @@ def test_cli_models_and_cv(tiny_shards, tmp_path):
 @pytest.fixture(scope="module")
 def two_take_shards(tmp_path_factory):
     root = tmp_path_factory.mktemp("two")
-    generate(
-        root / "rel",
-        SynthConfig(subjects=2, takes=2, tasks=("task_1_k_cooking",), fps_15_fraction=0.0, seed=4),
-    )
-    ingest([root / "rel"], root / "ds", name="synth", jobs=1)
-    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4, mirror=False))
-    return read_store(root / "sh")
+    return read_store(synth_shards(root, 2, 2, 4))
 
 
 def test_best_validation_epoch_is_final_and_early_stopping_ends_the_run(two_take_shards, tmp_path):
