@@ -435,8 +435,7 @@ def collect_eval(
 
     files = sorted(root.rglob("trials.csv"))
     if not files:
-        console.print(f"[red]error:[/red] no trials.csv below {root}")
-        raise typer.Exit(2)
+        _fail(f"no trials.csv below {root}")
     df = pd.concat([pd.read_csv(f) for f in files], ignore_index=True)
     atomic_write_bytes(root / "table2.csv", df.to_csv(index=False).encode())
     atomic_write_bytes(root / "table2.md", table_two(df).encode())
