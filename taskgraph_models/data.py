@@ -1,4 +1,5 @@
-"""The model inputs: H-frame graph windows and their P-step targets, sliced from a shard store.
+"""The model inputs: H-frame graph windows and their P-step targets, sliced from a shard store
+(the keys are declared in :mod:`taskgraph_models.batch`).
 
 A sample is a (take, frame t) pair. Its window is gathered by index from the per-frame arrays
 of :class:`bimacs_pipeline.graphs.store.GraphStore` (nothing is materialised per sample), for a
@@ -26,13 +27,7 @@ from torch import Tensor
 
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.preprocess.standardise import Standardiser
-
-IGNORE = -1
-
-
-def object_class(obj: np.ndarray, act: np.ndarray, n_objects: int) -> np.ndarray:
-    """Object ids -> target classes: ``n_objects`` = no object; IGNORE where unlabelled."""
-    return np.where(act < 0, IGNORE, np.where(obj >= 0, obj, n_objects))
+from taskgraph_models.batch import IGNORE, history_steps, object_class
 
 
 @dataclass(frozen=True)
@@ -160,9 +155,6 @@ class GraphWindows(torch.utils.data.Dataset):
         """(..., 3) standardised coordinates -> canonical metres."""
         return self.standardiser.inverse(xyz)
 
-    def _object_class(self, obj: np.ndarray, act: np.ndarray) -> np.ndarray:
-        return object_class(obj, act, self.n_objects)
-
     def batch(self, idx: np.ndarray) -> dict[str, Tensor]:
         """Samples ``idx`` (B,) -> the model's input and target tensors (see module docstring)."""
         st, sp = self.store, self.spec
@@ -171,9 +163,8 @@ class GraphWindows(torch.utils.data.Dataset):
         off = st.take_offset[k]  # (B,)
         t = g - off  # (B,) frame within the take
         T = st.take_offset[k + 1] - off  # (B,)
-        th = t[:, None] + (np.arange(sp.H) - (sp.H - 1)) * sp.S  # (B, H)
-        hist_mask = th >= 0
-        gh = off[:, None] + np.maximum(th, 0)  # (B, H)
+        th, hist_mask = history_steps(t, sp.H, sp.S)  # (B, H) clamped frames, in-take mask
+        gh = off[:, None] + th  # (B, H)
         tf = t[:, None] + sp.stride * np.arange(1, sp.P + 1)  # (B, P)
         horizon_mask = tf < T[:, None]
         gf = off[:, None] + np.minimum(tf, T[:, None] - 1)  # (B, P)
@@ -187,8 +178,9 @@ class GraphWindows(torch.utils.data.Dataset):
         motion = self.pos[gf].transpose(0, 2, 1, 3)  # (B, P, N, 3) -> (B, N, P, 3)
         motion_mask = (st.valid[gf] & horizon_mask[..., None]).transpose(0, 2, 1)  # (B, N, P)
 
+        n = self.n_objects  # object classes: ids, n = "no object"
         act_f = np.where(horizon_mask[..., None], st.action[gf], IGNORE)  # (B, P, 2)
-        obj_f = self._object_class(st.object_[gf], act_f)
+        obj_f = object_class(st.object_[gf], act_f, n)
         seg = st.segment[g]  # (B, 2) global segment of the current frame
         hidx = seg[:, :, None] - np.arange(sp.n_past)[::-1]  # (B, 2, n_past), oldest first
         past_mask = hidx >= self.seg_first[k][:, :, None]
@@ -198,18 +190,17 @@ class GraphWindows(torch.utils.data.Dataset):
         out = {
             "node_object": node_obj, "node_mask": node_obj >= 0, "task": st.task_id[k],
             "pos": pos_h, "pos_valid": valid_h, "edges": edges_h,
-            "hist_frames": np.maximum(th, 0), "hist_mask": hist_mask, "t": t,
-            "action": st.action[g], "object": self._object_class(st.object_[g], st.action[g]),
+            "hist_frames": th, "hist_mask": hist_mask, "t": t,
+            "action": st.action[g], "object": object_class(st.object_[g], st.action[g], n),
             "next_action": st.action[gn],
-            "next_object": self._object_class(st.object_[gn], st.action[gn]),
+            "next_object": object_class(st.object_[gn], st.action[gn], n),
             "future_action": np.where(st.action[g] >= 0, st.future_action[g], IGNORE),
-            "future_object": self._object_class(st.future_object[g], st.action[g]),
+            "future_object": object_class(st.future_object[g], st.action[g], n),
             "horizon_action": act_f.transpose(0, 2, 1),  # (B, 2, P)
             "horizon_object": obj_f.transpose(0, 2, 1),
             "horizon_mask": horizon_mask, "motion": motion, "motion_mask": motion_mask,
             "past_action": past_act,
-            "past_object": self._object_class(np.where(past_mask, st.seg_object[hidx], -1),
-                                              past_act),
+            "past_object": object_class(np.where(past_mask, st.seg_object[hidx], -1), past_act, n),
             "past_start": np.where(past_mask, st.seg_start[hidx], 0),
             "past_mask": past_mask,
         }  # fmt: skip

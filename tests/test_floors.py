@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
-from taskgraph_models.data import IGNORE, GraphWindows, loso_takes, validation_takes
+from taskgraph_models.batch import IGNORE
+from taskgraph_models.data import GraphWindows, loso_takes, validation_takes
 from taskgraph_models.training.floors import Floor, floor_metrics, successor_table
 from taskgraph_models.training.metrics import MetricAccumulator, evaluate
 from taskgraph_models.training.schedule import lr_factor

@@ -11,12 +11,12 @@ from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.ingest.takearrays import load_take
 from bimacs_pipeline.preprocess import PreprocessConfig
 from bimacs_pipeline.synth import SynthConfig, generate
+from taskgraph_models.batch import INPUTS, TARGETS, check
 from taskgraph_models.data import GraphWindows
 from taskgraph_models.planning.online import ActionHistory, OnlineGraphBuilder
 
-MODEL_KEYS = ("node_object", "node_mask", "task", "pos", "pos_valid", "edges", "hist_frames",
-              "hist_mask", "t", "action", "object", "past_action", "past_object",
-              "past_start", "past_mask")  # fmt: skip
+#: online, every prediction step lies ahead (the take's end is unknown): all but horizon_mask
+MODEL_KEYS = tuple(k for k in INPUTS if k != "horizon_mask")
 
 
 @pytest.fixture(scope="module")
@@ -75,9 +75,22 @@ def test_online_batches_equal_offline_windows(offline):
             )
         if t in (0, 3, 17, 40, take.n_frames // 2, take.n_frames - 1):
             online, ref = b.batch(hist), ds.batch(np.array([t]))
+            assert check(online) == [] and check(ref, INPUTS | TARGETS) == []
             for key in MODEL_KEYS:
                 np.testing.assert_allclose(
                     online[key].numpy(), ref[key].numpy(), atol=1e-6, err_msg=f"frame {t}: {key}"
                 )
             checked += 1
     assert checked == 6
+
+
+def test_the_batch_declaration_catches_departures():
+    from tests._batches import random_batch
+
+    b = random_batch(B=3, N=5, H=4, P=2, n_past=3)
+    assert check(b) == []
+    bad = b | {"edges": b["edges"].long(), "hist_mask": b["hist_mask"][:, :3]}
+    problems = check(bad)
+    assert any(p.startswith("edges: dtype") for p in problems)
+    assert any(p.startswith("hist_mask: H = 3") for p in problems)
+    assert check({k: v for k, v in b.items() if k != "t"}) == ["t: missing"]

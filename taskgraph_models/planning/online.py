@@ -22,7 +22,8 @@ from torch import Tensor
 
 from bimacs_pipeline.preprocess.standardise import Standardiser
 from bimacs_pipeline.relations import RelationConfig, compute_relations
-from taskgraph_models.data import IGNORE, WindowSpec, object_class
+from taskgraph_models.batch import IGNORE, history_steps, object_class
+from taskgraph_models.data import WindowSpec
 
 
 @dataclass
@@ -91,17 +92,13 @@ class OnlineGraphBuilder:
         """(N,) validity of the newest frame's nodes."""
         return self.valid[self._slot(self.t)].copy()
 
-    def _object_class(self, obj: np.ndarray, act: np.ndarray) -> np.ndarray:
-        return object_class(obj, act, self.n_objects)
-
     def batch(self, history: ActionHistory) -> dict[str, Tensor]:
         """The model input for the newest frame (B = 1), see the module docstring."""
         if self.t < 0:
             raise RuntimeError("push at least one frame first")
         sp, N, Np = self.spec, self.N, self.n_pad
-        th = self.t + (np.arange(sp.H) - (sp.H - 1)) * sp.S  # (H,)
-        hist_mask = th >= 0
-        slots = self._slot(np.maximum(th, 0))
+        th, hist_mask = history_steps(np.array(self.t), sp.H, sp.S)  # (H,) as offline
+        slots = self._slot(th)
         centres = 0.5 * (self.boxes[slots][..., 0::2] + self.boxes[slots][..., 1::2])  # (H, N, 3)
         seen = self.valid[slots]  # (H, N); steps before the start repeat the first frame
         pos = np.zeros((sp.H, Np, 3), np.float32)
@@ -122,18 +119,19 @@ class OnlineGraphBuilder:
             if seg:
                 past[h, sp.n_past - len(seg) :] = seg
                 mask[h, sp.n_past - len(seg) :] = True
+        n = self.n_objects  # object classes: ids, n = "no object"
         out = {
             "node_object": node_obj[None], "node_mask": (node_obj >= 0)[None],
             "task": np.array([self.task_id]),
             "pos": pos.transpose(1, 0, 2)[None],  # (H, N, 3) -> (1, N, H, 3)
             "pos_valid": pv.T[None],  # (1, N, H)
             "edges": edges.transpose(1, 2, 0)[None],  # (H, N, N) -> (1, N, N, H)
-            "hist_frames": np.maximum(th, 0)[None], "hist_mask": hist_mask[None],
+            "hist_frames": th[None], "hist_mask": hist_mask[None],
             "t": np.array([self.t]),
-            "action": cur[:, 0][None], "object": self._object_class(cur[:, 1], cur[:, 0])[None],
+            "action": cur[:, 0][None], "object": object_class(cur[:, 1], cur[:, 0], n)[None],
             "horizon_mask": np.ones((1, sp.P), bool),
             "past_action": past[..., 0][None],
-            "past_object": self._object_class(past[..., 1], past[..., 0])[None],
+            "past_object": object_class(past[..., 1], past[..., 0], n)[None],
             "past_start": past[..., 2][None], "past_mask": mask[None],
         }  # fmt: skip
         return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items()}

@@ -22,7 +22,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from taskgraph_models.data import GraphWindows, object_class
+from taskgraph_models.batch import object_class
+from taskgraph_models.data import GraphWindows
 from taskgraph_models.training.metrics import evaluate
 
 FLOORS = ("repeat_hold", "successor_velocity")

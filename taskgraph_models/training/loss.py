@@ -21,7 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from taskgraph_models.data import IGNORE, GraphWindows, object_class
+from taskgraph_models.batch import IGNORE, object_class
+from taskgraph_models.data import GraphWindows
 
 ACTION_TERMS = ("next_action", "future_action", "horizon_action")
 OBJECT_TERMS = ("next_object", "future_object", "horizon_object")

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from taskgraph_models.data import IGNORE
+from taskgraph_models.batch import IGNORE
 
 #: metric name -> (output key, label key)
 ACCURACIES = {
