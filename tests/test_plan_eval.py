@@ -174,4 +174,17 @@ def test_pinned_model_trial(bundle, library, tmp_path):
     plan_eval("cooking", 1, lib, tmp_path, ck.model, ck.meta, "mpnn", seed=1, max_seconds=8)
     plan_eval("clear_up", 1, lib, tmp_path / "c", ck.model, ck.meta, "mpnn", seed=2, max_seconds=8)
     got = (tmp_path / "trials.csv").read_text() + (tmp_path / "c" / "trials.csv").read_text()
-    assert got == PINNED_MODEL_TRIALS
+    assert _digits(got) == _digits(PINNED_MODEL_TRIALS)
+
+
+def _digits(csv: str) -> list[list[str]]:
+    """CSV cells with every number to 6 significant digits: float reductions differ in the
+    last bits with the thread count, the printed digits must not."""
+
+    def cell(x: str) -> str:
+        try:
+            return f"{float(x):.6g}"
+        except ValueError:
+            return x
+
+    return [[cell(x) for x in line.split(",")] for line in csv.splitlines()]
