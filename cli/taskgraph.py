@@ -317,14 +317,17 @@ def _print_against_floors(store, tr, te, norm, name: str, metrics: dict) -> None
     from taskgraph_models.data import GraphWindows
     from taskgraph_models.training.floors import floor_metrics
     from taskgraph_models.training.metrics import METRICS
-    from taskgraph_models.training.report import LABELS
+    from taskgraph_models.training.report import FLOOR_PREFIX, LABELS
 
     floors = floor_metrics(GraphWindows(store, tr, norm), GraphWindows(store, te, norm))
     table = Table(title="test metrics beside the trivial floors")
     table.add_column("row")
     for m in METRICS:
         table.add_column(LABELS[m], justify="right")
-    for row, vals in {name: metrics, **{f"floor:{k}": v for k, v in floors.items()}}.items():
+    for row, vals in {
+        name: metrics,
+        **{f"{FLOOR_PREFIX}{k}": v for k, v in floors.items()},
+    }.items():
         table.add_row(row, *(f"{vals[m]:.3f}" for m in METRICS))
     Console(width=max(Console().width, 120)).print(table)
 

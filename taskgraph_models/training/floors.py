@@ -24,14 +24,10 @@ from torch import Tensor, nn
 
 from taskgraph_models.batch import object_class
 from taskgraph_models.data import GraphWindows
+from taskgraph_models.models.features import one_hot
 from taskgraph_models.training.metrics import evaluate
 
 FLOORS = ("repeat_hold", "successor_velocity")
-
-
-def _one_hot_logits(idx: Tensor, n: int) -> Tensor:
-    """Class ids (...) -> logits (..., n) whose argmax is the id (unlabelled -1: class 0)."""
-    return torch.nn.functional.one_hot(idx.clamp_min(0), n).float()
 
 
 def successor_table(ds: GraphWindows) -> np.ndarray:
@@ -96,12 +92,12 @@ class Floor(nn.Module):
             v = torch.where(both, now - pos[:, :, -2], 0.0)  # (B, N, 3) per history step
             motion = motion + v[:, :, None] * k * self.steps_per_history
         return {
-            "next_action": _one_hot_logits(a, A),
-            "next_object": _one_hot_logits(o, O1),
-            "future_action": _one_hot_logits(fa, A),
-            "future_object": _one_hot_logits(fo, O1),
-            "horizon_action": _one_hot_logits(a, A)[:, :, None].expand(-1, -1, P, -1),
-            "horizon_object": _one_hot_logits(o, O1)[:, :, None].expand(-1, -1, P, -1),
+            "next_action": one_hot(a, A),
+            "next_object": one_hot(o, O1),
+            "future_action": one_hot(fa, A),
+            "future_object": one_hot(fo, O1),
+            "horizon_action": one_hot(a, A)[:, :, None].expand(-1, -1, P, -1),
+            "horizon_object": one_hot(o, O1)[:, :, None].expand(-1, -1, P, -1),
             "motion": motion,
         }
 

@@ -75,16 +75,34 @@ class MetricAccumulator:
         return res
 
 
+def to_device(batch: dict[str, Tensor], device: str | torch.device) -> dict[str, Tensor]:
+    """The batch on ``device``: unchanged on the CPU, pinned and copied non-blocking elsewhere."""
+    if torch.device(device).type == "cpu":
+        return batch
+    return {k: v.pin_memory().to(device, non_blocking=True) for k, v in batch.items()}
+
+
 @torch.no_grad()
 def evaluate(
-    model: torch.nn.Module, ds, batch_size: int = 256, device: str | torch.device = "cpu"
+    model: torch.nn.Module,
+    ds,
+    batch_size: int = 256,
+    device: str | torch.device = "cpu",
+    loss_fn: torch.nn.Module | None = None,
 ) -> dict[str, float]:
-    """The metrics over every sample of ``ds`` (a ``GraphWindows``), in eval mode."""
+    """The metrics over every sample of ``ds`` (a ``GraphWindows``), in eval mode; with
+    ``loss_fn`` also the sample-weighted mean ``loss`` (first key)."""
     was_training = model.training
     model.eval()
     acc = MetricAccumulator(torch.as_tensor(ds.std))
+    total, n = 0.0, 0
     for b in ds.iter_batches(batch_size, shuffle=False):
-        b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
-        acc.add(model(b), b)
+        b = to_device(b, device)
+        out = model(b)
+        if loss_fn is not None:
+            total += float(loss_fn(out, b).total) * len(b["t"])
+            n += len(b["t"])
+        acc.add(out, b)
     model.train(was_training)
-    return acc.result()
+    res = acc.result()
+    return {"loss": total / max(n, 1), **res} if loss_fn is not None else res

@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from bimacs_pipeline.io import atomic_save_figure, atomic_write_bytes
-from taskgraph_models.training.metrics import BALANCED, METRICS
+from taskgraph_models.training.metrics import ACCURACIES, BALANCED, METRICS
 
 FLOOR_PREFIX = "floor:"
 
@@ -21,9 +21,8 @@ LABELS = {
     "a_next": "a_{t+1}", "a_future": "a_F", "a_horizon": "a_{t+1:t+P}",
     "o_next": "o_{t+1}", "o_future": "o_F", "o_horizon": "o_{t+1:t+P}",
     "motion_rmse_m": "RMSE x (m)",
-} | {f"{m}_bal": f"{v} bal" for m, v in (("a_next", "a_{t+1}"), ("a_future", "a_F"),
-      ("a_horizon", "a_{t+1:t+P}"), ("o_next", "o_{t+1}"), ("o_future", "o_F"),
-      ("o_horizon", "o_{t+1:t+P}"))}  # fmt: skip
+}  # fmt: skip
+LABELS |= {f"{m}_bal": f"{LABELS[m]} bal" for m in ACCURACIES}
 
 
 def summarise(rows: pd.DataFrame, by: str = "model") -> pd.DataFrame:

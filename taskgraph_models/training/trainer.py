@@ -38,7 +38,7 @@ from taskgraph_models.training.checkpoint import (
 )
 from taskgraph_models.training.floors import floor_metrics
 from taskgraph_models.training.loss import TaskLoss
-from taskgraph_models.training.metrics import MetricAccumulator, evaluate
+from taskgraph_models.training.metrics import MetricAccumulator, evaluate, to_device
 from taskgraph_models.training.schedule import lr_factor
 
 #: TrainConfig fields that say where and how fast a run executes, not what it computes
@@ -136,26 +136,6 @@ def translated(batch: dict[str, torch.Tensor], sigma: np.ndarray,
     B = batch["pos"].shape[0]
     d = torch.from_numpy((rng.standard_normal((B, 1, 1, 3)) * sigma).astype(np.float32))
     return batch | {"pos": batch["pos"] + d, "motion": batch["motion"] + d}  # (B, 1, 1, 3)
-
-
-def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
-    if device.type == "cpu":
-        return batch
-    return {k: v.pin_memory().to(device, non_blocking=True) for k, v in batch.items()}
-
-
-@torch.no_grad()
-def _validate(model, loss_fn, ds: GraphWindows, device, batch_size: int = 256) -> dict:
-    model.eval()
-    acc, total, n = MetricAccumulator(torch.as_tensor(ds.std)), 0.0, 0
-    for b in ds.iter_batches(batch_size, shuffle=False):
-        b = _to(b, device)
-        out = model(b)
-        total += float(loss_fn(out, b).total) * len(b["t"])
-        n += len(b["t"])
-        acc.add(out, b)
-    model.train()
-    return {"loss": total / max(n, 1), **acc.result()}
 
 
 def train_run(
@@ -259,7 +239,7 @@ def train_run(
                 )
             if cfg.translate_m:
                 batch = translated(batch, cfg.translate_m / train_ds.std, rng)
-            batch = _to(batch, device)
+            batch = to_device(batch, device)
             with autocast:
                 out = model(batch)
                 loss = loss_fn(out, batch).total
@@ -276,17 +256,18 @@ def train_run(
                 on_step(epoch, step, value)
         if not np.isfinite(total):
             raise FloatingPointError(f"{run_dir}: training loss is not finite in epoch {epoch}")
+        seconds = time.perf_counter() - t0
         entry = {
             "epoch": epoch,
             "loss": total / max(n, 1),
             "steps": n,
-            "seconds": time.perf_counter() - t0,
-            "samples_per_s": n * cfg.batch_size / max(time.perf_counter() - t0, 1e-9),
+            "seconds": seconds,
+            "samples_per_s": n * cfg.batch_size / max(seconds, 1e-9),
             "lr": opt.param_groups[0]["lr"],
             "train": fit_acc.result(),
         }
         if val_ds is not None:
-            entry["val"] = _validate(model, loss_fn, val_ds, device)
+            entry["val"] = evaluate(model, val_ds, device=device, loss_fn=loss_fn)
         history.append(entry)
         meta_epoch = {**meta_common, "train": {"config": to_dict(cfg), "epoch": epoch,
                                                "history": history}}  # fmt: skip
