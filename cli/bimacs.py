@@ -167,17 +167,13 @@ def build_graphs_cmd(
 
     from bimacs_pipeline.graphs import GraphConfig, build_graphs
 
-    d = GraphConfig().to_dict()
+    d = {}  # partial: from_dict keeps the defaults (a window's stride left out follows its S)
     if config is not None:
         d.update(orjson.loads(config.read_bytes()))
-    for key, val in (
-        ("H", H),
-        ("S", S),
-        ("P", P),
-        ("n_past", n_past),
-        ("mirror", mirror),
-        ("relations", relations and relations.value),
-    ):
+    for key, val in (("H", H), ("S", S), ("P", P), ("n_past", n_past)):
+        if val is not None:
+            d["window"] = {**d.get("window", {}), key: val}
+    for key, val in (("mirror", mirror), ("relations", relations and relations.value)):
         if val is not None:
             d[key] = val
     if speeds is not None:

@@ -7,7 +7,7 @@ whole batch at once with numpy fancy indexing:
 
 * history frames ``t - (H-1)S, ..., t - S, t``; frames before the take's start are clamped to
   frame 0 and flagged in ``hist_mask``;
-* prediction steps ``t + s, ..., t + Ps`` with ``s`` the config's future stride (default S);
+* prediction steps ``t + s, ..., t + Ps`` with ``s`` the window's stride (default S);
   steps past the take's end are masked (``horizon_mask``);
 * per hand the ``n_past`` most recent action segments up to and including the current one.
 
@@ -19,7 +19,6 @@ Object targets use class ``n_objects`` for "no object" (idle); -1 marks unlabell
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -28,20 +27,6 @@ from torch import Tensor
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.preprocess.standardise import Standardiser
 from taskgraph_models.batch import IGNORE, history_steps, object_class
-
-
-@dataclass(frozen=True)
-class WindowSpec:
-    H: int
-    S: int
-    P: int
-    n_past: int
-    stride: int
-
-    @classmethod
-    def from_config(cls, cfg: dict) -> WindowSpec:
-        stride = cfg.get("future_stride") or cfg["S"]
-        return cls(cfg["H"], cfg["S"], cfg["P"], cfg["n_past"], stride)
 
 
 def loso_takes(store: GraphStore, test_subject: str | None) -> tuple[np.ndarray, np.ndarray]:
@@ -122,7 +107,7 @@ class GraphWindows(torch.utils.data.Dataset):
         labelled_only: bool = True,
     ) -> None:
         self.store = store
-        self.spec = WindowSpec.from_config(store.meta.config)
+        self.spec = store.meta.window  # the shards' WindowSpec
         self.n_objects = len(store.meta.vocabulary["objects"])
         self.standardiser = Standardiser.from_dict(normalisation)
         self.std = np.asarray(self.standardiser.std, np.float32)  # (3,) metres per unit

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bimacs_pipeline.graphs import GraphConfig, build_graphs
+from bimacs_pipeline.graphs import GraphConfig, WindowSpec, build_graphs
 from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.synth import SynthConfig, generate
 
@@ -22,5 +22,6 @@ def synth_shards(root: Path, subjects: int, takes: int, seed: int, mirror: bool 
         ),
     )
     ingest([root / "rel"], root / "ds", name="synth", jobs=1)
-    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4, mirror=mirror))
+    window = WindowSpec(H=4, S=5, P=3, n_past=4)
+    build_graphs(root / "ds", root / "sh", GraphConfig(window, mirror=mirror))
     return root / "sh"

@@ -43,7 +43,8 @@ def _one_thread() -> Iterator[None]:
 
 def small_model(name: str, **decoder: object) -> torch.nn.Module:
     torch.manual_seed(0)
-    return build_model(name, decoder={"P": SMALL["P"], **decoder})
+    window = {"H": SMALL["H"], "P": SMALL["P"], "n_past": SMALL["n_past"]}
+    return build_model(name, window=window, decoder=decoder)
 
 
 def loss_fn(out: dict[str, Tensor], b: dict[str, Tensor]) -> Tensor:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
+from bimacs_pipeline.graphs import GraphConfig, WindowSpec, build_graphs, read_store
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.ingest.takearrays import load_take
@@ -35,10 +35,7 @@ def offline(tmp_path_factory):
     )
     ingest([root / "rel"], root / "ds", jobs=1)
     cfg = GraphConfig(
-        H=5,
-        S=4,
-        P=3,
-        n_past=6,
+        WindowSpec(H=5, S=4, P=3, n_past=6),
         mirror=False,
         relations="recompute",
         preprocess=PreprocessConfig(enabled=frozenset()),

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
+from bimacs_pipeline.graphs import GraphConfig, WindowSpec, build_graphs, read_store
 from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.synth import SynthConfig, generate
 from bimacs_taskgraph_cli.taskgraph import app
@@ -32,7 +32,8 @@ def bundle(tmp_path_factory):
     root = tmp_path_factory.mktemp("pe")
     generate(root / "rel", SynthConfig(subjects=2, takes=1, fps_15_fraction=0.0, seed=2))
     ingest([root / "rel"], root / "ds", jobs=1)
-    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4, mirror=False))
+    window = WindowSpec(H=4, S=5, P=3, n_past=4)
+    build_graphs(root / "ds", root / "sh", GraphConfig(window, mirror=False))
     st = read_store(root / "sh")
     tr, te = loso_takes(st, st.meta.split["subjects"][0])
     train_run(

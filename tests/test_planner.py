@@ -87,9 +87,7 @@ def library():
 
 
 def _planner(library, cfg=PlannerConfig()):
-    model = build_model(
-        "mpnn", d_mp=16, H=4, S=3, decoder={"P": 3, "n_past": 4, "stride": 3, "d_ff": 16}
-    )
+    model = build_model("mpnn", d_mp=16, window=WINDOW, decoder={"d_ff": 16})
     meta = {
         "window": WINDOW,
         "vocabulary": DEFAULT_VOCABULARY.to_dict(),

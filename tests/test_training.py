@@ -19,7 +19,7 @@ from taskgraph_models.training.cv import cross_validate
 from taskgraph_models.training.export import export_bundle, load_bundle
 from taskgraph_models.training.finetune import finetune
 from taskgraph_models.training.loss import TaskLoss, inverse_frequency
-from taskgraph_models.training.trainer import TrainConfig, train_run, window_overrides
+from taskgraph_models.training.trainer import TrainConfig, train_run
 from tests._synth import synth_shards
 
 TINY = {"d_mp": 16, "decoder": {"d_ff": 16, "mlp_hidden": 16, "motion_hidden": 8}}
@@ -57,7 +57,7 @@ def test_loss_is_finite_and_weighted(store):
     tr, _, norm = _fold(store)
     ds = GraphWindows(store, tr, norm)
     b = ds.batch(np.arange(8))
-    model = build_model("mpnn", **window_overrides(ds.spec, TINY))
+    model = build_model("mpnn", window=ds.spec, **TINY)
     terms = TaskLoss.from_dataset(ds)(model(b), b)
     assert torch.isfinite(terms.total)
     assert set(terms.terms) == {

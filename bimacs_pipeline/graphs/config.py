@@ -1,7 +1,12 @@
-"""Configuration of the graph build: window sizes, relations, augmentation.
+"""Configuration of the graph build: the window, relations, augmentation.
 
 Defaults reproduce the paper (section IV-A and V: H = S = P = 10, n_past = 20). Where the paper
 is silent the choice is commented and explained in ``docs/graphs.md``.
+
+:class:`WindowSpec` is the toolkit's one declaration of the window: the shards store it (in
+``shards.json``, as part of the :class:`GraphConfig`), the data windows and the online graph
+builder slice with it, and every model config holds it (``ModelConfig.window``), so a model,
+its bundle and the shards it is evaluated on are compared as one value.
 """
 
 from __future__ import annotations
@@ -48,16 +53,32 @@ class RelationSettings:
 
 
 @dataclass(frozen=True)
-class GraphConfig:
-    """Everything that decides the content of a graph shard."""
+class WindowSpec:
+    """The graph window of a sample at frame t: H history frames ``t - (H-1)S, ..., t``, P
+    prediction steps ``t + stride, ..., t + P stride`` and per hand the n_past most recent
+    action-object pairs (docs/graphs.md)."""
 
     H: int = 10  # history frames
     S: int = 10  # history sample rate: every S-th frame
     P: int = 10  # prediction horizon (steps)
     n_past: int = 20  # most recent action-object pairs per hand in the decoder queries
-    #: frames between prediction steps; None = S (the paper samples history every S-th frame
-    #: and is silent about the future; the same rate keeps past and future on one time grid)
-    future_stride: int | None = None
+    #: frames between prediction steps; None (the default) becomes S: the paper samples history
+    #: every S-th frame and is silent about the future; one rate keeps both on one time grid
+    stride: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.stride is None:
+            object.__setattr__(self, "stride", self.S)
+        bad = {k: v for k, v in to_dict(self).items() if not (isinstance(v, int) and v > 0)}
+        if bad:
+            raise ValueError(f"window sizes must be positive integers, got {bad}")
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Everything that decides the content of a graph shard."""
+
+    window: WindowSpec = field(default_factory=WindowSpec)
     #: "files": use the relations read from the files where the geometry is unchanged;
     #: "recompute": always recompute. Speed-augmented copies are always recomputed (their
     #: dynamics change); mirrored copies map the masks exactly (left of <-> right of).
@@ -71,10 +92,6 @@ class GraphConfig:
     #: infer target objects where the ground truth names none (KIT): see docs/targets.md
     infer_targets: bool = True
     targets: TargetConfig = field(default_factory=TargetConfig)
-
-    @property
-    def stride(self) -> int:
-        return self.S if self.future_stride is None else self.future_stride
 
     def to_dict(self) -> dict:
         return to_dict(self)

@@ -20,10 +20,13 @@ import orjson
 import pyarrow as pa
 
 from bimacs_pipeline.errors import FormatVersionError
+from bimacs_pipeline.graphs.config import GraphConfig, WindowSpec
 from bimacs_pipeline.io import atomic_write_bytes
 from bimacs_pipeline.schema import schema_json
 
-SHARD_FORMAT_VERSION = 1
+#: 2: the window sizes are ``config["window"]`` (a WindowSpec), no longer flat H, S, P, n_past,
+#: future_stride keys
+SHARD_FORMAT_VERSION = 2
 META_FILE = "shards.json"
 PARQUET_DIR = "graphs.parquet"
 HDF5_FILE = "graphs.h5"
@@ -74,7 +77,7 @@ class ShardMeta:
 
     format_version: int
     vocabulary: dict[str, list[str]]
-    config: dict
+    config: dict  # GraphConfig.to_dict(); typed: graph_config, and its window
     takes: list[dict]  # take_idx order: take_id, source_take, augmentation, subject_key, ...
     #: leave-one-subject-out: subject keys ("<dataset>/<subject>") and per fold its train keys
     split: dict
@@ -84,6 +87,14 @@ class ShardMeta:
     source: dict = field(default_factory=dict)  # the ingest manifest it was built from
     report: dict = field(default_factory=dict)
     formats: list[str] = field(default_factory=lambda: ["parquet", "hdf5"])
+
+    @property
+    def graph_config(self) -> GraphConfig:
+        return GraphConfig.from_dict(self.config)
+
+    @property
+    def window(self) -> WindowSpec:
+        return self.graph_config.window
 
     def write(self, folder: Path) -> None:
         atomic_write_bytes(

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Self
 
 from bimacs_pipeline.config_io import from_dict, to_dict
+from bimacs_pipeline.graphs.config import WindowSpec
 from bimacs_pipeline.vocab import ACTIONS, OBJECTS, RELATIONS, TASKS, Vocabulary
 
 
@@ -38,18 +39,14 @@ class VocabSizes:
 @dataclass(frozen=True)
 class DecoderConfig:
     """The shared multi-stage decoder (section IV-C), identical for every encoder. Its width
-    is the model's ``d_mp``, its RoPE base the model's ``rope_base``."""
+    is the model's ``d_mp``, its RoPE base the model's ``rope_base``, its P horizon slots and
+    their RoPE positions (``stride`` apart) the model's ``window``."""
 
     n_layers: int = 2
     n_heads: int = 4
     d_ff: int = 64  # silent: feed-forward width of the decoder layers (tuned for the counts)
     mlp_hidden: int = 32  # silent: hidden width of the 2-layer classifier MLPs (tuned)
     motion_hidden: int = 32  # silent: hidden width of the per-object motion head (tuned)
-    n_past: int = 20  # metadata: the decoder accepts any n_past
-    P: int = 10  # prediction horizon (steps)
-    #: frames between prediction steps, = S (the data's future stride); RoPE positions of the
-    #: horizon slots and of the predicted next (t + stride) and future (t + 2 stride) pairs
-    stride: int = 10
     #: silent: what stage 2 and the queries receive of the stage-1 prediction
     stage2_input: Literal["softmax", "argmax"] = "softmax"
     #: silent: in training, feed the ground-truth a_{t+1}, o_{t+1}, a_F, o_F (where labelled)
@@ -78,11 +75,12 @@ class DecoderConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """What every model shares: window sizes, vocabulary, width, decoder."""
+    """What every model shares: the window, vocabulary, width, decoder."""
 
     d_mp: int = 64
-    H: int = 10  # history frames (metadata: the models accept any H)
-    S: int = 10  # history sample rate (metadata)
+    #: the shards' window (P sizes the decoder; H, S and n_past are what the model was trained
+    #: on: the models accept any)
+    window: WindowSpec = field(default_factory=WindowSpec)
     vocab: VocabSizes = field(default_factory=VocabSizes)
     rope_base: float = 10000.0  # silent: the RoFormer default
     decoder: DecoderConfig = field(default_factory=DecoderConfig)

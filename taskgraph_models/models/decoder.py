@@ -22,6 +22,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from bimacs_pipeline.graphs.config import WindowSpec
 from taskgraph_models.models.attention import TransformerDecoder
 from taskgraph_models.models.base import Encoded
 from taskgraph_models.models.configuration import DecoderConfig, VocabSizes
@@ -31,10 +32,10 @@ from taskgraph_models.models.rope import RotaryEmbedding
 
 
 class MultiStageDecoder(nn.Module):
-    def __init__(self, cfg: DecoderConfig, vocab: VocabSizes, d_model: int = 64,
-                 rope_base: float = 10000.0) -> None:  # fmt: skip
+    def __init__(self, cfg: DecoderConfig, vocab: VocabSizes, window: WindowSpec,
+                 d_model: int = 64, rope_base: float = 10000.0) -> None:  # fmt: skip
         super().__init__()
-        self.cfg = cfg
+        self.cfg, self.P, self.stride = cfg, window.P, window.stride
         A, O1, D, hid = vocab.n_actions, vocab.n_object_classes, d_model, cfg.mlp_hidden
         self.A, self.O1 = A, O1
         d_pairs = 2 * (A + O1)  # both hands' one-hot (or probability) action and object
@@ -44,7 +45,7 @@ class MultiStageDecoder(nn.Module):
         self.future_object = MLP(d_pairs + D, hid, 2 * O1)
         self.pair_embed = nn.Linear(A + O1, D)  # one hand's pair -> embedding (shared by hands)
         self.hand_merge = ConcatLinear([D, D], D)  # [left; right] -> Q^A
-        self.slots = nn.Parameter(torch.randn(cfg.P, D) * 0.02)  # horizon steps 1..P
+        self.slots = nn.Parameter(torch.randn(self.P, D) * 0.02)  # horizon steps 1..P
         self.rope = RotaryEmbedding(D, rope_base)
         args = (D, cfg.n_layers, cfg.n_heads, cfg.d_ff, cfg.dropout)
         self.action_decoder = TransformerDecoder(*args)
@@ -55,7 +56,7 @@ class MultiStageDecoder(nn.Module):
         self.motion_out = nn.Linear(cfg.motion_hidden, 3)
         self.stage_dropout = nn.Dropout(cfg.stage_dropout)  # on g_bar before stages 1 and 2
         if cfg.copy_skip:  # logit gains on the current pair: a_{t+1}, o_{t+1}, then P steps each
-            self.copy_gain = nn.Parameter(torch.full((2, 1 + cfg.P), cfg.copy_init))
+            self.copy_gain = nn.Parameter(torch.full((2, 1 + self.P), cfg.copy_init))
 
     def _pair(self, a: Tensor, o: Tensor, gt_a: Tensor | None, gt_o: Tensor | None) -> Tensor:
         """Stage-1/2 logits (B, 2, A), (B, 2, O1) -> what the next stage sees (B, 2, A + O1)."""
@@ -71,8 +72,8 @@ class MultiStageDecoder(nn.Module):
         return torch.cat([pa, po], dim=-1)
 
     def forward(self, enc: Encoded, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        if "horizon_mask" in batch and batch["horizon_mask"].shape[1] != self.cfg.P:
-            raise ValueError(f"batch horizon {batch['horizon_mask'].shape[1]} != P {self.cfg.P}")
+        if "horizon_mask" in batch and batch["horizon_mask"].shape[1] != self.P:
+            raise ValueError(f"batch horizon {batch['horizon_mask'].shape[1]} != P {self.P}")
         out, nxt, fut = self.stages(pool_time(enc.g_u, enc.hist_mask), batch)
         q, q_mask = self.queries(nxt, fut, batch)
         motion = {"motion": self.motion(q, q_mask, enc, batch)}
@@ -103,7 +104,7 @@ class MultiStageDecoder(nn.Module):
 
     def queries(self, nxt: Tensor, fut: Tensor, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """``[Q^A | slots]`` (B, L0 + P, D) with L0 = n_past + 2, and its key mask (B, L0 + P)."""
-        cfg, A, O1 = self.cfg, self.A, self.O1
+        A, O1 = self.A, self.O1
         pm = batch["past_mask"]  # (B, 2, n_past)
         B = pm.shape[0]
         hist = torch.cat([one_hot(batch["past_action"], A), one_hot(batch["past_object"], O1)], -1)
@@ -111,20 +112,20 @@ class MultiStageDecoder(nn.Module):
         valid = torch.cat([pm, pm.new_ones(B, 2, 2)], dim=2)  # (B, 2, L0)
         t = batch["t"].long()[:, None, None]  # (B, 1, 1)
         start = torch.where(pm, batch["past_start"].long() - t, 0)  # (B, 2, n_past) relative
-        ahead = torch.tensor([1, 2], device=t.device).expand(B, 2, 2) * cfg.stride  # next, fut
+        ahead = torch.tensor([1, 2], device=t.device).expand(B, 2, 2) * self.stride  # next, fut
         pos = torch.cat([start, ahead], dim=2)  # (B, 2, L0)
         emb = self.rope(self.pair_embed(tokens), pos) * valid[..., None]  # (B, 2, L0, D)
         q_a = self.hand_merge(emb[:, 0], emb[:, 1])  # (B, L0, D) = Q^A
-        steps = torch.arange(1, cfg.P + 1, device=t.device) * cfg.stride  # (P,)
+        steps = torch.arange(1, self.P + 1, device=t.device) * self.stride  # (P,)
         slots = self.rope(self.slots, steps).expand(B, -1, -1)  # (B, P, D)
         q = torch.cat([q_a, slots], dim=1)  # (B, L0 + P, D)
-        return q, torch.cat([valid.any(1), valid.new_ones(B, cfg.P)], dim=1)  # (B, L0 + P)
+        return q, torch.cat([valid.any(1), valid.new_ones(B, self.P)], dim=1)  # (B, L0 + P)
 
     def horizon(
         self, q: Tensor, q_mask: Tensor, enc: Encoded, batch: dict[str, Tensor]
     ) -> dict[str, Tensor]:
         """The action-object decoder attends to g_u (B, H, D); its slot outputs are the steps."""
-        B, P = q.shape[0], self.cfg.P
+        B, P = q.shape[0], self.P
         out = self.action_decoder(q, enc.g_u, q_mask, enc.hist_mask)[:, -P:]  # (B, P, D)
         act = self.horizon_action(out).view(B, P, 2, self.A).transpose(1, 2)  # (B, 2, P, A)
         obj = self.horizon_object(out).view(B, P, 2, self.O1).transpose(1, 2)  # (B, 2, P, O1)
@@ -141,7 +142,7 @@ class MultiStageDecoder(nn.Module):
         mem = enc.h_v.reshape(B, N * H, D)  # (B, N * H, D)
         mem_mask = enc.node_mask[:, :, None] & enc.hist_mask[:, None, :]  # (B, N, H)
         mem_mask = mem_mask.reshape(B, N * H)  # (B, N * H)
-        out = self.motion_decoder(q, mem, q_mask, mem_mask)[:, -self.cfg.P :]  # (B, P, D)
+        out = self.motion_decoder(q, mem, q_mask, mem_mask)[:, -self.P :]  # (B, P, D)
         h_now = enc.h_v[:, :, -1]  # (B, N, D) at the current frame
         mix = alpha(self.motion_mix(out[:, None], h_now[:, :, None]))  # (B, N, P, hidden)
         xyz = self.motion_out(mix)  # (B, N, P, 3)

@@ -29,5 +29,5 @@ class ProjectionEncoder(nn.Module):
 class DecoderOnlyModel(TaskGraphModel):
     def __init__(self, config: DecoderOnlyConfig | None = None) -> None:
         cfg = config or DecoderOnlyConfig()
-        dec = MultiStageDecoder(cfg.decoder, cfg.vocab, cfg.d_mp, cfg.rope_base)
+        dec = MultiStageDecoder(cfg.decoder, cfg.vocab, cfg.window, cfg.d_mp, cfg.rope_base)
         super().__init__(cfg, ProjectionEncoder(cfg), dec)

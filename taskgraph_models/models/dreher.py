@@ -52,5 +52,5 @@ class DreherEncoder(nn.Module):
 class DreherModel(TaskGraphModel):
     def __init__(self, config: DreherConfig | None = None) -> None:
         cfg = config or DreherConfig()
-        dec = MultiStageDecoder(cfg.decoder, cfg.vocab, cfg.d_mp, cfg.rope_base)
+        dec = MultiStageDecoder(cfg.decoder, cfg.vocab, cfg.window, cfg.d_mp, cfg.rope_base)
         super().__init__(cfg, DreherEncoder(cfg), dec)

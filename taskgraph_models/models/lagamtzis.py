@@ -72,5 +72,5 @@ class LagamtzisEncoder(nn.Module):
 class LagamtzisModel(TaskGraphModel):
     def __init__(self, config: LagamtzisConfig | None = None) -> None:
         cfg = config or LagamtzisConfig()
-        dec = MultiStageDecoder(cfg.decoder, cfg.vocab, cfg.d_mp, cfg.rope_base)
+        dec = MultiStageDecoder(cfg.decoder, cfg.vocab, cfg.window, cfg.d_mp, cfg.rope_base)
         super().__init__(cfg, LagamtzisEncoder(cfg), dec)

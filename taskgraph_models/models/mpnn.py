@@ -51,5 +51,5 @@ class MPNNEncoder(nn.Module):
 class MPNNModel(TaskGraphModel):
     def __init__(self, config: MPNNConfig | None = None) -> None:
         cfg = config or MPNNConfig()
-        dec = MultiStageDecoder(cfg.decoder, cfg.vocab, cfg.d_mp, cfg.rope_base)
+        dec = MultiStageDecoder(cfg.decoder, cfg.vocab, cfg.window, cfg.d_mp, cfg.rope_base)
         super().__init__(cfg, MPNNEncoder(cfg), dec)

@@ -6,10 +6,11 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from bimacs_pipeline.config_io import from_dict
+from bimacs_pipeline.graphs.config import WindowSpec
 from bimacs_pipeline.vocab import Vocabulary
 from taskgraph_models.models.base import TaskGraphModel
 from taskgraph_models.models.configuration import (
-    DecoderConfig,
     DecoderOnlyConfig,
     DreherConfig,
     LagamtzisConfig,
@@ -67,13 +68,13 @@ def _vocab_sizes(vocab: VocabSizes | Vocabulary | dict[str, int] | None) -> Voca
 def make_config(name: str, vocab: VocabSizes | Vocabulary | dict[str, int] | None = None,
                 **overrides: Any) -> ModelConfig:  # fmt: skip
     """The named model's config: paper defaults, then ``overrides`` (its fields; ``decoder``
-    may be a :class:`DecoderConfig` or a dict of its fields)."""
+    may be a :class:`DecoderConfig` or a dict of the fields that differ from the model's
+    default decoder, ``window`` a :class:`WindowSpec` or a dict of its fields)."""
     spec = get_spec(name)
-    dec = overrides.pop("decoder", None)
-    if isinstance(dec, dict):
-        overrides["decoder"] = dataclasses.replace(DecoderConfig(), **dec)
-    elif dec is not None:
-        overrides["decoder"] = dec
+    if isinstance(dec := overrides.get("decoder"), dict):
+        overrides["decoder"] = dataclasses.replace(spec.config_class().decoder, **dec)
+    if isinstance(window := overrides.get("window"), dict):
+        overrides["window"] = from_dict(WindowSpec, window)
     fields = {f.name for f in dataclasses.fields(spec.config_class)}
     unknown = set(overrides) - fields
     if unknown:
@@ -84,7 +85,8 @@ def make_config(name: str, vocab: VocabSizes | Vocabulary | dict[str, int] | Non
 def build_model(name: str, vocab: VocabSizes | Vocabulary | dict[str, int] | None = None,
                 config: ModelConfig | None = None, **overrides: Any) -> TaskGraphModel:  # fmt: skip
     """``build_model("mpnn")``; ``build_model("dreher", vocab, iterations=5)``;
-    ``build_model("mpnn", decoder={"teacher_forcing": True})``; or a ready ``config``."""
+    ``build_model("mpnn", decoder={"teacher_forcing": True})``;
+    ``build_model("mpnn", vocab, window=store.meta.window)``; or a ready ``config``."""
     spec = get_spec(name)
     if config is None:
         config = make_config(name, vocab, **overrides)

@@ -39,5 +39,5 @@ class TransformerEncoder(nn.Module):
 class TransformerModel(TaskGraphModel):
     def __init__(self, config: TransformerConfig | None = None) -> None:
         cfg = config or TransformerConfig()
-        dec = MultiStageDecoder(cfg.decoder, cfg.vocab, cfg.d_mp, cfg.rope_base)
+        dec = MultiStageDecoder(cfg.decoder, cfg.vocab, cfg.window, cfg.d_mp, cfg.rope_base)
         super().__init__(cfg, TransformerEncoder(cfg), dec)

@@ -20,10 +20,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bimacs_pipeline.graphs.config import WindowSpec
 from bimacs_pipeline.preprocess.standardise import Standardiser
 from bimacs_pipeline.relations import RelationConfig, compute_relations
 from taskgraph_models.batch import IGNORE, history_steps, object_class
-from taskgraph_models.data import WindowSpec
 
 
 @dataclass

@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from bimacs_pipeline.graphs.config import WindowSpec
 from bimacs_pipeline.relations import RelationConfig
 from bimacs_pipeline.vocab import ACTIONS
-from taskgraph_models.data import WindowSpec
 from taskgraph_models.planning.ensemble import TemporalEnsemble
 from taskgraph_models.planning.library import ProMPLibrary
 from taskgraph_models.planning.online import ActionHistory, OnlineGraphBuilder

@@ -29,7 +29,7 @@ import torch
 from bimacs_pipeline.config_io import to_dict
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.io import atomic_write_json
-from taskgraph_models.data import GraphWindows, WindowSpec, validation_takes
+from taskgraph_models.data import GraphWindows, validation_takes
 from taskgraph_models.training.checkpoint import (
     load_checkpoint,
     load_optimizer_state,
@@ -101,16 +101,6 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def window_overrides(spec: WindowSpec, overrides: dict | None = None) -> dict:
-    """Model config overrides that make the model's H, S, P, n_past and stride the data's."""
-    out = dict(overrides or {})
-    out["H"], out["S"] = spec.H, spec.S
-    dec = dict(out.get("decoder") or {})
-    dec.update(P=spec.P, n_past=spec.n_past, stride=spec.stride)
-    out["decoder"] = dec
-    return out
-
-
 def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
@@ -168,7 +158,7 @@ def train_run(
     val_ds = GraphWindows(store, val_takes, norm) if len(val_takes) else None
     test_ds = GraphWindows(store, test_takes, norm) if len(test_takes) else None
     vocab = store.meta.vocabulary
-    window = to_dict(WindowSpec.from_config(store.meta.config))
+    window = to_dict(store.meta.window)
     _seed_all(cfg.seed)
     start_epoch, history, resumed = 0, [], None
     last, best_dir = run_dir / "last", run_dir / "best"
@@ -188,11 +178,8 @@ def train_run(
     else:
         from bimacs_pipeline.vocab import Vocabulary
 
-        model = build_model(
-            model_name,
-            Vocabulary.from_dict(vocab),
-            **window_overrides(WindowSpec.from_config(store.meta.config), model_overrides),
-        )
+        model = build_model(model_name, Vocabulary.from_dict(vocab), window=store.meta.window,
+                            **(model_overrides or {}))  # fmt: skip
     model.to(device)
     params = trainable(model) if trainable else [p for p in model.parameters()]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
