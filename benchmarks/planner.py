@@ -27,9 +27,11 @@ sys.path.insert(0, str(REPO))
 
 def main() -> None:
     from bimacs_pipeline.graphs import GraphConfig
+    from bimacs_pipeline.preprocess.standardise import Standardiser
     from bimacs_pipeline.relations import RelationConfig
     from bimacs_pipeline.vocab import DEFAULT_VOCABULARY, TASK_ID
     from tabletop_sim import TabletopScene, get_task
+    from taskgraph_models.bundle import Bundle
     from taskgraph_models.models import build_model
     from taskgraph_models.planning.evaluate import build_library
     from taskgraph_models.planning.planner import Planner, PlannerConfig
@@ -43,16 +45,10 @@ def main() -> None:
     lib = build_library(["cooking", "clear_up"], 10, seed=0)
     task = get_task("clear_up")
     state = task.reset(np.random.default_rng(0))
-    meta = {
-        "window": {"H": 10, "S": 10, "P": 10, "n_past": 20, "stride": 10},
-        "vocabulary": DEFAULT_VOCABULARY.to_dict(),
-        "normalisation": {"mean": [0.0, -0.6, -1.2], "std": [0.3, 0.1, 0.2]},
-        "graph_config": GraphConfig().to_dict(),
-    }
-    model = build_model(args.model)
+    model = build_model(args.model)  # the paper's window, as GraphConfig()'s
+    norm = Standardiser(mean=(0.0, -0.6, -1.2), std=(0.3, 0.1, 0.2))
     planner = Planner(
-        model,
-        meta,
+        Bundle(args.model, model, DEFAULT_VOCABULARY, norm, GraphConfig()),
         lib,
         state.object_ids(),
         TASK_ID[task.name],

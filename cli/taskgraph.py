@@ -380,11 +380,13 @@ def export(
     checkpoint: Annotated[Path, typer.Option(help="checkpoint folder (e.g. RUN/final)")],
     out: OutOpt,
 ) -> None:
-    """Write the deployable bundle the planner loads (weights + config, no optimizer state)."""
-    from taskgraph_models.training.export import export_bundle
+    """Write the deployable bundle the planner loads (a checkpoint without optimizer state)."""
+    from taskgraph_models.bundle import Bundle
 
     try:
-        path = export_bundle(checkpoint, out)
+        bundle = Bundle.from_pretrained(checkpoint)  # validates version, config and shapes
+        bundle.provenance["exported_from"] = str(checkpoint)
+        path = bundle.save_pretrained(out)
     except BimacsError as e:
         _fail(str(e))
     console.print(f"bundle: {path}")
@@ -460,34 +462,21 @@ def plan_eval_cmd(
     max_seconds: Annotated[float, typer.Option(help="trial time limit (simulated s)")] = 60.0,
 ) -> None:
     """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE)."""
+    from taskgraph_models.bundle import Bundle
     from taskgraph_models.planning.evaluate import build_library, plan_eval
     from taskgraph_models.planning.library import ProMPLibrary
     from taskgraph_models.planning.planner import PlannerConfig
-    from taskgraph_models.training.export import load_bundle
 
     policy = policy.value
     try:
         lib = ProMPLibrary.load(library) if library else build_library(["cooking", "clear_up"], 15)
-        model = meta = None
-        label = policy
+        bundle = None
         if policy == "model":
             if checkpoint is None:
                 raise typer.BadParameter("--checkpoint is required with --policy model")
-            ck = load_bundle(checkpoint)
-            model, meta, label = ck.model, ck.meta, ck.meta["model"]
-        plan_eval(
-            task,
-            trials,
-            lib,
-            out,
-            model,
-            meta,
-            label,
-            PlannerConfig(k=k),
-            seed,
-            policy,
-            max_seconds,
-        )
+            bundle = Bundle.from_pretrained(checkpoint)
+        plan_eval(task, trials, lib, out, bundle, cfg=PlannerConfig(k=k), seed=seed,
+                  policy=policy, max_seconds=max_seconds)  # fmt: skip
     except BimacsError as e:
         _fail(str(e))
     _print_summary(out / "summary.md")

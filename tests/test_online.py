@@ -57,7 +57,7 @@ def test_online_batches_equal_offline_windows(offline):
         take.object_ids,
         st.meta.takes[0]["task_id"],
         ds.spec,
-        norm,
+        ds.standardiser,
         rc,
         n_objects=ds.n_objects,
         n_nodes=st.pos.shape[1],

@@ -11,10 +11,10 @@ from bimacs_pipeline.graphs import GraphConfig, WindowSpec, build_graphs, read_s
 from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.synth import SynthConfig, generate
 from bimacs_taskgraph_cli.taskgraph import app
+from taskgraph_models.bundle import Bundle
 from taskgraph_models.data import loso_takes
 from taskgraph_models.planning.evaluate import build_library, plan_eval
 from taskgraph_models.planning.library import ProMPLibrary
-from taskgraph_models.training.export import export_bundle
 from taskgraph_models.training.trainer import TrainConfig, train_run
 
 TINY = {"d_mp": 16, "decoder": {"d_ff": 16, "mlp_hidden": 16, "motion_hidden": 8}}
@@ -46,7 +46,10 @@ def bundle(tmp_path_factory):
         None,
         TINY,
     )
-    return export_bundle(root / "run" / "final", root / "bundle")
+    r = CliRunner().invoke(app, ["export", "--checkpoint", str(root / "run" / "final"),
+                                 "--out", str(root / "bundle")])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    return root / "bundle"
 
 
 def test_library_covers_the_robot_primitives(library):
@@ -168,12 +171,9 @@ def test_pinned_reference_trials(library, tmp_path, task, policy, seed):
 
 
 def test_pinned_model_trial(bundle, library, tmp_path):
-    from taskgraph_models.training.export import load_bundle
-
-    ck = load_bundle(bundle)
-    lib = ProMPLibrary.load(library)
-    plan_eval("cooking", 1, lib, tmp_path, ck.model, ck.meta, "mpnn", seed=1, max_seconds=8)
-    plan_eval("clear_up", 1, lib, tmp_path / "c", ck.model, ck.meta, "mpnn", seed=2, max_seconds=8)
+    b, lib = Bundle.from_pretrained(bundle), ProMPLibrary.load(library)
+    plan_eval("cooking", 1, lib, tmp_path, b, seed=1, max_seconds=8)
+    plan_eval("clear_up", 1, lib, tmp_path / "c", b, seed=2, max_seconds=8)
     got = (tmp_path / "trials.csv").read_text() + (tmp_path / "c" / "trials.csv").read_text()
     assert _digits(got) == _digits(PINNED_MODEL_TRIALS)
 

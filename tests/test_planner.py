@@ -5,13 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bimacs_pipeline.graphs import GraphConfig, WindowSpec
+from bimacs_pipeline.preprocess.standardise import Standardiser
 from bimacs_pipeline.relations import RelationConfig
 from bimacs_pipeline.vocab import ACTION_ID, ACTIONS, DEFAULT_VOCABULARY, OBJECT_ID
+from taskgraph_models.bundle import Bundle
 from taskgraph_models.models import build_model
 from taskgraph_models.planning.library import ProMPLibrary
 from taskgraph_models.planning.planner import Planner, PlannerConfig
 
-WINDOW = {"H": 4, "S": 3, "P": 3, "n_past": 4, "stride": 3}
+WINDOW = WindowSpec(H=4, S=3, P=3, n_past=4)
 NAMES = ["bowl_1", "cup_1", "left_hand_1", "right_hand_1"]
 IDS = np.array([OBJECT_ID[n.rsplit("_", 1)[0]] for n in NAMES])
 
@@ -88,12 +91,9 @@ def library():
 
 def _planner(library, cfg=PlannerConfig()):
     model = build_model("mpnn", d_mp=16, window=WINDOW, decoder={"d_ff": 16})
-    meta = {
-        "window": WINDOW,
-        "vocabulary": DEFAULT_VOCABULARY.to_dict(),
-        "normalisation": {"mean": [0.0, 0.0, -1.0], "std": [0.3, 0.3, 0.3]},
-    }
-    return Planner(model, meta, library, IDS, 0, RelationConfig(zeta=0.005, past_offset=3), cfg)
+    norm = Standardiser(mean=(0.0, 0.0, -1.0), std=(0.3, 0.3, 0.3))
+    bundle = Bundle("mpnn", model, DEFAULT_VOCABULARY, norm, GraphConfig(WINDOW))
+    return Planner(bundle, library, IDS, 0, RelationConfig(zeta=0.005, past_offset=3), cfg)
 
 
 def _run(planner, scene, frames=7):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import json
+from dataclasses import replace
 
 import numpy as np
 import orjson
@@ -10,13 +10,14 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from bimacs_pipeline.config_io import to_dict
 from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
+from bimacs_pipeline.vocab import Vocabulary
 from bimacs_taskgraph_cli.taskgraph import app
+from taskgraph_models.bundle import Bundle, BundleError
 from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.models import MODELS, build_model
-from taskgraph_models.training.checkpoint import CheckpointError, load_checkpoint
 from taskgraph_models.training.cv import cross_validate
-from taskgraph_models.training.export import export_bundle, load_bundle
 from taskgraph_models.training.finetune import finetune
 from taskgraph_models.training.loss import TaskLoss, inverse_frequency
 from taskgraph_models.training.trainer import TrainConfig, train_run
@@ -87,8 +88,8 @@ def test_resume_equals_uninterrupted_and_seeds_reproduce(store, tmp_path):
     assert b1.resumed_from is None
     b2 = train_run(store, tr, te, "mpnn", tmp_path / "b", QUICK, norm, TINY)
     assert b2.resumed_from == 1
-    wa = load_checkpoint(tmp_path / "a" / "final").model.state_dict()
-    wb = load_checkpoint(tmp_path / "b" / "final").model.state_dict()
+    wa = Bundle.from_pretrained(tmp_path / "a" / "final").model.state_dict()
+    wb = Bundle.from_pretrained(tmp_path / "b" / "final").model.state_dict()
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert a.metrics == b2.metrics
     assert [h["loss"] for h in a.history] == [h["loss"] for h in b2.history]
@@ -97,34 +98,37 @@ def test_resume_equals_uninterrupted_and_seeds_reproduce(store, tmp_path):
     assert a.metrics["motion_rmse_m"] > 0
 
 
-def test_checkpoint_refuses_mismatches(store, tmp_path):
+def test_bundle_refuses_mismatches(store, tmp_path):
     tr, te, norm = _fold(store)
     train_run(store, tr, te, "decoder_only", tmp_path / "r", QUICK, norm, TINY)
     ck = tmp_path / "r" / "final"
-    meta = orjson.loads((ck / "checkpoint.json").read_bytes())
-    assert meta["normalisation"] == norm and meta["vocabulary"] == store.meta.vocabulary
-    assert meta["window"]["H"] == 4 and "graph_config" in meta
-    bad_vocab = dict(store.meta.vocabulary, actions=store.meta.vocabulary["actions"][:-1])
-    with pytest.raises(CheckpointError, match="vocabulary differs"):
-        load_checkpoint(ck, expect_vocabulary=bad_vocab)
-    with pytest.raises(CheckpointError, match="window"):
-        load_checkpoint(ck, expect_window={**meta["window"], "H": 10})
-    meta["model_config"]["d_mp"] = 32
-    (ck / "checkpoint.json").write_bytes(orjson.dumps(meta))
-    with pytest.raises(CheckpointError, match="do not fit"):
-        load_checkpoint(ck)
-    meta["format_version"] = 99
-    (ck / "checkpoint.json").write_bytes(orjson.dumps(meta))
-    with pytest.raises(CheckpointError, match="format version 99"):
-        load_checkpoint(ck)
+    d = orjson.loads((ck / "config.json").read_bytes())
+    assert d["standardiser"] == norm and d["vocabulary"] == store.meta.vocabulary
+    assert d["model_config"]["window"] == d["graph_config"]["window"]
+    assert d["model_config"]["window"] == to_dict(store.meta.window)
+    vocab = Vocabulary.from_dict(store.meta.vocabulary)
+    with pytest.raises(BundleError, match=r"config\.json: vocabulary differs"):
+        Bundle.from_pretrained(ck, expect_vocabulary=replace(vocab, actions=vocab.actions[:-1]))
+    with pytest.raises(BundleError, match=r"config\.json: window"):
+        Bundle.from_pretrained(ck, expect_window=replace(store.meta.window, H=10))
+
+    def refused(edit, match: str) -> None:
+        (ck / "config.json").write_bytes(orjson.dumps(edit(orjson.loads(orjson.dumps(d)))))
+        with pytest.raises(BundleError, match=match):
+            Bundle.from_pretrained(ck)
+
+    refused(lambda e: e["graph_config"]["window"].update(H=9) or e, "graph config window")
+    refused(lambda e: e["model_config"].update(d_mp=32) or e, r"model\.safetensors: weights do not")
+    refused(lambda e: e["model_config"].update(K=3) or e, "unknown config keys")
+    refused(lambda e: e | {"format_version": 99}, r"config\.json: bundle format version 99")
 
 
 def test_finetune_trains_the_decoder_only(store, tmp_path):
     tr, te, norm = _fold(store)
     train_run(store, tr, te, "mpnn", tmp_path / "pre", QUICK, norm, TINY)
-    pre = load_checkpoint(tmp_path / "pre" / "final").model
+    pre = Bundle.from_pretrained(tmp_path / "pre" / "final").model
     res = finetune(tmp_path / "pre" / "final", store, te, tr, tmp_path / "ft", QUICK)
-    post = load_checkpoint(tmp_path / "ft" / "final").model
+    post = Bundle.from_pretrained(tmp_path / "ft" / "final").model
     enc_before = {k: v for k, v in pre.encoder.state_dict().items()}
     assert all(torch.equal(v, post.encoder.state_dict()[k]) for k, v in enc_before.items())
     changed = [
@@ -136,16 +140,29 @@ def test_finetune_trains_the_decoder_only(store, tmp_path):
     assert res.metrics
 
 
-def test_export_bundle_loads_and_predicts_the_same(store, tmp_path):
+def test_bundle_round_trip_gives_identical_outputs(store, tmp_path):
     tr, te, norm = _fold(store)
     train_run(store, tr, te, "dreher", tmp_path / "r", QUICK, norm, TINY)
-    bundle = export_bundle(tmp_path / "r" / "final", tmp_path / "bundle")
-    assert not (bundle / "optimizer.pt").exists()
-    ck, b = load_bundle(bundle), GraphWindows(store, te, norm).batch(np.arange(4))
-    ref = load_checkpoint(tmp_path / "r" / "final").model.eval()
+    assert (tmp_path / "r" / "last" / "optimizer.safetensors").exists()  # a training checkpoint
+    a = Bundle.from_pretrained(tmp_path / "r" / "final")
+    path = a.save_pretrained(tmp_path / "bundle")
+    assert not (path / "optimizer.safetensors").exists()
+    assert "# dreher" in (path / "README.md").read_text()
+    b = Bundle.from_pretrained(path)
+    assert (b.name, b.vocabulary, b.window, b.standardiser, b.graph_config, b.config) == (
+        a.name,
+        a.vocabulary,
+        a.window,
+        a.standardiser,
+        a.graph_config,
+        a.config,
+    )
+    assert b.metrics == a.metrics and b.provenance == a.provenance and b.metrics
+    assert b.window == store.meta.window and not b.config.decoder.motion_residual  # Dreher's
+    batch = GraphWindows(store, te, norm).batch(np.arange(4))
     with torch.no_grad():
-        assert torch.equal(ck.model(b)["motion"], ref(b)["motion"])
-    assert json.loads((bundle / "checkpoint.json").read_text())["kind"] == "bundle"
+        out_a, out_b = a.model(batch), b.model(batch)
+    assert all(torch.equal(out_a[k], out_b[k]) for k in out_a)
 
 
 def test_cross_validation_tables_and_plot(store, tmp_path):
@@ -262,9 +279,9 @@ def test_best_validation_epoch_is_final_and_early_stopping_ends_the_run(two_take
     assert res.best_epoch == int(np.argmin(val_loss)) == m["best_epoch"]
     assert len(val_loss) == min(6, res.best_epoch + 2)  # stopped 1 epoch after the last gain
     assert "validation takes" in m["validation"] and m["val_floors"]["repeat_hold"]
-    meta = orjson.loads((tmp_path / "r" / "final" / "checkpoint.json").read_bytes())
-    assert meta["train"]["epoch"] == res.best_epoch
-    val_ids = set(meta["shards"]["validation_take_ids"])
-    assert val_ids and not val_ids & set(meta["shards"]["take_ids"])
+    prov = Bundle.from_pretrained(tmp_path / "r" / "final").provenance
+    assert prov["train"]["epoch"] == res.best_epoch
+    val_ids = set(prov["shards"]["validation_take_ids"])
+    assert val_ids and not val_ids & set(prov["shards"]["take_ids"])
     assert (tmp_path / "r" / "curves.png").stat().st_size > 0
     assert not (tmp_path / "r" / "best").exists()

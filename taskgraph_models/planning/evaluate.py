@@ -28,10 +28,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.io import atomic_save_figure, atomic_write_bytes
 from bimacs_pipeline.vocab import ACTIONS, TASK_ID
 from tabletop_sim import TabletopEnv, promp_demos, robot_demonstrations
+from taskgraph_models.bundle import Bundle
 from taskgraph_models.planning.library import ProMPLibrary
 from taskgraph_models.planning.planner import Planner, PlannerConfig, conditioned_promp
 from taskgraph_models.planning.scene import Bench, Command
@@ -72,20 +72,19 @@ class TrialResult:
         return float(np.sqrt(self.sq_err / self.n_err)) if self.n_err else float("nan")
 
 
-def run_trial(bench: Bench, library: ProMPLibrary, model: object | None = None,
-              meta: dict | None = None, cfg: PlannerConfig = PlannerConfig(),
-              policy: str = "model", seed: int | None = None,
-              task_id: int | None = None) -> TrialResult:  # fmt: skip
+def run_trial(bench: Bench, library: ProMPLibrary, bundle: Bundle | None = None,
+              cfg: PlannerConfig = PlannerConfig(), policy: str = "model",
+              seed: int | None = None, task_id: int | None = None) -> TrialResult:  # fmt: skip
     """One trial on a fresh scene of ``bench`` (``reset(seed=seed)``; see the module
     docstring). The planner needs the task's vocabulary id ``task_id``."""
     obs, info = bench.reset(seed=seed)
     planner = None
     if policy == "model":
-        assert model is not None and meta is not None and task_id is not None
+        if bundle is None or task_id is None:
+            raise ValueError("policy 'model' needs a bundle and the task id")
         # the simulation emits KIT-style camera boxes: the "kit" profile's relation settings
-        rs = GraphConfig.from_dict(meta["graph_config"]).relation_settings
-        rc = rs.engine_config("kit", bench.fps)
-        planner = Planner(model, meta, library, obs.object_ids, task_id, rc, cfg)
+        rc = bundle.graph_config.relation_settings.engine_config("kit", bench.fps)
+        planner = Planner(bundle, library, obs.object_ids, task_id, rc, cfg)
         planner.observe(obs.boxes)
     res = TrialResult(0.0, 0, 0, False, 0.0, 0, 0, instances=list(obs.instances))
     done = [False, False]
@@ -148,18 +147,22 @@ def run_trial(bench: Bench, library: ProMPLibrary, model: object | None = None,
 
 
 def plan_eval(task_name: str, trials: int, library: ProMPLibrary, out: Path,
-              model: object | None = None, meta: dict | None = None, label: str = "model",
+              bundle: Bundle | None = None, label: str | None = None,
               cfg: PlannerConfig = PlannerConfig(), seed: int = 0, policy: str = "model",
               max_seconds: float = 60.0) -> pd.DataFrame:  # fmt: skip
     """``trials`` trials in the simulated tabletop (one generator of scenes seeded with
-    ``seed``); writes ``trials.csv``, ``summary.md`` and ``trial0.png`` to ``out``."""
+    ``seed``); writes ``trials.csv``, ``summary.md`` and ``trial0.png`` to ``out``. The rows
+    are labelled ``label``, by default the bundle's model name (the policy for the experts)."""
     env = TabletopEnv(task_name, max_seconds=max_seconds)
     task, task_id = env.task, TASK_ID[env.task.name]
-    label = label if policy == "model" else policy
+    if policy != "model":
+        label = policy
+    elif label is None:
+        label = bundle.name if bundle is not None else "model"
     rows, first = [], None
     for i in range(trials):
         s = seed if i == 0 else None  # later scenes continue the first trial's generator
-        r = run_trial(env, library, model, meta, cfg, policy, s, task_id)
+        r = run_trial(env, library, bundle, cfg, policy, s, task_id)
         first = first or r
         rows.append({"model": label, "task": task.short, "trial": i,
                      "success_rate": r.success_rate, "infeasibility_rate": r.infeasibility_rate,

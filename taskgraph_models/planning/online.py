@@ -51,11 +51,11 @@ class OnlineGraphBuilder:
     """Streaming graph windows for one scene with a fixed node set (N nodes, their object ids).
 
     ``relation_config`` is the engine's config in canonical metres (``past_offset`` frames);
-    ``normalisation`` the training statistics {"mean": [3], "std": [3]}.
+    ``standardiser`` the training statistics (the bundle's).
     """
 
     def __init__(self, object_ids: np.ndarray, task_id: int, spec: WindowSpec,
-                 normalisation: dict, relation_config: RelationConfig, n_objects: int,
+                 standardiser: Standardiser, relation_config: RelationConfig, n_objects: int,
                  n_nodes: int | None = None) -> None:  # fmt: skip
         self.object_ids = np.asarray(object_ids, np.int64)
         self.N = len(self.object_ids)
@@ -64,7 +64,7 @@ class OnlineGraphBuilder:
         if relation_config.past_offset is None:
             raise ValueError("relation_config.past_offset must be set for streaming")
         self.rc = relation_config
-        self.standardiser = Standardiser.from_dict(normalisation)
+        self.standardiser = standardiser
         self.cap = max((spec.H - 1) * spec.S, relation_config.past_offset) + 1
         self.boxes = np.zeros((self.cap, self.N, 6))
         self.valid = np.zeros((self.cap, self.N), bool)

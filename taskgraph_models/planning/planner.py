@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from bimacs_pipeline.graphs.config import WindowSpec
 from bimacs_pipeline.relations import RelationConfig
 from bimacs_pipeline.vocab import ACTIONS
+from taskgraph_models.bundle import Bundle
 from taskgraph_models.planning.ensemble import TemporalEnsemble
 from taskgraph_models.planning.library import ProMPLibrary
 from taskgraph_models.planning.online import ActionHistory, OnlineGraphBuilder
@@ -89,15 +89,14 @@ class QueryResult:
 class Planner:
     """Online planning for one scene: feed frames with :meth:`observe`, ask :meth:`query`."""
 
-    def __init__(self, model: torch.nn.Module, meta: dict, library: ProMPLibrary,
-                 object_ids: np.ndarray, task_id: int, relation_config: RelationConfig,
+    def __init__(self, bundle: Bundle, library: ProMPLibrary, object_ids: np.ndarray,
+                 task_id: int, relation_config: RelationConfig,
                  cfg: PlannerConfig = PlannerConfig()) -> None:  # fmt: skip
-        self.model, self.library, self.cfg = model.eval(), library, cfg
-        self.spec = WindowSpec(**meta["window"])
-        self.n_objects = len(meta["vocabulary"]["objects"])
-        self.norm = meta["normalisation"]
+        self.model, self.library, self.cfg = bundle.model.eval(), library, cfg
+        self.spec = bundle.window
+        self.n_objects = len(bundle.vocabulary.objects)
         self.builder = OnlineGraphBuilder(
-            object_ids, task_id, self.spec, self.norm, relation_config, self.n_objects
+            object_ids, task_id, self.spec, bundle.standardiser, relation_config, self.n_objects
         )
         self.history = ActionHistory()
         P = self.spec.P

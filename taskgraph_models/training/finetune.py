@@ -25,9 +25,10 @@ import pandas as pd
 import torch
 
 from bimacs_pipeline.graphs.store import GraphStore
+from bimacs_pipeline.vocab import Vocabulary
+from taskgraph_models.bundle import Bundle
 from taskgraph_models.data import GraphWindows
 from taskgraph_models.models.base import TaskGraphModel
-from taskgraph_models.training.checkpoint import load_checkpoint
 from taskgraph_models.training.floors import floor_metrics
 from taskgraph_models.training.metrics import evaluate
 from taskgraph_models.training.report import FLOOR_PREFIX, write_results
@@ -63,6 +64,12 @@ def target_split(
     )
 
 
+def _pretrained(checkpoint: Path, store: GraphStore) -> Bundle:
+    """The pretrained bundle, refused unless its vocabulary and window are the target's."""
+    vocab = Vocabulary.from_dict(store.meta.vocabulary)
+    return Bundle.from_pretrained(checkpoint, vocab, store.meta.window)
+
+
 def finetune(
     checkpoint: Path,
     store: GraphStore,
@@ -73,15 +80,15 @@ def finetune(
     on_step: Callable[[int, int, float], None] | None = None,
 ) -> RunResult:
     """Decoder-only finetuning of ``checkpoint`` on ``train_takes``; returns the RunResult."""
-    ck = load_checkpoint(checkpoint, expect_vocabulary=store.meta.vocabulary)
+    ck = _pretrained(checkpoint, store)
     return train_run(
         store,
         train_takes,
         test_takes,
-        ck.meta["model"],
+        ck.name,
         run_dir,
         cfg,
-        normalisation=ck.meta["normalisation"],
+        normalisation=ck.standardiser.to_dict(),
         trainable=decoder_only,
         init_from=checkpoint,
         on_step=on_step,
@@ -99,10 +106,10 @@ def table_one(
 ) -> pd.DataFrame:
     """The three rows of Table I on the target shards; writes the tables and the plot."""
     train, test, how = target_split(store, test_fraction)
-    ck = load_checkpoint(checkpoint, expect_vocabulary=store.meta.vocabulary)
-    name = ck.meta["model"]
+    ck = _pretrained(checkpoint, store)
+    name, norm = ck.name, ck.standardiser.to_dict()
     rows = []
-    pre = evaluate(ck.model, GraphWindows(store, test, ck.meta["normalisation"]))
+    pre = evaluate(ck.model, GraphWindows(store, test, norm))
     for seed in seeds:
         c = replace(cfg, seed=seed)
         scratch = train_run(store, train, test, name, out / "target_only" / f"seed{seed}", c,
@@ -114,7 +121,6 @@ def table_one(
             {"model": "pretrained", "seed": seed, **pre},
             {"model": "finetuned", "seed": seed, **fine.metrics},
         ]
-    norm = ck.meta["normalisation"]
     floors = floor_metrics(GraphWindows(store, train, norm), GraphWindows(store, test, norm))
     rows += [{"model": f"{FLOOR_PREFIX}{k}", "seed": -1, **m} for k, m in floors.items()]
     df = pd.DataFrame(rows)

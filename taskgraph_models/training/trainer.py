@@ -5,10 +5,11 @@ validation split drawn from the training subjects (:func:`taskgraph_models.data.
 validation_takes`, never the held-out subject), keeps the best validation epoch, stops early
 when validation stops improving, and evaluates the best epoch on the fold's test takes.
 
-The run folder holds ``last/`` (a checkpoint after every epoch, with the optimizer state: a
-rerun resumes from it), ``best/`` (the best validation epoch so far), ``metrics.json``
-(per-epoch train and validation metrics, the validation floors, the test metrics), ``curves.png``
-and, when finished, ``final/`` (the best epoch's weights). Epoch e shuffles with
+The run folder holds ``last/`` (a :class:`~taskgraph_models.bundle.Bundle` after every epoch,
+with the optimizer state: a rerun resumes from it), ``best/`` (the best validation epoch so
+far), ``metrics.json`` (per-epoch train and validation metrics, the validation floors, the test
+metrics), ``curves.png`` and, when finished, ``final/`` (the best epoch's bundle, with the test
+metrics). Epoch e shuffles with
 ``numpy.random.default_rng([seed, e])`` and the learning rate is a pure function of the global
 step, so a resumed run sees exactly the batches and rates an uninterrupted one would.
 """
@@ -29,13 +30,10 @@ import torch
 from bimacs_pipeline.config_io import to_dict
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.io import atomic_write_json
+from bimacs_pipeline.vocab import Vocabulary
+from taskgraph_models.bundle import CONFIG, Bundle, load_optimizer_state, read_config
 from taskgraph_models.data import GraphWindows, validation_takes
-from taskgraph_models.training.checkpoint import (
-    load_checkpoint,
-    load_optimizer_state,
-    read_meta,
-    save_checkpoint,
-)
+from taskgraph_models.models import build_model
 from taskgraph_models.training.floors import floor_metrics
 from taskgraph_models.training.loss import TaskLoss
 from taskgraph_models.training.metrics import MetricAccumulator, evaluate, to_device
@@ -144,7 +142,6 @@ def train_run(
     """Train (or resume) one run. ``trainable(model)`` selects the parameters to optimise
     (default all: decoder-only finetuning passes the decoder's); ``init_from`` starts from a
     checkpoint's weights."""
-    from taskgraph_models.models import build_model
     from taskgraph_models.training.report import curve_plot
 
     run_dir = Path(run_dir)
@@ -157,29 +154,25 @@ def train_run(
     train_ds = GraphWindows(store, fit_takes, norm)
     val_ds = GraphWindows(store, val_takes, norm) if len(val_takes) else None
     test_ds = GraphWindows(store, test_takes, norm) if len(test_takes) else None
-    vocab = store.meta.vocabulary
-    window = to_dict(store.meta.window)
+    vocab, window = Vocabulary.from_dict(store.meta.vocabulary), store.meta.window
     _seed_all(cfg.seed)
     start_epoch, history, resumed = 0, [], None
     last, best_dir = run_dir / "last", run_dir / "best"
-    if (last / "checkpoint.json").exists():
-        ck = load_checkpoint(last, expect_vocabulary=vocab, expect_window=window)
-        same = _same_run(ck.meta["train"]["config"], to_dict(cfg))
-        if not same or ck.meta["model"] != model_name:
+    if (last / CONFIG).exists():
+        ck = Bundle.from_pretrained(last, expect_vocabulary=vocab, expect_window=window)
+        state = ck.provenance["train"]
+        if not _same_run(state["config"], to_dict(cfg)) or ck.name != model_name:
             raise ValueError(
                 f"{last}: a different run lives here (model or training config "
                 "differ); use another --out"
             )
         model = ck.model
-        start_epoch = resumed = int(ck.meta["train"]["epoch"]) + 1
-        history = ck.meta["train"]["history"]
+        start_epoch = resumed = int(state["epoch"]) + 1
+        history = state["history"]
     elif init_from is not None:
-        model = load_checkpoint(init_from, expect_vocabulary=vocab, expect_window=window).model
+        model = Bundle.from_pretrained(init_from, vocab, window).model
     else:
-        from bimacs_pipeline.vocab import Vocabulary
-
-        model = build_model(model_name, Vocabulary.from_dict(vocab), window=store.meta.window,
-                            **(model_overrides or {}))  # fmt: skip
+        model = build_model(model_name, vocab, window=window, **(model_overrides or {}))
     model.to(device)
     params = trainable(model) if trainable else [p for p in model.parameters()]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -198,16 +191,19 @@ def train_run(
         if device.type == "cuda"
         else contextlib.nullcontext()
     )
-    meta_common = {
-        "vocabulary": vocab,
-        "window": window,
-        "normalisation": norm,
-        "graph_config": store.meta.config,
-        "shards": {
-            "take_ids": [store.meta.takes[k]["take_id"] for k in fit_takes],
-            "validation_take_ids": [store.meta.takes[k]["take_id"] for k in val_takes],
-        },
+    shards = {
+        "take_ids": [store.meta.takes[k]["take_id"] for k in fit_takes],
+        "validation_take_ids": [store.meta.takes[k]["take_id"] for k in val_takes],
     }
+    paper = to_dict(TrainConfig.paper())
+
+    def bundle(train: dict, metrics: dict | None = None) -> Bundle:
+        """The model as a bundle with the run's provenance (a checkpoint adds the optimizer)."""
+        provenance = {"train": {"config": to_dict(cfg), "paper_config": paper, **train},
+                      "shards": shards}  # fmt: skip
+        return Bundle(model_name, model, vocab, train_ds.standardiser, store.meta.graph_config,
+                      metrics or {}, provenance)  # fmt: skip
+
     scored = [h for h in history if "val" in h]
     best = min(scored, key=lambda h: _score(h, cfg.select_on)) if scored else None
     for epoch in range(start_epoch, cfg.epochs):
@@ -256,35 +252,21 @@ def train_run(
         if val_ds is not None:
             entry["val"] = evaluate(model, val_ds, device=device, loss_fn=loss_fn)
         history.append(entry)
-        meta_epoch = {**meta_common, "train": {"config": to_dict(cfg), "epoch": epoch,
-                                               "history": history}}  # fmt: skip
+        epoch_bundle = bundle({"epoch": epoch, "history": history})
         if val_ds is not None and (
             best is None or _score(entry, cfg.select_on) < _score(best, cfg.select_on)
         ):
             best = entry
-            save_checkpoint(best_dir, model, model_name, meta_epoch)
-        save_checkpoint(last, model, model_name, meta_epoch, optimizer=opt)
+            epoch_bundle.save_pretrained(best_dir)
+        epoch_bundle.save_pretrained(last, optimizer=opt)
     if best is not None:
-        model = load_checkpoint(best_dir, expect_vocabulary=vocab, expect_window=window).model
+        model = Bundle.from_pretrained(best_dir, vocab, window).model
         model.to(device)
     best_epoch = best["epoch"] if best is not None else (history[-1]["epoch"] if history else None)
     metrics = evaluate(model, test_ds, device=device) if test_ds is not None else {}
-    save_checkpoint(
-        run_dir / "final",
-        model,
-        model_name,
-        {
-            **meta_common,
-            "train": {
-                "config": to_dict(cfg),
-                "epoch": best_epoch,
-                "history": history,
-                "validation": val_how,
-                "selected_on": cfg.select_on,
-            },
-            "test_metrics": metrics,
-        },
-    )
+    train = {"epoch": best_epoch, "history": history, "validation": val_how,
+             "selected_on": cfg.select_on}  # fmt: skip
+    bundle(train, metrics).save_pretrained(run_dir / "final")
     summary = {
         "model": model_name,
         "test": metrics,
@@ -303,7 +285,7 @@ def train_run(
 def finished(run_dir: Path) -> dict | None:
     """The metrics of a finished run, or None."""
     p = Path(run_dir) / "metrics.json"
-    if not p.exists() or not (Path(run_dir) / "final" / "checkpoint.json").exists():
+    if not p.exists() or not (Path(run_dir) / "final" / CONFIG).exists():
         return None
-    read_meta(Path(run_dir) / "final")
+    read_config(Path(run_dir) / "final")  # refuses a foreign format version
     return orjson.loads(p.read_bytes())
