@@ -139,28 +139,20 @@ class Bundle:
         (tmp / CARD).write_text(model_card(self))
         if optimizer is not None:
             _save_optimizer(optimizer.state_dict(), tmp / OPTIMIZER)
+        old = path.with_name(f".{path.name}.old-{os.getpid()}")
         if path.exists():
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
             os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, path)
+        os.replace(tmp, path)
+        shutil.rmtree(old, ignore_errors=True)
         return path
 
     def to_dict(self) -> dict[str, Any]:
         """``config.json``."""
-        return {
-            "format_version": BUNDLE_FORMAT_VERSION,
-            "model": self.name,
-            "model_config": to_dict(self.config),
-            "vocabulary": self.vocabulary.to_dict(),
-            "standardiser": self.standardiser.to_dict(),
-            "graph_config": self.graph_config.to_dict(),
-            "code_version": self.code_version,
-            "metrics": self.metrics,
-            "provenance": self.provenance,
-        }
+        return {"format_version": BUNDLE_FORMAT_VERSION, "model": self.name,
+                "model_config": to_dict(self.config), "vocabulary": self.vocabulary.to_dict(),
+                "standardiser": self.standardiser.to_dict(),
+                "graph_config": self.graph_config.to_dict(), "code_version": self.code_version,
+                "metrics": self.metrics, "provenance": self.provenance}  # fmt: skip
 
     # ------------------------------------------------------------------ load
     @classmethod

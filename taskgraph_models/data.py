@@ -12,7 +12,7 @@ whole batch at once with numpy fancy indexing:
 * per hand the ``n_past`` most recent action segments up to and including the current one.
 
 Coordinates are standardised with the fold's :class:`~bimacs_pipeline.preprocess.Standardiser`
-(``shards.json["normalisation"]``); :meth:`GraphWindows.destandardise` undoes it (RMSE in metres).
+(``shards.json["normalisation"]``); ``GraphWindows.standardiser.inverse`` undoes it (metres).
 Object targets use class ``n_objects`` for "no object" (idle); -1 marks unlabelled (ignored).
 """
 
@@ -135,10 +135,6 @@ class GraphWindows(torch.utils.data.Dataset):
 
     def __getitems__(self, idx: list[int]) -> dict[str, Tensor]:
         return self.batch(np.asarray(idx))
-
-    def destandardise(self, xyz: Tensor) -> Tensor:
-        """(..., 3) standardised coordinates -> canonical metres."""
-        return self.standardiser.inverse(xyz)
 
     def batch(self, idx: np.ndarray) -> dict[str, Tensor]:
         """Samples ``idx`` (B,) -> the model's input and target tensors (see module docstring)."""

@@ -34,12 +34,8 @@ def offline(tmp_path_factory):
         ),
     )
     ingest([root / "rel"], root / "ds", jobs=1)
-    cfg = GraphConfig(
-        WindowSpec(H=5, S=4, P=3, n_past=6),
-        mirror=False,
-        relations="recompute",
-        preprocess=PreprocessConfig(enabled=frozenset()),
-    )
+    cfg = GraphConfig(WindowSpec(H=5, S=4, P=3, n_past=6), mirror=False, relations="recompute",
+                      preprocess=PreprocessConfig(enabled=frozenset()))  # fmt: skip
     build_graphs(root / "ds", root / "sh", cfg)
     return root, cfg
 
@@ -51,17 +47,9 @@ def test_online_batches_equal_offline_windows(offline):
     ds = GraphWindows(st, np.array([0]), norm, labelled_only=False)
     m = read_manifest(root / "ds")
     take = load_take(m, m.takes[0])
-    rs = cfg.relation_settings
-    rc = rs.engine_config("kit", take.fps)
-    b = OnlineGraphBuilder(
-        take.object_ids,
-        st.meta.takes[0]["task_id"],
-        ds.spec,
-        ds.standardiser,
-        rc,
-        n_objects=ds.n_objects,
-        n_nodes=st.pos.shape[1],
-    )
+    rc = cfg.relation_settings.engine_config("kit", take.fps)
+    b = OnlineGraphBuilder(take.object_ids, st.meta.takes[0]["task_id"], ds.spec, ds.standardiser,
+                           rc, n_objects=ds.n_objects, n_nodes=st.pos.shape[1])  # fmt: skip
     hist = ActionHistory()
     checked = 0
     for t in range(take.n_frames):

@@ -36,16 +36,8 @@ def bundle(tmp_path_factory):
     build_graphs(root / "ds", root / "sh", GraphConfig(window, mirror=False))
     st = read_store(root / "sh")
     tr, te = loso_takes(st, st.meta.split["subjects"][0])
-    train_run(
-        st,
-        tr,
-        te,
-        "mpnn",
-        root / "run",
-        TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=3),
-        None,
-        TINY,
-    )
+    cfg = TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=3)
+    train_run(st, tr, te, "mpnn", root / "run", cfg, None, TINY)
     r = CliRunner().invoke(app, ["export", "--checkpoint", str(root / "run" / "final"),
                                  "--out", str(root / "bundle")])  # fmt: skip
     assert r.exit_code == 0, r.output

@@ -37,18 +37,8 @@ class FakeScene:
         return IDS
 
     def boxes(self):
-        c = self.centres
-        return np.stack(
-            [
-                c[:, 0] - 0.03,
-                c[:, 0] + 0.03,
-                c[:, 1] - 0.03,
-                c[:, 1] + 0.03,
-                c[:, 2] - 0.03,
-                c[:, 2] + 0.03,
-            ],
-            axis=1,
-        )
+        c = self.centres[:, [0, 0, 1, 1, 2, 2]]  # (N, 6) [x0, x1, y0, y1, z0, z1]
+        return c + np.array([-0.03, 0.03] * 3)
 
     def hand_state(self, hand):
         return np.r_[self.centres[2 + hand], 0, 0, 0, 1.0]

@@ -61,30 +61,14 @@ def test_loss_is_finite_and_weighted(store):
     model = build_model("mpnn", window=ds.spec, **TINY)
     terms = TaskLoss.from_dataset(ds)(model(b), b)
     assert torch.isfinite(terms.total)
-    assert set(terms.terms) == {
-        "next_action",
-        "future_action",
-        "horizon_action",
-        "next_object",
-        "future_object",
-        "horizon_object",
-        "motion_mse",
-    }
+    heads = {f"{s}_{k}" for s in ("next", "future", "horizon") for k in ("action", "object")}
+    assert set(terms.terms) == heads | {"motion_mse"}
 
 
 def test_resume_equals_uninterrupted_and_seeds_reproduce(store, tmp_path):
     tr, te, norm = _fold(store)
     a = train_run(store, tr, te, "mpnn", tmp_path / "a", QUICK, norm, TINY)
-    b1 = train_run(
-        store,
-        tr,
-        te,
-        "mpnn",
-        tmp_path / "b",
-        QUICK.__class__(**{**QUICK.__dict__, "epochs": 1}),
-        norm,
-        TINY,
-    )
+    b1 = train_run(store, tr, te, "mpnn", tmp_path / "b", replace(QUICK, epochs=1), norm, TINY)
     assert b1.resumed_from is None
     b2 = train_run(store, tr, te, "mpnn", tmp_path / "b", QUICK, norm, TINY)
     assert b2.resumed_from == 1
@@ -227,26 +211,9 @@ def test_cli_models_and_cv(tiny_shards, tmp_path):
     assert r.exit_code == 0, r.output
     for name in MODELS:
         assert name in r.output
-    r = CliRunner().invoke(
-        app,
-        [
-            "cv",
-            "--shards",
-            str(tiny_shards),
-            "--out",
-            str(tmp_path / "c"),
-            "--model",
-            "decoder_only",
-            "--seeds",
-            "1",
-            "--epochs",
-            "1",
-            "--batch",
-            "16",
-            "--max-steps",
-            "1",
-        ],
-    )
+    r = CliRunner().invoke(app, ["cv", "--shards", str(tiny_shards), "--out", str(tmp_path / "c"),
+                                 "--model", "decoder_only", "--seeds", "1", "--epochs", "1",
+                                 "--batch", "16", "--max-steps", "1"])  # fmt: skip
     assert r.exit_code == 0, r.output
     assert (tmp_path / "c" / "results.png").exists()
     r = CliRunner().invoke(

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from bimacs_pipeline.graphs.config import WindowSpec
 from taskgraph_models.batch import object_class
 from taskgraph_models.data import GraphWindows
 from taskgraph_models.models.features import one_hot
@@ -56,23 +57,22 @@ def successor_table(ds: GraphWindows) -> np.ndarray:
 class Floor(nn.Module):
     """A trivial predictor with the models' interface (``floor(batch) -> outputs``)."""
 
-    def __init__(self, kind: str, n_actions: int, n_objects: int, P: int, S: int, stride: int,
+    def __init__(self, kind: str, n_actions: int, n_objects: int, window: WindowSpec,
                  successors: np.ndarray | None = None) -> None:  # fmt: skip
         super().__init__()
         if kind not in FLOORS:
             raise ValueError(f"unknown floor {kind!r}; known: {', '.join(FLOORS)}")
         if kind == "successor_velocity" and successors is None:
             raise ValueError("the successor floor needs the training takes' successor table")
-        self.kind, self.A, self.O1, self.P = kind, n_actions, n_objects + 1, P
-        self.steps_per_history = stride / S  # prediction step / history step, in frames
+        self.kind, self.A, self.O1, self.P = kind, n_actions, n_objects + 1, window.P
+        self.steps_per_history = window.stride / window.S  # prediction / history step, frames
         self.successors = None if successors is None else torch.as_tensor(successors)
 
     @classmethod
     def for_fold(cls, kind: str, train: GraphWindows) -> Floor:
-        sp = train.spec
         succ = successor_table(train) if kind == "successor_velocity" else None
         A = len(train.store.meta.vocabulary["actions"])
-        return cls(kind, A, train.n_objects, sp.P, sp.S, sp.stride, succ)
+        return cls(kind, A, train.n_objects, train.spec, succ)
 
     def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         a, o = batch["action"], batch["object"]  # (B, 2)
