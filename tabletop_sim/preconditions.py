@@ -63,8 +63,11 @@ def allowed_targets(state: TabletopState, hand: HandLike, action: int | str) -> 
     if a == A["approach"]:
         if held is not None:
             return []
+        busy = other.motion.target if other.motion is not None else None  # on its way there
         return [
-            n for n in free if n not in (arm.contact, other.contact) and not state.in_container(n)
+            n
+            for n in free
+            if n not in (arm.contact, other.contact, busy) and not state.in_container(n)
         ]
     if a == A["retreat"]:
         ok = held is None and arm.last_action in _RETREAT_AFTER and not state.at_rest(h)

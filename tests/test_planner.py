@@ -175,3 +175,53 @@ def test_both_hands_in_one_query_match_separate_queries(library):
             single.decision.target,
         )
         assert joint.decision.score == pytest.approx(single.decision.score, rel=1e-5)
+
+
+def test_segment_decision_reads_the_next_segment_heads(library):
+    """decide_on="segment" ranks pairs by p(a_F) p(o_F) of the current state; "step" by the
+    ensembled next step; the two are different heads, so the candidates' probabilities differ."""
+    scene = FakeScene()
+    seg, step = _planner(library), _planner(library, PlannerConfig(decide_on="step"))
+    step.model.load_state_dict(seg.model.state_dict())
+    _run(seg, scene)
+    _run(step, scene)
+    joint = seg.segment_probabilities()  # (2, A, O + 1)
+    assert joint.shape == (2, len(ACTIONS), 18)
+    np.testing.assert_allclose(joint.sum(axis=(1, 2)), 1.0, rtol=1e-6)
+    res = seg.query(scene, hand=0, hand_node=2)
+    masked = joint[0] * scene.precondition_mask(0)
+    assert res.candidates[0].probability == pytest.approx(masked.max(), rel=1e-6)
+    other = step.query(scene, hand=0, hand_node=2)
+    assert other.candidates[0].probability != pytest.approx(res.candidates[0].probability)
+    with pytest.raises(ValueError, match="decide_on"):
+        PlannerConfig(decide_on="future")
+
+
+def test_rollout_error_variance_keeps_moving_primitives_scoreable(library):
+    """With the rollout treated as exact (sigma 0) the scores are far smaller than with the
+    model's error variance added: the latter never rules out a primitive by a few cm."""
+    scene = FakeScene()
+    exact = _planner(library, PlannerConfig(rollout_sigma_m=0.0))
+    wide = _planner(library)
+    wide.model.load_state_dict(exact.model.state_dict())
+    _run(exact, scene)
+    _run(wide, scene)
+    a = {(c.action, c.object_class): c.motion_score
+         for c in exact.query(scene, 0, 2).candidates}  # fmt: skip
+    b = {(c.action, c.object_class): c.motion_score for c in wide.query(scene, 0, 2).candidates}
+    shared = a.keys() & b.keys()
+    assert shared and all(b[k] > a[k] for k in shared)
+
+
+def test_two_hands_queried_together_never_take_the_same_instance(library):
+    """Only "approach cup" passes the mask: one hand gets it, the other records a conflict (not
+    an infeasibility) and is left without a decision."""
+    scene = FakeScene(allow_all=False)
+    p = _planner(library)
+    _run(p, scene)
+    left, right = p.query_hands(scene, [(0, 2), (1, 3)])
+    decided = [r for r in (left, right) if r.decision is not None]
+    assert len(decided) == 1 and decided[0].decision.target == "cup_1"
+    other = right if decided[0] is left else left
+    assert other.failed and [c.target for c in other.conflicts] == ["cup_1"]
+    assert not other.rejected and not decided[0].rejected

@@ -135,6 +135,11 @@ def test_scores_against_scipy(promp: ProMP) -> None:
     r = x - mean.T.ravel()
     d2 = r @ np.linalg.solve(C[np.ix_(rows, rows)], r)
     assert promp.mahalanobis(shifted, z, dims, False) == pytest.approx(np.sqrt(d2), rel=1e-8)
+    # an estimate's own error variance widens the distribution: C + extra_var I
+    Cw = C[np.ix_(rows, rows)] + 0.05**2 * np.eye(len(rows))
+    d2w = r @ np.linalg.solve(Cw, r)
+    wide = promp.mahalanobis(shifted, z, dims, False, extra_var=0.05**2)
+    assert wide == pytest.approx(np.sqrt(d2w), rel=1e-8) and wide < np.sqrt(d2)
 
 
 def test_singular_covariance_gets_jitter() -> None:

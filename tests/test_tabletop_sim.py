@@ -21,6 +21,7 @@ from tabletop_sim import (
     record,
     robot_demonstrations,
     standing,
+    start,
     to_take_arrays,
     write_release,
 )
@@ -135,6 +136,15 @@ def test_preconditions():
     s, _, _ = execute(s, RIGHT, "place", "cup_1")
     mr = precondition_mask(s, RIGHT)
     assert mr[A["retreat"], OBJECT_ID["cup"]] and not mr[A["place"]].any()
+
+
+def test_no_approach_to_what_the_other_arm_is_on_its_way_to():
+    s = _cups((-0.05, -1.15), (0.1, -1.1))
+    assert allowed_targets(s, LEFT, "approach") == ["cup_1", "cup_2"]
+    start(s, RIGHT, "approach", "cup_1")  # running, not arrived: no contact yet
+    assert s.arms[RIGHT].contact is None
+    assert allowed_targets(s, LEFT, "approach") == ["cup_2"]
+    assert allowed_targets(s, RIGHT, "approach") == ["cup_1", "cup_2"]  # its own target: free
 
 
 def test_feasibility():

@@ -33,7 +33,12 @@ from bimacs_pipeline.io import atomic_save_figure, atomic_write_bytes
 from bimacs_pipeline.vocab import ACTIONS, TASK_ID
 from tabletop_sim import TabletopEnv, promp_demos, robot_demonstrations
 from taskgraph_models.planning.library import ProMPLibrary
-from taskgraph_models.planning.planner import Planner, PlannerConfig, conditioned_promp
+from taskgraph_models.planning.planner import (
+    Planner,
+    PlannerConfig,
+    conditioned_promp,
+    primitive_trajectory,
+)
 from taskgraph_models.planning.scene import Bench, Command
 
 COLUMNS = ("success_rate", "infeasibility_rate", "motion_rmse_m")
@@ -102,7 +107,7 @@ def run_trial(bench: Bench, library: ProMPLibrary, model: object | None = None,
                 if policy == "expert_promp":
                     scene, name = bench.scene, ACTIONS[action]
                     promp, n = conditioned_promp(library, scene, h, name, target, fps=bench.fps)
-                    traj = promp.mean_trajectory(np.linspace(0.0, 1.0, n))
+                    traj = primitive_trajectory(promp, n)
                     res.queries += 1
                     if not scene.feasible(h, name, target, traj)[0]:
                         res.infeasible += 1

@@ -51,6 +51,16 @@ def conditioned_promp(library: ProMPLibrary, scene: Scene, hand: int, action: st
     return library.condition_on_target(action, goal, scene.hand_state(hand)), n_frames
 
 
+def primitive_trajectory(promp: ProMP, n_frames: int) -> np.ndarray:
+    """The (n_frames, 7) command of a conditioned ProMP: its mean over the phase, with the
+    gripper opening (last column) clipped to [0, 1]. The gripper's demonstrations are near-steps
+    (open, close); their basis-function fit overshoots by a few percent, which no gripper can
+    execute and the scene's feasibility check would otherwise reject."""
+    traj = promp.mean_trajectory(np.linspace(0.0, 1.0, n_frames))
+    traj[:, -1] = np.clip(traj[:, -1], 0.0, 1.0)
+    return traj
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     k: int = 4  # top-k candidates (paper)
@@ -60,10 +70,22 @@ class PlannerConfig:
     jump_scale_m: float = 0.05  # exp(-(jump - tol) / scale)
     max_rejections: int = 10  # paper: a trial fails after 10 rejections of the same query
     duration_s: float = 1.5  # trajectory length of an action without demonstrations
+    #: which prediction the pair probabilities come from when a hand is free:
+    #: "segment": a_F, o_F (the segment after the current one) from a forward at query time;
+    #: "step": the temporally ensembled a_{t+1}, o_{t+1} (mostly the pair just finished, which
+    #: the precondition mask then removes, leaving little mass on the rest)
+    decide_on: str = "segment"
+    #: std (m) of the model's rollout error, added as variance to the ProMP's covariance in the
+    #: Mahalanobis distance; 0 compares the rollout as if it were exact (a few cm of error then
+    #: rules out every moving primitive against idle)
+    rollout_sigma_m: float = 0.05
     #: silent, off: after a primitive ends, do not pick the same (action, object) again at once
-    #: (actions span many steps, so the ensembled next step mostly repeats the current pair)
     exclude_repeat: bool = False
     fps: float = 30.0
+
+    def __post_init__(self) -> None:
+        if self.decide_on not in ("segment", "step"):
+            raise ValueError(f"decide_on must be 'segment' or 'step', not {self.decide_on!r}")
 
 
 @dataclass
@@ -83,6 +105,8 @@ class QueryResult:
     decision: Candidate | None
     candidates: list[Candidate] = field(default_factory=list)
     rejected: list[tuple[Candidate, str]] = field(default_factory=list)
+    #: decisions given up because a hand queried at the same time took the same instance
+    conflicts: list[Candidate] = field(default_factory=list)
     failed: bool = False
 
 
@@ -137,6 +161,15 @@ class Planner:
         self.history.start(hand, action, object_id, max(self.frame, 0), target)
 
     # ------------------------------------------------------------------ decision
+    @torch.no_grad()
+    def segment_probabilities(self) -> np.ndarray:
+        """(2, A, O + 1) p(a_F) p(o_F) per hand from a forward on the current state."""
+        out = self.model(self.builder.batch(self.history))
+        self.forwards += 1
+        pa = out["future_action"][0].softmax(-1).double().numpy()  # (2, A)
+        po = out["future_object"][0].softmax(-1).double().numpy()  # (2, O + 1)
+        return pa[:, :, None] * po[:, None, :]
+
     def pair_probabilities(self, hand: int) -> np.ndarray:
         """(A, O + 1) ensembled p(a) p(o) for the next step."""
         step = self.frame // self.spec.S + 1
@@ -216,12 +249,13 @@ class Planner:
             promp, n_frames = conditioned_promp(
                 self.library, scene, hand, name, c.target, cfg.duration_s, cfg.fps
             )
-            c.trajectory = promp.mean_trajectory(np.linspace(0.0, 1.0, n_frames))
+            c.trajectory = primitive_trajectory(promp, n_frames)
             # the rollout covers steps 1..L of the model grid: its phase within the primitive
             z = np.arange(1, len(roll) + 1) * self.spec.stride / n_frames
             keep = z <= 1.0
             if keep.sum() >= 1:
-                d = promp.mahalanobis(roll[keep], z[keep], dims=[0, 1, 2], normalize=False)
+                d = promp.mahalanobis(roll[keep], z[keep], dims=[0, 1, 2], normalize=False,
+                                      extra_var=cfg.rollout_sigma_m**2)  # fmt: skip
                 c.motion_score = float(np.exp(-d * d / (2 * keep.sum())))
             jump = float(np.linalg.norm(roll[0] - state[:3]))
             c.motion_score *= float(np.exp(-max(0.0, jump - cfg.jump_tol_m) / cfg.jump_scale_m))
@@ -241,7 +275,11 @@ class Planner:
     def query_hands(self, scene: Scene, hands: list[tuple[int, int]]) -> list[QueryResult]:
         """Query several free hands at once, each independently; their candidates share one
         encoder and one decoder forward per (re)query round."""
-        joint = {h: self.pair_probabilities(h) * scene.precondition_mask(h) for h, _ in hands}
+        if self.cfg.decide_on == "segment":
+            seg = self.segment_probabilities()
+            joint = {h: seg[h] * scene.precondition_mask(h) for h, _ in hands}
+        else:
+            joint = {h: self.pair_probabilities(h) * scene.precondition_mask(h) for h, _ in hands}
         if self.cfg.exclude_repeat:
             for h in joint:
                 if self.history.segments[h]:
@@ -258,10 +296,19 @@ class Planner:
             requests = [r for r in requests if r[2]]
             if not requests:
                 break
+            scored = []
             for (h, _, cands), roll in zip(requests, self._rollouts(requests)):
                 self._motion_scores(scene, h, cands, roll)
                 res[h].candidates = cands
-                best = max(cands, key=lambda c: c.score)
+                scored.append((h, max(cands, key=lambda c: c.score)))
+            for h, best in sorted(scored, key=lambda hb: -hb[1].score):
+                taken = {r.decision.target for r in res.values() if r.decision is not None}
+                if best.target is not None and best.target in taken:
+                    # both hands chose one instance: the better-scored keeps it, the other is
+                    # requeried without it (a conflict of this query, not an infeasibility)
+                    res[h].conflicts.append(best)
+                    joint[h][best.action, best.object_class] = 0.0
+                    continue
                 if best.trajectory is None:
                     ok, why = False, "missing primitive"
                 else:

@@ -226,7 +226,8 @@ class ProMP:
         raise LinAlgError(f"covariance not positive definite even with jitter {jitter:g}")
 
     def _gaussian(
-        self, Y: np.ndarray, T: np.ndarray, dims: Sequence[int] | None, normalize: bool
+        self, Y: np.ndarray, T: np.ndarray, dims: Sequence[int] | None, normalize: bool,
+        extra_var: float = 0.0,
     ) -> tuple[np.ndarray, tuple[np.ndarray, bool]]:
         z = self._z(T, normalize)
         dims = list(range(self.n_dims)) if dims is None else [int(d) for d in dims]
@@ -235,15 +236,18 @@ class ProMP:
             raise ValueError(f"Y {Y.shape} must be (len(T)={len(z)}, |dims|={len(dims)})")
         Phi = self.block_basis(z, dims)  # (|dims|*T, D*K)
         C = Phi @ self.weight_cov @ Phi.T
-        C[np.diag_indices_from(C)] += np.repeat(self.sigma_y[dims], len(z))  # + Sigma_y
+        # + Sigma_y (+ the estimate's own error variance)
+        C[np.diag_indices_from(C)] += np.repeat(self.sigma_y[dims], len(z)) + extra_var
         r = Y.T.ravel() - Phi @ self.weight_mean  # dim-major residual
         return r, self._cholesky(C)
 
     def mahalanobis(self, Y: np.ndarray, T: np.ndarray, dims: Sequence[int] | None = None,
-                    normalize: bool = True) -> float:  # fmt: skip
+                    normalize: bool = True, extra_var: float = 0.0) -> float:  # fmt: skip
         """Mahalanobis distance sqrt(r^T C^-1 r) of trajectory Y (len(T), |dims|) under
-        N(Phi mu_w, Phi Sigma_w Phi^T + Sigma_y), restricted to ``dims`` (all if None)."""
-        r, factor = self._gaussian(Y, T, dims, normalize)
+        N(Phi mu_w, Phi Sigma_w Phi^T + Sigma_y + extra_var I), restricted to ``dims`` (all if
+        None). ``extra_var`` is the variance of Y's own error where Y is an estimate (a model's
+        predicted rollout), so that the distance measures disagreement beyond that error."""
+        r, factor = self._gaussian(Y, T, dims, normalize, extra_var)
         return float(np.sqrt(max(r @ cho_solve(factor, r), 0.0)))
 
     def log_likelihood(self, Y: np.ndarray, T: np.ndarray, dims: Sequence[int] | None = None,
