@@ -25,6 +25,7 @@ from bimacs_pipeline.graphs.take_graph import take_graph
 from bimacs_pipeline.graphs.writer import ShardWriter
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.takearrays import TakeArrays, load_take
+from bimacs_pipeline.io import sha256_file
 from bimacs_pipeline.preprocess import Moments, Standardiser, augment, preprocess
 from bimacs_pipeline.targets import apply_inferred_targets
 from bimacs_pipeline.vocab import DEFAULT_VOCABULARY, TASK_ID
@@ -154,6 +155,12 @@ def build_graphs(
         )
         for p in written
     }
+    # every written file's sha256, so that `bimacs validate` can tell a changed shard
+    checksums = {
+        f.relative_to(out).as_posix(): sha256_file(f)
+        for p in written
+        for f in (sorted(x for x in p.rglob("*") if x.is_file()) if p.is_dir() else [p])
+    }
     n_samples = sum(s["samples"] for s in summaries)
     report = {
         "takes": report_takes,
@@ -164,6 +171,7 @@ def build_graphs(
         "bytes": sizes,
         "bytes_per_sample": {k: v / max(n_samples, 1) for k, v in sizes.items()},
         "seconds": time.perf_counter() - t0,
+        "sha256": checksums,
     }
     meta = ShardMeta(
         format_version=SHARD_FORMAT_VERSION,
