@@ -240,6 +240,78 @@ def build_graphs_cmd(
     )
 
 
+def _print_rows(title: str, head: list[str], rows: list[list[str]]) -> None:
+    table = Table(title=title)
+    for col in head:
+        table.add_column(col, overflow="fold")
+    for r in rows:
+        table.add_row(*r)
+    Console(width=max(Console().width, 140)).print(table)
+
+
+@app.command()
+def stats(
+    folder: Annotated[Path, typer.Argument(help="an ingested dataset or a shard folder")],
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="write stats.md, stats.json, stats.png")
+    ] = None,
+) -> None:
+    """Frames, objects, action segments and durations, quirks, relation frequencies."""
+    from bimacs_pipeline.inspect.stats import TABLES, compute_stats
+    from bimacs_pipeline.inspect.stats_report import write_stats
+
+    try:
+        result = compute_stats(folder)
+    except BimacsError as e:
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        raise typer.Exit(2) from None
+    for title, rows_of in TABLES.items():
+        _print_rows(f"{title}: {folder}", *rows_of(result))
+    if out is not None:
+        for p in write_stats(result, out):
+            console.print(str(p))
+
+
+@app.command()
+def validate(
+    folder: Annotated[Path, typer.Argument(help="an ingested dataset or a shard folder")],
+) -> None:
+    """Check schemas, format version, checksums and cross-table consistency (exit 1 if not)."""
+    from bimacs_pipeline.inspect.validate import validate as run
+
+    result = run(folder)
+    if result.problems:
+        _print_rows(
+            f"validate: {len(result.problems)} problem(s) in {folder}",
+            ["file", "problem"],
+            [[p.path, p.problem] for p in result.problems],
+        )
+    console.print(result.summary(), soft_wrap=True)
+    if not result.ok:
+        raise typer.Exit(1)
+
+
+@app.command()
+def show(
+    folder: Annotated[Path, typer.Argument(help="an ingested dataset or a shard folder")],
+    take: Annotated[str, typer.Argument(help="take id, or its unique end (subject/task/take)")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="PNG file to write")],
+    frame: Annotated[int | None, typer.Option(help="frame to show (default: the middle)")] = None,
+    frames: Annotated[
+        str | None, typer.Option(help="frame range A:B (trails over it, scene at B-1)")
+    ] = None,
+) -> None:
+    """Top and side views, the relation graph and both hands' timelines at one frame, as PNG."""
+    from bimacs_pipeline.inspect.show import show_take
+
+    try:
+        path, view, f = show_take(folder, take, out, frame=frame, frames=frames)
+    except BimacsError as e:
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        raise typer.Exit(2) from None
+    console.print(f"{path}: {view.take_id}, frame {f} of {view.n_frames}")
+
+
 @app.command()
 def schemas(
     folder: Annotated[Path, typer.Argument(help="folder to write into")] = Path("schemas"),
