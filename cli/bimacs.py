@@ -312,6 +312,36 @@ def show(
     console.print(f"{path}: {view.take_id}, frame {f} of {view.n_frames}")
 
 
+@app.command("export-lerobot")
+def export_lerobot_cmd(
+    dataset: Annotated[Path, typer.Argument(help="an ingested dataset folder")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder to write the export into")],
+    fps: Annotated[
+        float | None, typer.Option(help="frame rate (takes at other rates are resampled)")
+    ] = None,
+) -> None:
+    """Write the dataset in the LeRobot v3.0 layout: one episode per take."""
+    from bimacs_pipeline.export.lerobot import export_lerobot
+
+    try:
+        res = export_lerobot(dataset, out, fps=fps)
+    except BimacsError as e:
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        raise typer.Exit(2) from None
+    feats = res.info["features"]
+    _print_rows(
+        f"export-lerobot -> {out} (LeRobot {res.info['codebase_version']})",
+        ["feature", "dtype", "shape"],
+        [[k, f["dtype"], str(f["shape"])] for k, f in feats.items()],
+    )
+    more = f"; resampled to {res.fps:g} fps: {len(res.resampled)} takes" if res.resampled else ""
+    console.print(
+        f"{res.episodes} episodes, {res.frames} frames at {res.fps:g} fps, "
+        f"{res.slots} object slots{more}",
+        soft_wrap=True,
+    )
+
+
 @app.command()
 def schemas(
     folder: Annotated[Path, typer.Argument(help="folder to write into")] = Path("schemas"),
