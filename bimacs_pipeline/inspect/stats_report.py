@@ -33,7 +33,9 @@ def stats_figure(stats: Stats) -> Figure:
         1, 2, figsize=(15, max(5.0, 1.5 + 0.22 * K)), gridspec_kw={"width_ratios": [1.3, 1]}
     )
     if names:
-        ax_d.boxplot([stats.durations[a] for a in names], vert=False, showfliers=True)
+        mpl = tuple(int(x) for x in matplotlib.__version__.split(".")[:2])
+        horizontal = {"orientation": "horizontal"} if mpl >= (3, 10) else {"vert": False}
+        ax_d.boxplot([stats.durations[a] for a in names], showfliers=True, **horizontal)
         ax_d.set_yticks(range(1, len(names) + 1))
         ax_d.set_yticklabels([f"{a} ({len(stats.durations[a])})" for a in names])
         ax_d.invert_yaxis()
