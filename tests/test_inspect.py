@@ -251,6 +251,9 @@ def test_frame_selection():
     assert parse_frames(-1, None, 100) == (99, 69, 100)
     assert parse_frames(None, "20:40", 100) == (39, 20, 40)
     assert parse_frames(None, ":", 100) == (99, 0, 100)
+    assert parse_frames(None, "-10:", 100) == (99, 90, 100)
+    assert parse_frames(None, ":-10", 100) == (89, 0, 90)
+    assert parse_frames(50, None, 100, fps=15.0) == (50, 35, 51)  # the second before
     for bad in ((100, None), (None, "40:20"), (None, "20:200"), (None, "a:b"), (1, "1:2")):
         with pytest.raises(BimacsError):
             parse_frames(*bad, 100)

@@ -69,7 +69,9 @@ ABBREV = {
 }
 
 
-def parse_frames(frame: int | None, frames: str | None, n_frames: int) -> tuple[int, int, int]:
+def parse_frames(
+    frame: int | None, frames: str | None, n_frames: int, fps: float = 30.0
+) -> tuple[int, int, int]:
     """(frame shown, range start, range end exclusive) from ``--frame N`` / ``--frames A:B``.
 
     Neither: the middle frame, with the second before it as the range. Negative indices count
@@ -88,14 +90,17 @@ def parse_frames(frame: int | None, frames: str | None, n_frames: int) -> tuple[
         try:
             a_s, b_s = frames.split(":")
             a = idx(int(a_s)) if a_s else 0
-            b = idx(int(b_s) - 1) + 1 if b_s else n_frames
+            end = int(b_s) if b_s else n_frames
         except ValueError:
             raise BimacsError(f"--frames {frames!r}: expected A:B, e.g. 100:200") from None
+        if end > n_frames:
+            raise BimacsError(f"--frames {frames!r}: the take has frames 0..{last} only")
+        b = idx(end - 1) + 1 if end > 0 else end + n_frames
         if b <= a:
             raise BimacsError(f"--frames {frames!r}: empty range")
         return b - 1, a, b
     f = idx(frame) if frame is not None else n_frames // 2
-    return f, max(0, f - 30), f + 1
+    return f, max(0, f - round(fps)), f + 1
 
 
 def instance_colours(view: TakeView) -> list[str]:
@@ -266,7 +271,7 @@ def show_take(
     view = open_folder(folder).load(take)
     if view.n_frames == 0:
         raise BimacsError(f"{view.take_id} has no frames")
-    f, a, b = parse_frames(frame, frames, view.n_frames)
+    f, a, b = parse_frames(frame, frames, view.n_frames, view.fps)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_save_figure(show_figure(view, f, a, b), out, dpi=110)
     return out, view, f
