@@ -75,6 +75,13 @@ def test_stats_of_the_real_dataset_agree_with_its_tables(real_dataset):
         assert row.segments == tuple(_segments(lab, h) for h in HANDS)
         assert row.objects == (5 if rec["take_id"].startswith("zed/subject_3") else 3)
         total_labelled_s += (lab["action"] >= 0).sum() / rec["fps"]
+        assert row.action_counts.sum() == sum(row.segments)
+        assert row.action_seconds.sum() == pytest.approx((lab["action"] >= 0).sum() / rec["fps"])
+    # per subject and task, the action counts add up to the dataset's per action
+    groups = st.by_subject_task()
+    assert len(groups) == 4
+    per_action = sum(g["action_counts"] for g in groups)
+    assert per_action.tolist() == [sum(st.action_segments[a]) for a in st.action_segments]
     # every labelled frame lies in exactly one segment: the durations add up to the labels
     assert sum(d.sum() for d in st.durations.values()) == pytest.approx(total_labelled_s)
     # relation frequencies: the distinct (frame, subject, object, relation) facts of the files

@@ -43,6 +43,9 @@ class TakeStats:
     segments: tuple[int, int]  # labelled (action, object) segments per hand (left, right)
     labelled: float  # share of (frame, hand) entries with an action label
     quirks: list[str]
+    #: (A,) segments of each action and their total seconds, both hands
+    action_counts: np.ndarray = field(default_factory=lambda: np.zeros(len(ACTIONS), np.int64))
+    action_seconds: np.ndarray = field(default_factory=lambda: np.zeros(len(ACTIONS)))
 
     @property
     def seconds(self) -> float:
@@ -89,6 +92,8 @@ class Stats:
             g["seconds"] += t.seconds
             g["segments_left"] += t.segments[0]
             g["segments_right"] += t.segments[1]
+            g["action_counts"] = g.get("action_counts", 0) + t.action_counts
+            g["action_seconds"] = g.get("action_seconds", 0) + t.action_seconds
         return [groups[k] for k in sorted(groups)]
 
 
@@ -131,6 +136,8 @@ def _take_stats(v: TakeView, segs: list[tuple[np.ndarray, np.ndarray]]) -> TakeS
         segments=(len(segs[0][0]), len(segs[1][0])),
         labelled=float(np.mean(v.action >= 0)) if v.n_frames else 0.0,
         quirks=v.quirks,
+        action_counts=sum(np.bincount(a, minlength=len(ACTIONS)) for a, _ in segs),
+        action_seconds=sum(np.bincount(a, n, minlength=len(ACTIONS)) for a, n in segs) / v.fps,
     )
 
 
@@ -270,10 +277,25 @@ def relation_rows(stats: Stats) -> tuple[list[str], list[list[str]]]:
     return head, rows
 
 
+def group_action_rows(stats: Stats) -> tuple[list[str], list[list[str]]]:
+    """Per (subject, task): each action's segments (both hands) and their mean duration."""
+    groups = stats.by_subject_task()
+    total = sum((g["action_counts"] for g in groups), np.zeros(len(ACTIONS), np.int64))
+    present = np.flatnonzero(total)
+    head = ["subject", "task", *[f"{ACTIONS[a]} n (mean s)" for a in present]]
+    rows = []
+    for g in groups:
+        n, sec = g["action_counts"], g["action_seconds"]
+        cells = [f"{n[a]} ({sec[a] / n[a]:.2f})" if n[a] else "0" for a in present]
+        rows.append([g["subject"], g["task"], *cells])
+    return head, rows
+
+
 TABLES = {
     "takes": take_rows,
     "subjects and tasks": group_rows,
     "actions (segment durations)": action_rows,
+    "actions per subject and task": group_action_rows,
     "object presence": presence_rows,
     "relations": relation_rows,
 }

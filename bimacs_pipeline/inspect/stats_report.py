@@ -73,9 +73,23 @@ def _json(stats: Stats) -> dict:
         "root": str(stats.root),
         "kind": stats.kind,
         "takes": [
-            {**t.__dict__, "seconds": t.seconds, "segments": list(t.segments)} for t in stats.takes
+            {
+                **t.__dict__,
+                "seconds": t.seconds,
+                "segments": list(t.segments),
+                "action_counts": t.action_counts.tolist(),
+                "action_seconds": t.action_seconds.round(4).tolist(),
+            }
+            for t in stats.takes
         ],
-        "by_subject_task": stats.by_subject_task(),
+        "by_subject_task": [
+            {
+                **g,
+                "action_counts": g["action_counts"].tolist(),
+                "action_seconds": g["action_seconds"].round(4).tolist(),
+            }
+            for g in stats.by_subject_task()
+        ],
         "actions": {
             a: {"segments": list(stats.action_segments[a]), "durations_s": d.round(4).tolist()}
             for a, d in stats.durations.items()
