@@ -147,6 +147,10 @@ def test_mixed_frame_rates_are_refused_or_resampled(tmp_path):
     with pytest.raises(BimacsError, match="several frame rates"):
         export_lerobot(tmp_path / "ds", tmp_path / "out")
     res = CliRunner().invoke(
+        app, ["export-lerobot", str(tmp_path / "ds"), "-o", str(tmp_path / "o")]
+    )
+    assert res.exit_code == 2 and "--fps" in res.output and not (tmp_path / "o").exists()
+    res = CliRunner().invoke(
         app, ["export-lerobot", str(tmp_path / "ds"), "--out", str(tmp_path / "out"), "--fps", "30"]
     )
     assert res.exit_code == 0, res.output

@@ -150,9 +150,9 @@ def _consistency(v: Validation, meta: ShardMeta, t: dict[str, pa.Table]) -> dict
             G = np.diff(scut)
             for h, name in enumerate(("left", "right")):
                 seg = column(fr, f"segment_{name}").astype(np.int64)
-                ok = (seg >= 0) & (seg < G[kf])
-                glob = np.where(ok, seg + scut[:-1][kf], 0)
-                ok &= hand[np.minimum(glob, len(hand) - 1)] == h if len(hand) else ok & False
+                ok = (seg >= 0) & (seg < G[kf])  # (F,) inside the take's segment table
+                if len(hand):  # ... and that segment is this hand's
+                    ok &= hand[np.where(ok, seg + scut[:-1][kf], 0)] == h
                 if not np.all(ok):
                     v.add(
                         f"{base}/frames.parquet",
