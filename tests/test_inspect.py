@@ -16,7 +16,13 @@ from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.graphs import GraphConfig, build_graphs
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.run import ingest
-from bimacs_pipeline.inspect.show import HAND_COLOURS, instance_colours, parse_frames, show_take
+from bimacs_pipeline.inspect.show import (
+    HAND_COLOURS,
+    instance_colours,
+    parse_frames,
+    show_take,
+    window_frames,
+)
 from bimacs_pipeline.inspect.source import open_folder
 from bimacs_pipeline.inspect.stats import compute_stats
 from bimacs_pipeline.inspect.validate import validate
@@ -282,6 +288,12 @@ def test_show_a_real_take_and_its_mirrored_shard(real_dataset, real_shards, tmp_
     lh_m, rh_r = mir.hand_nodes()[0], rec.hand_nodes()[1]
     np.testing.assert_allclose(mir.centres[200, lh_m, 0], -rec.centres[200, rh_r, 0], atol=1e-6)
     np.testing.assert_array_equal(mir.action[:, 0], rec.action[:, 1])
+    # the model's window (H=4, S=5, P=3): clamped at the start, cut at the end
+    assert window_frames(view, 100) is None  # an ingested take has no window
+    hist, fut = window_frames(rec, 7)
+    assert hist.tolist() == [0, 0, 2, 7] and fut.tolist() == [12, 17, 22]
+    T = rec.n_frames
+    assert window_frames(rec, T - 6)[1].tolist() == [T - 1]
 
 
 def test_show_cli_names_the_dataset_and_its_takes_for_a_missing_take(synth, tmp_path):

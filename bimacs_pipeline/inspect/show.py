@@ -13,7 +13,10 @@ Panels, all at the chosen frame ``f``:
   object, each cell the abbreviations of the relations that hold (legend underneath); the cell
   colour is the number of relations;
 * **timelines**: per hand its (action, object) segments over the whole take, coloured by
-  action and labelled where wide enough; a black line marks ``f`` and a band the frame range.
+  action and labelled where wide enough; a black line marks ``f`` and a band the frame range;
+* on shards, **the model's window at f**: the H history frames (every S-th, clamped at the
+  take's start) as triangles above the timelines and hollow circles in the scene, the P target
+  frames (every future stride, those before the end) as triangles below and crosses.
 
 With ``--frames A:B`` the scene is drawn at ``f = B - 1`` (the end of the range).
 """
@@ -121,6 +124,15 @@ def _last_valid(view: TakeView, f: int) -> np.ndarray:
     return frames.max(axis=0)
 
 
+def window_frames(view: TakeView, f: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Shards only: the history frames the model reads at f (clamped at the take's start, as
+    the windows are) and the target frames it predicts (those before the take's end)."""
+    if view.history_offsets is None or view.future_offsets is None:
+        return None
+    future = f + view.future_offsets
+    return np.maximum(f + view.history_offsets, 0), future[future < view.n_frames]
+
+
 def _scene(ax: Axes, view: TakeView, f: int, a: int, b: int, axes: tuple[int, int]) -> None:
     """One projection of the scene at frame f (axes: which two of x, y, z)."""
     from matplotlib.patches import Rectangle
@@ -128,10 +140,15 @@ def _scene(ax: Axes, view: TakeView, f: int, a: int, b: int, axes: tuple[int, in
     i, j = axes
     colours = instance_colours(view)
     at = _last_valid(view, f)
+    window = window_frames(view, f)
     for n, name in enumerate(view.instances):
         c = colours[n]
         trail = view.centres[a:b, n]  # (L, 3) NaN where invalid
         ax.plot(trail[:, i], trail[:, j], "-", color=c, alpha=0.35, lw=1)
+        if window is not None:  # the model's input (hollow) and targets (crosses) at f
+            hist, fut = view.centres[window[0], n], view.centres[window[1], n]
+            ax.plot(hist[:, i], hist[:, j], "o", mfc="none", color=c, ms=4, alpha=0.8)
+            ax.plot(fut[:, i], fut[:, j], "x", color=c, ms=4, alpha=0.8)
         if at[n] < 0:
             continue
         dashed = at[n] != f
@@ -214,6 +231,24 @@ def _timelines(ax: Axes, view: TakeView, f: int, a: int, b: int) -> None:
                 ax.text((s + e) / 2, y, label, ha="center", va="center", fontsize=6.5)
     ax.axvspan(a - 0.5, b - 0.5, color="gold", alpha=0.25)
     ax.axvline(f, color="k", lw=1.5)
+    if (window := window_frames(view, f)) is not None:
+        ax.plot(
+            window[0],
+            np.full(len(window[0]), 1.5),
+            "v",
+            color="k",
+            ms=4,
+            label=f"history read at {f} (H={len(window[0])})",
+        )
+        ax.plot(
+            window[1],
+            np.full(len(window[1]), -0.5),
+            "^",
+            color="tab:purple",
+            ms=4,
+            label=f"targets predicted at {f} (P={len(window[1])})",
+        )
+        ax.legend(loc="upper right", fontsize=7, ncol=2, framealpha=0.8)
     cur = []
     for h in range(2):
         aid, oid = int(view.action[f, h]), int(view.object_[f, h])
@@ -224,7 +259,7 @@ def _timelines(ax: Axes, view: TakeView, f: int, a: int, b: int) -> None:
     ax.set_yticks([1, 0])
     ax.set_yticklabels(["left hand", "right hand"])
     ax.set_xlim(0, view.n_frames)
-    ax.set_ylim(-0.6, 1.6)
+    ax.set_ylim(-0.7, 1.7)
     ax.set_xlabel(f"frame ({view.fps:g} fps; the take lasts {view.n_frames / view.fps:.1f} s)")
     ax.set_title(
         f"frame {f} = {f / view.fps:.2f} s: left hand {cur[0]}, right hand {cur[1]}", fontsize=9

@@ -23,6 +23,7 @@ from typing import Literal
 import numpy as np
 
 from bimacs_pipeline.errors import BimacsError
+from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.graphs.format import META_FILE, ShardMeta
 from bimacs_pipeline.graphs.store import GraphStore, read_store
 from bimacs_pipeline.ingest.manifest import MANIFEST, Manifest, read_manifest
@@ -53,6 +54,10 @@ class TakeView:
     object_: np.ndarray  # (T, 2) int64 target object id, -1 = none
     target: np.ndarray  # (T, 2) int64 target node, -1 = none
     quirks: list[str] = field(default_factory=list)
+    #: shards only: the model's window, the frames of the history (H frames every S) and of the
+    #: prediction targets (P steps every future stride) relative to the current frame
+    history_offsets: np.ndarray | None = None  # (H,) e.g. -90, -80, ..., 0
+    future_offsets: np.ndarray | None = None  # (P,) e.g. 10, 20, ..., 100
 
     @property
     def n_frames(self) -> int:
@@ -145,6 +150,9 @@ class ShardReader:
         self.store: GraphStore = read_store(root, fmt)  # type: ignore[arg-type]
         self._index = {t["take_id"]: k for k, t in enumerate(self.meta.takes)}
         self._notes = {t["take_id"]: t["history"] for t in self.meta.report.get("takes", [])}
+        cfg = GraphConfig.from_dict(self.meta.config)
+        self._history = -cfg.S * np.arange(cfg.H - 1, -1, -1)
+        self._future = cfg.stride * np.arange(1, cfg.P + 1)
 
     @property
     def take_ids(self) -> list[str]:
@@ -173,6 +181,8 @@ class ShardReader:
             object_=s.object_[a:b],
             target=s.target[a:b],
             quirks=[f"build: {h}" for h in self._notes.get(t["source_take"], [])],
+            history_offsets=self._history,
+            future_offsets=self._future,
         )
 
 
