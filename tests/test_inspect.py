@@ -250,6 +250,30 @@ def test_shards_whose_formats_disagree_are_found(synth, tmp_path):
     assert v.problems[0].path.startswith("graphs.h5:/takes/" + meta["takes"][0]["take_id"])
 
 
+def test_format_versions_and_unlisted_takes_are_reported(synth, tmp_path):
+    ds, sh = tmp_path / "ds", tmp_path / "sh"
+    shutil.copytree(synth[0], ds)
+    shutil.copytree(synth[1], sh)
+    m = orjson.loads((ds / "manifest.json").read_bytes())
+    dropped = m["takes"].pop()
+    m["n_takes"] -= 1
+    m["n_frames"] -= dropped["n_frames"]
+    (ds / "manifest.json").write_bytes(orjson.dumps(m))
+    v = validate(ds)
+    assert [str(p) for p in v.problems] == [
+        f"{dropped['path']}/take.json: a take the manifest does not list (nor as failed)"
+    ]
+    m["format_version"] = 99
+    (ds / "manifest.json").write_bytes(orjson.dumps(m))
+    meta = orjson.loads((sh / "shards.json").read_bytes())
+    meta["format_version"] = 99
+    (sh / "shards.json").write_bytes(orjson.dumps(meta))
+    for folder, name in ((ds, "manifest.json"), (sh, "shards.json")):
+        v = validate(folder)
+        assert len(v.problems) == 1 and v.problems[0].path == name
+        assert "format version 99" in v.problems[0].problem
+
+
 def test_a_folder_that_is_neither_is_one_problem(tmp_path):
     res = CliRunner().invoke(app, ["validate", str(tmp_path)])
     assert res.exit_code == 1 and "manifest.json" in res.output and "shards.json" in res.output

@@ -1,6 +1,7 @@
 """Validation of an ingested dataset folder (``manifest.json`` + per-take tables).
 
-Checked, per take of the manifest:
+Checked: every ``take.json`` under ``takes/`` is listed in the manifest (or as failed in its
+last run); per take of the manifest:
 
 * ``take.json`` exists, has the format version, and agrees with the manifest's record (the
   manifest is rebuilt from the take records, so a difference means one was edited or replaced);
@@ -172,6 +173,12 @@ def validate_dataset(root: str | Path) -> Validation:
         v.add(MANIFEST, f"n_takes {data.get('n_takes')} but {len(manifest.takes)} takes listed")
     if data.get("n_frames") != sum(t["n_frames"] for t in manifest.takes):
         v.add(MANIFEST, "n_frames is not the sum of the takes' n_frames")
+    listed = {rec["path"] for rec in manifest.takes}
+    failed = {f["take_id"] for f in data.get("failed", [])}
+    for p in sorted((root / "takes").glob("*/*/*/*/take.json")):
+        rel = p.parent.relative_to(root).as_posix()
+        if rel not in listed and rel.removeprefix("takes/") not in failed:
+            v.add(f"{rel}/take.json", "a take the manifest does not list (nor as failed)")
     for rec in manifest.takes:
         v.count("takes")
         _take_json(v, root, rec)
