@@ -174,8 +174,8 @@ def test_a_folder_that_is_not_an_export_is_not_overwritten(real_dataset, tmp_pat
     assert (tmp_path / "keep.txt").read_text() == "mine"
 
 
-def test_reads_with_hugging_face_datasets_where_installed(exported):
-    datasets = pytest.importorskip("datasets")
+def test_reads_with_hugging_face_datasets(exported):
+    import datasets  # a dev dependency: this test never skips
     ds = datasets.load_dataset("parquet", data_files=str(exported / LAYOUT[-1]), split="train")
     assert len(ds) == orjson.loads((exported / "meta/info.json").read_bytes())["total_frames"]
     assert len(ds[0]["observation.boxes"]) == 42

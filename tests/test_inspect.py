@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from bimacs_pipeline.errors import BimacsError
-from bimacs_pipeline.graphs import GraphConfig, build_graphs
+from bimacs_pipeline.graphs import GraphConfig, WindowSpec, build_graphs
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.inspect.show import (
@@ -35,10 +35,13 @@ PNG = b"\x89PNG\r\n\x1a\n"
 DROPOUT_TAKE = "zed/subject_2/task_1_k_cooking/take_3"  # whisk_1 missing in 2 of 511 frames
 
 
+SMALL = GraphConfig(window=WindowSpec(H=4, S=5, P=3, n_past=4))
+
+
 @pytest.fixture(scope="module")
 def real_shards(real_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("real_shards")
-    build_graphs(real_dataset, out, GraphConfig(H=4, S=5, P=3, n_past=4))
+    build_graphs(real_dataset, out, SMALL)
     return out
 
 
@@ -49,7 +52,7 @@ def synth(tmp_path_factory):
     generate(root / "rel", SynthConfig(subjects=2, takes=1, fps_15_fraction=0.5, seed=5))
     res = ingest([root / "rel"], root / "ds", name="synth", jobs=1)
     assert not res.failed
-    build_graphs(root / "ds", root / "sh", GraphConfig(H=4, S=5, P=3, n_past=4))
+    build_graphs(root / "ds", root / "sh", SMALL)
     return root / "ds", root / "sh"
 
 

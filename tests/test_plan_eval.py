@@ -123,22 +123,23 @@ HEAD = "model,task,trial,success_rate,infeasibility_rate,motion_rmse_m,queries,f
 PINNED_TRIALS = {
     ("clear_up", "expert", 4): "expert,clear_up,0,1.0,0.0,,0,False,30.033333333333335\n"
     "expert,clear_up,1,1.0,0.0,,0,False,11.133333333333333\n",
+    # re-pinned for the gripper command clipped to [0, 1] (primitive_trajectory): fewer
+    # rejections of the ProMP means
     ("cooking", "expert_promp", 3): "expert_promp,cooking,0,0.3333333333333333,"
-    "0.08823529411764706,,34,False,62.833333333333336\n"
-    "expert_promp,cooking,1,1.0,0.3125,,16,False,23.233333333333334\n",
-    ("clear_up", "expert_promp", 5): "expert_promp,clear_up,0,1.0,0.5384615384615384,,13,False,"
-    "17.266666666666666\nexpert_promp,clear_up,1,1.0,0.25806451612903225,,31,False,"
-    "21.566666666666666\n",
+    "0.029411764705882353,,34,False,62.833333333333336\n"
+    "expert_promp,cooking,1,1.0,0.0625,,16,False,24.3\n",
+    ("clear_up", "expert_promp", 5): "expert_promp,clear_up,0,1.0,0.07142857142857142,,14,False,"
+    "16.833333333333332\nexpert_promp,clear_up,1,1.0,0.0,,25,False,20.133333333333333\n",
 }
-# re-pinned once, for the intended change of the models and training (issue 13: copy skip,
-# residual motion, beta_MSE on metres, validation); and once for the one Standardiser: the
-# online builder now standardises float32 centres exactly as the offline windows do (the
-# RMSEs moved in their 8th digit); the seams must not move it again
+# re-pinned for intended changes: issue 13's models and training (copy skip, residual motion,
+# beta_MSE on metres, validation); the one Standardiser (float32 centres standardised as
+# offline, RMSEs moved in their 8th digit); the planner deciding on the next segment with the
+# rollout's error variance in the ProMP distance. The seams must not move it.
 PINNED_MODEL_TRIALS = (
     HEAD
-    + "mpnn,cooking,0,0.0,0.08695652173913043,0.04766769536346036,23,False,8.0\n"
+    + "mpnn,cooking,0,0.0,0.0,0.034966106847668786,32,False,8.0\n"
     + HEAD
-    + "mpnn,clear_up,0,0.0,0.043478260869565216,0.042490514959654224,23,False,8.0\n"
+    + "mpnn,clear_up,0,0.0,0.0,0.030791426798795846,32,False,8.0\n"
 )
 
 

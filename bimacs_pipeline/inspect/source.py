@@ -23,7 +23,6 @@ from typing import Literal
 import numpy as np
 
 from bimacs_pipeline.errors import BimacsError
-from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.graphs.format import META_FILE, ShardMeta
 from bimacs_pipeline.graphs.store import GraphStore, read_store
 from bimacs_pipeline.ingest.manifest import MANIFEST, Manifest, read_manifest
@@ -150,9 +149,9 @@ class ShardReader:
         self.store: GraphStore = read_store(root, fmt)  # type: ignore[arg-type]
         self._index = {t["take_id"]: k for k, t in enumerate(self.meta.takes)}
         self._notes = {t["take_id"]: t["history"] for t in self.meta.report.get("takes", [])}
-        cfg = GraphConfig.from_dict(self.meta.config)
-        self._history = -cfg.S * np.arange(cfg.H - 1, -1, -1)
-        self._future = cfg.stride * np.arange(1, cfg.P + 1)
+        w = self.meta.window
+        self._history = -w.S * np.arange(w.H - 1, -1, -1)
+        self._future = w.stride * np.arange(1, w.P + 1)
 
     @property
     def take_ids(self) -> list[str]:
