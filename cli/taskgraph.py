@@ -55,6 +55,11 @@ class Policy(StrEnum):
     expert_promp = "expert_promp"
 
 
+class DecideOn(StrEnum):
+    segment = "segment"
+    step = "step"
+
+
 ShardsOpt = Annotated[Path, typer.Option("--shards", "-s", help="graph shard folder")]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="output folder")]
 EpochsOpt = Annotated[
@@ -460,6 +465,12 @@ def plan_eval_cmd(
     k: Annotated[int, typer.Option(help="top-k candidates")] = 4,
     seed: Annotated[int, typer.Option(help="seed of the scenes")] = 0,
     max_seconds: Annotated[float, typer.Option(help="trial time limit (simulated s)")] = 60.0,
+    decide_on: Annotated[
+        DecideOn, typer.Option(help="pair probabilities: next segment (a_F, o_F) or next step")
+    ] = DecideOn.segment,
+    rollout_sigma_m: Annotated[
+        float, typer.Option(help="rollout error std (m) added to the ProMP covariance")
+    ] = 0.05,
 ) -> None:
     """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE)."""
     from taskgraph_models.bundle import Bundle
@@ -475,8 +486,9 @@ def plan_eval_cmd(
             if checkpoint is None:
                 raise typer.BadParameter("--checkpoint is required with --policy model")
             bundle = Bundle.from_pretrained(checkpoint)
-        plan_eval(task, trials, lib, out, bundle, cfg=PlannerConfig(k=k), seed=seed,
-                  policy=policy, max_seconds=max_seconds)  # fmt: skip
+        cfg = PlannerConfig(k=k, decide_on=decide_on.value, rollout_sigma_m=rollout_sigma_m)
+        plan_eval(task, trials, lib, out, bundle, cfg=cfg, seed=seed, policy=policy,
+                  max_seconds=max_seconds)  # fmt: skip
     except BimacsError as e:
         _fail(str(e))
     _print_summary(out / "summary.md")
