@@ -8,7 +8,7 @@ OUT=${OUT:-runs/table2}
 EPOCHS=${EPOCHS:-2}
 STEPS=${STEPS:-60}        # steps per epoch cap (empty: full epochs)
 TRIALS=${TRIALS:-10}
-MODELS=${MODELS:-"mpnn dreher lagamtzis transformer decoder_only"}
+MODELS=${MODELS-"mpnn dreher lagamtzis transformer decoder_only"}  # MODELS="": data and experts only
 BIN=${BIN:-.venv/bin}
 cap=(); [ -n "$STEPS" ] && cap=(--max-steps "$STEPS")
 

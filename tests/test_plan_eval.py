@@ -117,29 +117,29 @@ def test_expert_choices_with_promp_motions(library, tmp_path):
 
 # Pinned results: the refactoring of the simulator into ``tabletop_sim`` changed no trial outcome,
 # no robot demonstration byte and no ProMP. Written before the refactoring, on the old code.
-PINNED_LIBRARY = "1c43dac08769d74070aed210c7f236965a07a5bdf022744b7f429c4ec1956ade"
+PINNED_LIBRARY = "30dbab935496676f956dc96cdd3ab447f19ac6e3e38fac62b152370901c4f775"
 PINNED_RELEASE = "3a8abe79b821a6b6c92b944d1e5e2cf494cfb58dc86bb8fb9cbe278f4e34642a"
 HEAD = "model,task,trial,success_rate,infeasibility_rate,motion_rmse_m,queries,failed,seconds\n"
 PINNED_TRIALS = {
     ("clear_up", "expert", 4): "expert,clear_up,0,1.0,0.0,,0,False,30.033333333333335\n"
     "expert,clear_up,1,1.0,0.0,,0,False,11.133333333333333\n",
-    # re-pinned for the gripper command clipped to [0, 1] (primitive_trajectory): fewer
-    # rejections of the ProMP means
-    ("cooking", "expert_promp", 3): "expert_promp,cooking,0,0.3333333333333333,"
-    "0.029411764705882353,,34,False,62.833333333333336\n"
-    "expert_promp,cooking,1,1.0,0.0625,,16,False,24.3\n",
-    ("clear_up", "expert_promp", 5): "expert_promp,clear_up,0,1.0,0.07142857142857142,,14,False,"
-    "16.833333333333332\nexpert_promp,clear_up,1,1.0,0.0,,25,False,20.133333333333333\n",
+    # re-pinned for the gripper command clipped to [0, 1] (primitive_trajectory) and every
+    # ProMP conditioned on its goal: no rejections of the ProMP means left
+    ("cooking", "expert_promp", 3): "expert_promp,cooking,0,0.3333333333333333,0.0,,22,False,"
+    "61.833333333333336\nexpert_promp,cooking,1,1.0,0.0,,12,False,17.933333333333334\n",
+    ("clear_up", "expert_promp", 5): "expert_promp,clear_up,0,1.0,0.0,,12,False,"
+    "13.466666666666667\nexpert_promp,clear_up,1,1.0,0.0,,16,False,13.466666666666667\n",
 }
 # re-pinned for intended changes: issue 13's models and training (copy skip, residual motion,
 # beta_MSE on metres, validation); the one Standardiser (float32 centres standardised as
 # offline, RMSEs moved in their 8th digit); the planner deciding on the next segment with the
-# rollout's error variance in the ProMP distance. The seams must not move it.
+# rollout's error variance in the ProMP distance and goal-conditioned ProMPs. The seams must
+# not move it.
 PINNED_MODEL_TRIALS = (
     HEAD
-    + "mpnn,cooking,0,0.0,0.0,0.034966106847668786,32,False,8.0\n"
+    + "mpnn,cooking,0,0.0,0.0,0.03492030876770069,32,False,8.0\n"
     + HEAD
-    + "mpnn,clear_up,0,0.0,0.0,0.030791426798795846,32,False,8.0\n"
+    + "mpnn,clear_up,0,0.0,0.0,0.030924120762675558,32,False,8.0\n"
 )
 
 

@@ -232,12 +232,15 @@ def test_condition_on_target_uses_the_table(library: ProMPLibrary) -> None:
     np.testing.assert_allclose(ends[0], start, atol=0.03)  # start pinned to the state
     other = library.condition_on_target("approach", target + 0.2).mean_trajectory([1.0], False)
     np.testing.assert_allclose(other[0, :3], target + 0.2, atol=0.03)
-    lift = library.condition_on_target("lift", target, start_state=start)  # target ignored
-    no_target = library.condition_on_target("lift", None, start)
-    np.testing.assert_allclose(
-        lift.mean_trajectory([1.0], False), no_target.mean_trajectory([1.0], False)
-    )
-    custom = ProMPLibrary(7, 5, {"lift": Conditioning(start=False, end=True)})
+    goal = np.array([0.4, 0.2, 0.35])  # within the lift demonstrations' spread of ends
+    lift = library.condition_on_target("lift", goal, start_state=start)  # every action
+    np.testing.assert_allclose(lift.mean_trajectory([1.0], False)[0, :3], goal, atol=0.03)
+    no_goal = library.condition_on_target("lift", None, start)  # no goal known: start only
+    assert np.linalg.norm(no_goal.mean_trajectory([1.0], False)[0, :3] - goal) > 0.05
+    custom = ProMPLibrary(7, 5, {"lift": Conditioning(start=True, end=False)})
     custom.promps = library.promps
-    lifted = custom.condition_on_target("lift", target, start_state=start)
-    np.testing.assert_allclose(lifted.mean_trajectory([1.0], False)[0, :3], target, atol=0.03)
+    lift = custom.condition_on_target("lift", target, start_state=start)  # target ignored
+    np.testing.assert_allclose(
+        lift.mean_trajectory([1.0], False),
+        custom.condition_on_target("lift", None, start).mean_trajectory([1.0], False),
+    )

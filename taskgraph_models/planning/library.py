@@ -6,11 +6,12 @@ execution the planner specialises it with :meth:`ProMPLibrary.condition_on_targe
 small per-action table (:data:`DEFAULT_CONDITIONING`):
 
 * start (z = 0): every action starts from the current state, all dims observed;
-* end (z = 1): ``approach`` and ``place`` end at the target object's position (xyz dims
-  0..2): the hand reaches the object, or puts the held object down at the target location.
-  ``retreat`` and ``lift`` move away from the object, ``hold`` stays, the tool actions
-  (``pour``, ``cut``, ...) act near the target at an offset the demonstrations encode, so their
-  end is not pinned to the target position.
+* end (z = 1): every action ends at the goal point its caller passes (xyz dims 0..2). The
+  planner passes ``Scene.goal_xyz``: where the scene's own primitive would end for that target
+  (the pre-grasp point of an approach, the destination of a place, the lifted, stirring or
+  pouring pose, the rest pose of a retreat, the current position of a hold or idle). Where no
+  goal is known (None) only the start is conditioned. Until stop 8 only approach and place
+  were end-conditioned; the others drifted from their object (docs/planning.md).
 
 A library is saved as ONE JSON file with a format version; loading another version fails with
 :class:`~bimacs_pipeline.errors.FormatVersionError` naming both versions.
@@ -55,11 +56,15 @@ class Conditioning:
     end_dims: tuple[int, ...] = field(default=XYZ)
 
 
-_REACH = Conditioning(start=True, end=True)
-#: The default per-action table: approach/place end at the target, every action starts at
-#: the current state.
+#: The default per-action table: every action starts at the current state and ends where the
+#: scene says the primitive ends for its target (``Scene.goal_xyz``: the pre-grasp point, the
+#: destination, the lifted or pouring pose, the rest pose of a retreat); an action whose goal
+#: the scene cannot tell (None) is conditioned on its start only. Conditioned on the start
+#: alone, object-directed primitives drift from their object (a hold that ends 7 cm from the
+#: bowl's rim never holds it): the expert's choices executed along start-only ProMPs complete
+#: 0.73 of cooking, along start-and-goal ProMPs all of it (docs/planning.md).
 DEFAULT_CONDITIONING: dict[str, Conditioning] = {
-    a: (_REACH if a in ("approach", "place") else Conditioning()) for a in ACTIONS
+    a: Conditioning(start=True, end=True) for a in ACTIONS
 }
 
 
