@@ -19,8 +19,7 @@ from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.takearrays import load_take
 from bimacs_pipeline.preprocess import PreprocessConfig
 from taskgraph_models.data import GraphWindows, loso_takes
-
-from .conftest import REPO
+from tests.conftest import REPO
 
 STATIC_AND_DYNAMIC = sum(1 << r for r in (1, 2, 3, 4, 5, 6, 9, 10, 11, 12, 13, 14))
 

@@ -2,15 +2,10 @@
 
 from __future__ import annotations
 
-import sys
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-# The repository root, so that plain `pytest` finds the package without an install.
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bimacs_pipeline.relations import (
     BOX_AXES,

@@ -16,8 +16,7 @@ from typer.testing import CliRunner
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.run import ingest
 from bimacs_taskgraph_cli.bimacs import app
-
-from ._mini import obj, scene, write_take
+from tests._mini import obj, scene, write_take
 
 BAD_CASES = {
     "truncated": (

@@ -13,8 +13,7 @@ from bimacs_pipeline.ingest.labels import frame_labels, parse_ground_truth
 from bimacs_pipeline.ingest.profiles import KIT, OPTITRACK, PROFILES, ZED, canonical_subject
 from bimacs_pipeline.schema import TABLES, schema_json
 from bimacs_pipeline.vocab import OBJECTS, RELATION_ID, canonical_object, resolve_task
-
-from .conftest import REPO
+from tests.conftest import REPO
 
 
 @pytest.mark.parametrize("name", sorted(TABLES))
