@@ -60,6 +60,11 @@ class DecideOn(StrEnum):
     step = "step"
 
 
+class PairRule(StrEnum):
+    object_given_action = "object_given_action"
+    product = "product"
+
+
 ShardsOpt = Annotated[Path, typer.Option("--shards", "-s", help="graph shard folder")]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="output folder")]
 EpochsOpt = Annotated[
@@ -469,8 +474,13 @@ def plan_eval_cmd(
         DecideOn, typer.Option(help="pair probabilities: next segment (a_F, o_F) or next step")
     ] = DecideOn.segment,
     rollout_sigma_m: Annotated[
-        float, typer.Option(help="rollout error std (m) added to the ProMP covariance")
-    ] = 0.05,
+        float | None,
+        typer.Option(help="rollout error std (m) in the ProMP distance [default: the bundle's "
+                     "validation motion RMSE]"),
+    ] = None,
+    pair_rule: Annotated[
+        PairRule, typer.Option(help="mask and p(a) p(o): p(a) p(o | feasible for a), or product")
+    ] = PairRule.object_given_action,
 ) -> None:
     """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE)."""
     from taskgraph_models.bundle import Bundle
@@ -486,7 +496,8 @@ def plan_eval_cmd(
             if checkpoint is None:
                 raise typer.BadParameter("--checkpoint is required with --policy model")
             bundle = Bundle.from_pretrained(checkpoint)
-        cfg = PlannerConfig(k=k, decide_on=decide_on.value, rollout_sigma_m=rollout_sigma_m)
+        cfg = PlannerConfig(k=k, decide_on=decide_on.value, rollout_sigma_m=rollout_sigma_m,
+                            pair_rule=pair_rule.value)  # fmt: skip
         plan_eval(task, trials, lib, out, bundle, cfg=cfg, seed=seed, policy=policy,
                   max_seconds=max_seconds)  # fmt: skip
     except BimacsError as e:

@@ -2,23 +2,31 @@
 
 After each executed primitive, per hand independently (bimanual boundaries are asynchronous):
 
-1. the temporally ensembled action and object probabilities of the next step, combined into
-   pair probabilities p(a, o) = p(a) p(o) (the decoder predicts them with separate heads);
-2. a symbolic precondition mask zeroes infeasible pairs (the scene's
-   ``precondition_mask``: no grasping what is held, no placing what is not held, ...);
+1. the action and object probabilities of the segment after the current one (a_F, o_F, from a
+   forward on the current state; ``decide_on="step"``: the temporally ensembled next step),
+   combined into pair probabilities p(a, o) = p(a) p(o) (the decoder predicts them with
+   separate heads);
+2. a symbolic precondition mask zeroes infeasible pairs (the scene's ``precondition_mask``: no
+   grasping what is held, no placing what is not held, ...); by default the object
+   distribution is renormalised over the objects feasible for each action
+   (``pair_rule="object_given_action"``, :meth:`Planner.masked`);
 3. the top-k pairs (k = 4, paper) are scored: the model's motion prediction for the hand,
-   conditioned on the candidate (the candidate replaces the hand's current pair in the decoder
-   input, all k candidates in one batched forward) and bootstrapped over ``rollout_steps``
-   windows (the predicted window becomes the next window's history; relations are held at the
-   last observed frame, an approximation), is compared with the candidate's ProMP conditioned
-   on the current state (and the target's position). The motion score is
-   ``exp(-d_M^2 / (2 n))`` for the Mahalanobis distance d_M over n rollout points, times
-   ``exp(-max(0, jump - tol) / scale)`` for a rollout whose first point jumps away from the
-   hand;
-4. score = probability x motion score; the best candidate's conditioned ProMP mean is checked by
-   the scene's ``feasible`` (workspace, reach, hand side, missing primitive); a rejected
-   candidate is excluded and the planner re-queried; ``max_rejections`` (10) rejections in a row
-   fail the query.
+   conditioned on the candidate (the candidate becomes the hand's current pair and the newest
+   entry of its action history, as if started now; all k candidates in one batched forward)
+   and bootstrapped over ``rollout_steps`` windows (the predicted window becomes the next
+   window's history; relations are held at the last observed frame, an approximation), is
+   compared with the candidate's ProMP conditioned on the current state and the primitive's
+   goal. The motion score is ``exp(-d_M^2 / (2 n))`` for the Mahalanobis distance d_M over n
+   rollout points, the rollout's own error variance (:func:`rollout_sigma`) added to the
+   ProMP's covariance, times ``exp(-max(0, jump - tol) / scale)`` for a rollout whose first
+   point jumps away from the hand;
+4. score = probability x motion score; the best candidate's command (the conditioned ProMP
+   mean, gripper clipped to [0, 1]) is checked by the scene's ``feasible`` (workspace, reach,
+   hand side, missing primitive); a rejected candidate is excluded and the planner re-queried;
+   ``max_rejections`` (10) rejections in a row fail the query. Hands queried together never
+   take one instance: the better-scored keeps it.
+
+docs/planning.md says why each of these departs from the first implementation.
 
 The scene protocol (:class:`taskgraph_models.planning.scene.Scene`) is what a real robot loop
 implements too; the simulated tabletop implements it (``tabletop_sim.TabletopScene``).
@@ -76,9 +84,12 @@ class PlannerConfig:
     #: the precondition mask then removes, leaving little mass on the rest)
     decide_on: str = "segment"
     #: std (m) of the model's rollout error, added as variance to the ProMP's covariance in the
-    #: Mahalanobis distance; 0 compares the rollout as if it were exact (a few cm of error then
-    #: rules out every moving primitive against idle)
-    rollout_sigma_m: float = 0.05
+    #: Mahalanobis distance; None: the bundle's motion RMSE on its validation takes at the
+    #: selected epoch (DEFAULT_ROLLOUT_SIGMA_M where it recorded none); 0 compares the rollout
+    #: as if it were exact (a few cm of error then rule out every moving primitive against idle)
+    rollout_sigma_m: float | None = None
+    #: how the mask combines with p(a) p(o): "object_given_action" or "product" (Planner.masked)
+    pair_rule: str = "object_given_action"
     #: silent, off: after a primitive ends, do not pick the same (action, object) again at once
     exclude_repeat: bool = False
     fps: float = 30.0
@@ -86,6 +97,26 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if self.decide_on not in ("segment", "step"):
             raise ValueError(f"decide_on must be 'segment' or 'step', not {self.decide_on!r}")
+        if self.pair_rule not in ("object_given_action", "product"):
+            raise ValueError(
+                f"pair_rule must be 'object_given_action' or 'product', not {self.pair_rule!r}"
+            )
+
+
+#: rollout error std (m) for a bundle that recorded no validation motion RMSE
+DEFAULT_ROLLOUT_SIGMA_M = 0.05
+
+
+def rollout_sigma(bundle: Bundle, cfg: PlannerConfig) -> float:
+    """``cfg.rollout_sigma_m``, else the bundle's validation motion RMSE at its selected epoch
+    (training provenance), else :data:`DEFAULT_ROLLOUT_SIGMA_M`."""
+    if cfg.rollout_sigma_m is not None:
+        return float(cfg.rollout_sigma_m)
+    train = bundle.provenance.get("train", {})
+    best = next((h for h in train.get("history", []) if h.get("epoch") == train.get("epoch")), {})
+    v = best.get("val", {}).get("motion_rmse_m")
+    ok = isinstance(v, int | float) and np.isfinite(v) and v > 0
+    return float(v) if ok else DEFAULT_ROLLOUT_SIGMA_M
 
 
 @dataclass
@@ -117,6 +148,7 @@ class Planner:
                  task_id: int, relation_config: RelationConfig,
                  cfg: PlannerConfig = PlannerConfig()) -> None:  # fmt: skip
         self.model, self.library, self.cfg = bundle.model.eval(), library, cfg
+        self.sigma = rollout_sigma(bundle, cfg)  # m, the rollout's error std
         self.spec = bundle.window
         self.n_objects = len(bundle.vocabulary.objects)
         self.builder = OnlineGraphBuilder(
@@ -179,6 +211,24 @@ class Planner:
             return np.full((A, self.n_objects + 1), 1.0 / (A * (self.n_objects + 1)))
         return pa[:, None] * po[None, :]
 
+    def masked(self, joint: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """(A, O + 1) pair probabilities p(a) p(o) with the precondition mask applied.
+
+        ``pair_rule="product"``: the masked product (the paper's reading). ``"object_given_
+        action"``: p(a) p(o | o feasible for a), the object distribution renormalised over the
+        objects the mask allows for each action (an action with none gets 0): the action head
+        decides the action, the object head which of its feasible objects. The heads are
+        independent, so a confident object of another action (place *the cereals* while the
+        hand holds the bowl) no longer drags the feasible pair (place the bowl) under idle.
+        """
+        m = joint * mask
+        if self.cfg.pair_rule == "product":
+            return m
+        pa = joint.sum(axis=1)  # (A,) p(a): each row of the product is p(a) p(o)
+        rows = m.sum(axis=1)  # (A,) p(a) P(o feasible for a)
+        scale = np.divide(pa, rows, out=np.zeros_like(pa), where=rows > 0)
+        return m * scale[:, None]
+
     def _instance_for(self, scene: Scene, hand: int, object_class: int) -> str | None:
         if object_class >= self.n_objects:
             return None
@@ -192,15 +242,26 @@ class Planner:
     def _rollouts(self, requests: list[tuple[int, int, list[Candidate]]]) -> list[np.ndarray]:
         """Predicted hand centres (len(cands), L, 3) in metres per (hand, hand node, candidates).
 
-        The candidates change only the decoder's input (the hand's current pair), so the scene
-        is encoded once and the decoder runs on every candidate of every hand in one batch;
-        bootstrapped windows re-encode the predicted history.
+        The candidates change only the decoder's input (the hand's current pair and its action
+        history, as if the candidate had started now), so the scene is encoded once and the
+        decoder runs on every candidate of every hand in one batch; bootstrapped windows
+        re-encode the predicted history.
         """
         base = self.builder.batch(self.history)
         rows = [(h, node, c) for h, node, cands in requests for c in cands]
         B = len(rows)
         batch = {k: v.expand(B, *v.shape[1:]).clone() for k, v in base.items()}
-        for i, (h, _, c) in enumerate(rows):
+        now = batch["t"][0]
+        for i, (h, _, c) in enumerate(rows):  # <= 2k candidate rows, not frames
+            if (c.action, c.object_class) == (int(base["action"][0, h]), int(base["object"][0, h])):
+                continue  # the current segment goes on
+            # as if executed now (:meth:`executed`): a new segment starts at t, the older ones
+            # move up in the n_past history the decoder's queries read
+            for key in ("past_action", "past_object", "past_start", "past_mask"):
+                batch[key][i, h] = torch.roll(batch[key][i, h], -1)
+            batch["past_action"][i, h, -1] = c.action
+            batch["past_object"][i, h, -1] = c.object_class
+            batch["past_start"][i, h, -1], batch["past_mask"][i, h, -1] = now, True
             batch["action"][i, h], batch["object"][i, h] = c.action, c.object_class
         enc = self.model.encode(base)
         enc = type(enc)(**{k: v.expand(B, *v.shape[1:]) for k, v in enc.__dict__.items()})
@@ -254,7 +315,7 @@ class Planner:
             keep = z <= 1.0
             if keep.sum() >= 1:
                 d = promp.mahalanobis(roll[keep], z[keep], dims=[0, 1, 2], normalize=False,
-                                      extra_var=cfg.rollout_sigma_m**2)  # fmt: skip
+                                      extra_var=self.sigma**2)  # fmt: skip
                 c.motion_score = float(np.exp(-d * d / (2 * keep.sum())))
             jump = float(np.linalg.norm(roll[0] - state[:3]))
             c.motion_score *= float(np.exp(-max(0.0, jump - cfg.jump_tol_m) / cfg.jump_scale_m))
@@ -276,9 +337,10 @@ class Planner:
         encoder and one decoder forward per (re)query round."""
         if self.cfg.decide_on == "segment":
             seg = self.segment_probabilities()
-            joint = {h: seg[h] * scene.precondition_mask(h) for h, _ in hands}
+            joint = {h: self.masked(seg[h], scene.precondition_mask(h)) for h, _ in hands}
         else:
-            joint = {h: self.pair_probabilities(h) * scene.precondition_mask(h) for h, _ in hands}
+            joint = {h: self.masked(self.pair_probabilities(h), scene.precondition_mask(h))
+                     for h, _ in hands}  # fmt: skip
         if self.cfg.exclude_repeat:
             for h in joint:
                 if self.history.segments[h]:

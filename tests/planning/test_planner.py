@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from bimacs_pipeline.graphs import GraphConfig, WindowSpec
 from bimacs_pipeline.preprocess.standardise import Standardiser
@@ -80,6 +81,7 @@ def library():
 
 
 def _planner(library, cfg=PlannerConfig()):
+    torch.manual_seed(0)  # the same untrained model in every test
     model = build_model("mpnn", d_mp=16, window=WINDOW, decoder={"d_ff": 16})
     norm = Standardiser(mean=(0.0, 0.0, -1.0), std=(0.3, 0.3, 0.3))
     bundle = Bundle("mpnn", model, DEFAULT_VOCABULARY, norm, GraphConfig(WINDOW))
@@ -152,17 +154,27 @@ def test_bootstrapped_rollouts_extend_the_horizon(library):
 
 
 def test_both_hands_in_one_query_match_separate_queries(library):
+    """One batched query of both hands decides as two separate queries would, except that
+    where both would take one instance the better-scored keeps it."""
     scene = FakeScene()
     p = _planner(library)
     _run(p, scene)
     left, right = p.query_hands(scene, [(0, 2), (1, 3)])
     a, b = p.query(scene, 0, 2), p.query(scene, 1, 3)
-    for joint, single in ((left, a), (right, b)):
+    clash = a.decision.target is not None and a.decision.target == b.decision.target
+    keep, give = ((left, a), (right, b)) if a.decision.score >= b.decision.score else (
+        (right, b), (left, a))  # fmt: skip
+    pairs = ((left, a), (right, b)) if not clash else (keep,)
+    for joint, single in pairs:
         assert (joint.decision.action, joint.decision.target) == (
             single.decision.action,
             single.decision.target,
         )
         assert joint.decision.score == pytest.approx(single.decision.score, rel=1e-5)
+    if clash:
+        joint, single = give
+        assert {c.target for c in joint.conflicts} == {single.decision.target}
+        assert joint.decision is None or joint.decision.target != single.decision.target
 
 
 def test_segment_decision_reads_the_next_segment_heads(library):
@@ -177,7 +189,7 @@ def test_segment_decision_reads_the_next_segment_heads(library):
     assert joint.shape == (2, len(ACTIONS), 18)
     np.testing.assert_allclose(joint.sum(axis=(1, 2)), 1.0, rtol=1e-6)
     res = seg.query(scene, hand=0, hand_node=2)
-    masked = joint[0] * scene.precondition_mask(0)
+    masked = seg.masked(joint[0], scene.precondition_mask(0))
     assert res.candidates[0].probability == pytest.approx(masked.max(), rel=1e-6)
     other = step.query(scene, hand=0, hand_node=2)
     assert other.candidates[0].probability != pytest.approx(res.candidates[0].probability)
@@ -213,3 +225,65 @@ def test_two_hands_queried_together_never_take_the_same_instance(library):
     other = right if decided[0] is left else left
     assert other.failed and [c.target for c in other.conflicts] == ["cup_1"]
     assert not other.rejected and not decided[0].rejected
+
+
+def test_object_given_action_renormalises_over_the_feasible_objects(library):
+    """Under the mask, p(a) p(o | o feasible for a): an action keeps its whole probability when
+    one of its objects is feasible; "product" keeps the plain masked product."""
+    p, prod = _planner(library), _planner(library, PlannerConfig(pair_rule="product"))
+    pa, po = np.array([0.6, 0.4]), np.array([0.7, 0.2, 0.1])  # 2 actions, 3 object classes
+    joint = pa[:, None] * po[None, :]
+    mask = np.array([[False, True, False], [True, True, False]])  # action 0: only object 1
+    got = p.masked(joint, mask)
+    np.testing.assert_allclose(got[0], [0.0, 0.6, 0.0])  # p(a=0) moves to its one object
+    np.testing.assert_allclose(got[1], [0.4 * 0.7 / 0.9, 0.4 * 0.2 / 0.9, 0.0])
+    np.testing.assert_allclose(prod.masked(joint, mask), joint * mask)
+    assert p.masked(joint, np.zeros_like(mask)).sum() == 0.0  # nothing feasible: nothing
+    with pytest.raises(ValueError, match="pair_rule"):
+        PlannerConfig(pair_rule="sum")
+
+
+def test_rollouts_see_the_candidate_as_a_new_segment(library, monkeypatch):
+    """The decoder input of a candidate's rollout is the history as if the candidate had
+    started now: the newest past pair is the candidate at frame t, the others moved up."""
+    scene = FakeScene()
+    p = _planner(library)
+    _run(p, scene, frames=4)
+    p.executed(0, ACTION_ID["approach"], OBJECT_ID["bowl"], 0)  # started at frame 3
+    _run(p, scene, frames=3)
+    seen = {}
+    forward = p.model.decoder.forward
+
+    def spy(enc, batch):
+        seen.update({k: v.clone() for k, v in batch.items()})
+        return forward(enc, batch)
+
+    monkeypatch.setattr(p.model.decoder, "forward", spy)
+    from taskgraph_models.planning.planner import Candidate
+
+    lift = Candidate(ACTION_ID["lift"], OBJECT_ID["bowl"], "bowl_1", 1.0)
+    same = Candidate(ACTION_ID["approach"], OBJECT_ID["bowl"], "bowl_1", 1.0)
+    p._rollouts([(0, 2, [lift, same])])
+    t = int(seen["t"][0])
+    assert seen["past_action"][0, 0, -1] == ACTION_ID["lift"] and seen["past_start"][0, 0, -1] == t
+    assert seen["past_action"][0, 0, -2] == ACTION_ID["approach"]  # the finished one moved up
+    assert seen["action"][0, 0] == ACTION_ID["lift"]
+    # repeating the current pair continues its segment: the history is untouched
+    assert seen["past_action"][1, 0, -1] == ACTION_ID["approach"]
+    assert seen["past_start"][1, 0, -1] == 3 and t == 6
+    assert seen["past_mask"][0, 1].sum() == seen["past_mask"][1, 1].sum()  # other hand as is
+
+
+def test_rollout_sigma_comes_from_the_bundle_validation(library):
+    from taskgraph_models.planning.planner import DEFAULT_ROLLOUT_SIGMA_M, rollout_sigma
+
+    p = _planner(library)
+    b = p_bundle = type("B", (), {})()
+    p_bundle.provenance = {"train": {"epoch": 1, "history": [
+        {"epoch": 0, "val": {"motion_rmse_m": 0.2}}, {"epoch": 1, "val": {"motion_rmse_m": 0.07}}
+    ]}}  # fmt: skip
+    assert rollout_sigma(b, PlannerConfig()) == 0.07  # the selected epoch's
+    assert rollout_sigma(b, PlannerConfig(rollout_sigma_m=0.01)) == 0.01  # explicit wins
+    b.provenance = {}
+    assert rollout_sigma(b, PlannerConfig()) == DEFAULT_ROLLOUT_SIGMA_M
+    assert p.sigma == DEFAULT_ROLLOUT_SIGMA_M  # the test bundle records no training
