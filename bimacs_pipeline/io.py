@@ -1,14 +1,68 @@
-"""Atomic writes: a temporary file in the target folder, then ``os.replace``."""
+"""Atomic writes: a temporary file in the target folder, then ``os.replace``.
+
+Temporary names carry the writer's process id (``.<name>.tmp-<pid>``, ``.building-<pid>``), so
+that a later run can tell the leftovers of a killed process (:func:`remove_stale`) from the files
+of one still running. :func:`inside` joins names read from files to an output folder and refuses
+any result outside it.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import re
+import shutil
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from bimacs_pipeline.errors import BimacsError
+
+_PID = re.compile(r"(?:\.tmp-|^\.building-|^\.old-)(\d+)")
+
+
+def inside(root: str | Path, *parts: str) -> Path:
+    """``root / parts...``, or a :class:`BimacsError` when a part is absolute, holds a NUL or
+    the joined path leaves ``root`` (``..``, links)."""
+    root = Path(root)
+    for part in parts:
+        if not part or "\0" in part or Path(part).is_absolute() or part in (".", ".."):
+            raise BimacsError(f"{root}: refusing to write to the name {part!r}")
+    path = root.joinpath(*parts)
+    base = root.resolve()
+    if not path.resolve().is_relative_to(base):
+        raise BimacsError(f"{root}: {'/'.join(parts)!r} would lie outside the folder")
+    return path
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process of this id exists (a reused id reads as alive: leftovers then wait)."""
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale(paths: list[Path]) -> list[Path]:
+    """Remove the temporary files and folders among ``paths`` whose writing process is dead."""
+    removed = []
+    for p in paths:
+        m = _PID.search(p.name)
+        if m is None or pid_alive(int(m.group(1))):
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
 
 
 def _tmp(path: Path) -> Path:

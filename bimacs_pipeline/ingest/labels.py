@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bimacs_pipeline import input_rules as rules
 from bimacs_pipeline.errors import IngestError
 from bimacs_pipeline.vocab import ACTIONS, GT_HAND_KEYS, HANDS, OBJECTS
 
@@ -61,12 +62,17 @@ def parse_ground_truth(
             raise IngestError(where, f"ground truth has no {key!r} list (keys: {sorted(doc)})")
         if not isinstance(seq, list) or len(seq) < 3 or len(seq) % 2 == 0:
             raise IngestError(where, f"{key}: expected an odd-length list [key, label, ..., end]")
+        if len(seq) > 2 * rules.MAX_SEGMENTS + 1:
+            raise IngestError(where, f"{key}: more than {rules.MAX_SEGMENTS} segments")
         keys = seq[0::2]
-        if not all(isinstance(k, int) and not isinstance(k, bool) for k in keys):
+        if not all(type(k) is int for k in keys):
             raise IngestError(where, f"{key}: key frames (even positions) must be integers")
+        bad = [x for x in keys if x < 0 or x > rules.MAX_FRAMES]
+        if bad:
+            raise IngestError(
+                where, f"{key}: key frame {bad[0]} breaks {rules.KEY_FRAME.describe()}"
+            )
         k = np.array(keys, dtype=np.int64)
-        if k[0] < 0:
-            raise IngestError(where, f"{key}: negative key frame {keys[0]}")
         if np.any(np.diff(k) < 0):  # an annotation slip (seen in the OptiTrack files): repair
             bad = np.flatnonzero(np.diff(k) < 0)
             k = np.maximum.accumulate(k)
@@ -79,22 +85,30 @@ def parse_ground_truth(
         for i, lab in enumerate(seq[1::2]):
             if lab is None:
                 a, o, inst = NO_LABEL, NO_LABEL, None
-            elif isinstance(lab, int) and not isinstance(lab, bool):
+            elif type(lab) is int:
                 a, o, inst = lab, NO_LABEL, None
             elif isinstance(lab, list) and len(lab) == 3:
                 has_objects = True
                 a = NO_LABEL if lab[0] is None else lab[0]
                 o = NO_LABEL if lab[1] is None else lab[1]
-                inst = None if lab[2] is None else instance_canon(str(lab[2]))
+                if lab[2] is not None and (
+                    type(lab[2]) is not str or not 0 < len(lab[2]) <= rules.MAX_NAME_CHARS
+                ):
+                    raise IngestError(
+                        where,
+                        f"{key}: segment {i}: instance {lab[2]!r} is not a name of 1 to "
+                        f"{rules.MAX_NAME_CHARS} characters",
+                    )
+                inst = None if lab[2] is None else instance_canon(lab[2])
             else:
                 raise IngestError(
                     where,
                     f"{key}: segment {i} label {lab!r} is neither an action id,"
                     " null nor [action, object, instance]",
                 )
-            if not isinstance(a, int) or not (a == NO_LABEL or 0 <= a < len(ACTIONS)):
+            if type(a) is not int or not (a == NO_LABEL or 0 <= a < len(ACTIONS)):
                 raise IngestError(where, f"{key}: segment {i}: action id {a!r} out of range")
-            if not isinstance(o, int) or not (o == NO_LABEL or 0 <= o < len(OBJECTS)):
+            if type(o) is not int or not (o == NO_LABEL or 0 <= o < len(OBJECTS)):
                 raise IngestError(where, f"{key}: segment {i}: object id {o!r} out of range")
             actions.append(a)
             objects.append(o)

@@ -1,24 +1,37 @@
 """Finding takes in sources by folder names, never by fixed root paths.
 
 The ``<subject>/<task>/<take>`` levels are recognised wherever they sit inside a source, so the
-unverified root folder of each KIT zip, the ZED ``zed_data/zed_derived_data/`` prefix and the
-OptiTrack ``subject0`` vs ``subject_0`` spellings all resolve to the same take key.
+unverified root folder of each KIT zip and the ZED ``zed_data/zed_derived_data/`` prefix resolve
+to the same take key. Names are identities: a take is keyed by its exact folder names, and the
+only aliases are those a source profile declares (``SourceProfile.folder_aliases``: ``subject0``
+for ``subject_0``, which the OptiTrack variant writes for one subject). What cannot be filed
+under a take without guessing becomes a problem of that take, which then fails with it:
+
+* a file in ``3d_objects/`` or ``spatial_relations/`` that is not ``frame_<n>.json`` (``n``
+  without leading zeros: ``frame_01.json`` beside ``frame_1.json`` would be one frame twice);
+* one kind of file from two folders (two spellings of a subject inside one tree, or one take in
+  two sources): two recordings would be merged into one take;
+* a member name that occurs twice in one archive (which copy is meant is unknowable);
+* a task folder that is not a task of the vocabulary (or not a plain name).
 """
 
 from __future__ import annotations
 
 import re
+from collections import Counter
 from dataclasses import dataclass, field
 
-from bimacs_pipeline.ingest.profiles import SourceProfile, canonical_subject, canonical_take
+from bimacs_pipeline.ingest.profiles import SourceProfile
+from bimacs_pipeline.vocab import TASK_ID
 
-#: <subject>/<task>/<take> followed by a frame file, the ground-truth file or metadata.csv
+#: <subject>/<task>/<take>, then the take's ground truth or a path inside its folder
 _MEMBER = re.compile(
     r"(?:^|/)(?P<subject>subject_?\d+)/(?P<task>[^/]+)/(?P<take>take_?\d+)"
-    r"(?:/(?P<kind>3d_objects|spatial_relations)/frame_(?P<frame>\d+)\.json"
-    r"|(?P<gt>\.json)"
-    r"|/(?:rgb/)?(?P<meta>metadata\.csv))$"
+    r"(?:(?P<gt>\.json)|/(?P<rest>.+))$"
 )
+_FRAME_KIND = re.compile(r"^(?P<kind>3d_objects|spatial_relations)/(?P<file>[^/]*)$")
+_FRAME_FILE = re.compile(r"^frame_(?P<frame>0|[1-9][0-9]*)\.json$")
+_META = re.compile(r"^(?:rgb/)?metadata\.csv$")
 _CAM_NORM = re.compile(r"(?:^|/)[^/]*cam_norm[^/]*\.json$")
 
 Member = tuple[int, str]  # (source index, member name)
@@ -37,6 +50,8 @@ class TakeFiles:
     relations: dict[int, Member] = field(default_factory=dict)
     ground_truth: list[Member] = field(default_factory=list)
     metadata: Member | None = None
+    #: why this take cannot be read as one recording (module docstring); it fails with these
+    problems: list[str] = field(default_factory=list)
 
     @property
     def take_id(self) -> str:
@@ -57,6 +72,12 @@ class Layout:
     ignored: int  # JSON/CSV members that are not part of any take
 
 
+def _task_problem(task: str) -> str | None:
+    if task in TASK_ID:
+        return None
+    return f"task folder {task[:80]!r} is not a task of the vocabulary (vocab.TASKS)"
+
+
 def discover(
     names_per_source: list[list[str]], profiles: list[SourceProfile], datasets: list[str]
 ) -> Layout:
@@ -64,8 +85,12 @@ def discover(
     takes: dict[str, TakeFiles] = {}
     cam_norm: list[Member] = []
     ignored = 0
+    # (take key, kind) -> the folders that hold that kind: (source, path up to the take folder)
+    folders: dict[tuple[str, str], set[tuple[int, str]]] = {}
     for si, names in enumerate(names_per_source):
-        for name in names:
+        prof = profiles[si]
+        twice = {n for n, c in Counter(names).items() if c > 1}
+        for name in dict.fromkeys(names):  # each distinct name once, in order
             m = _MEMBER.search(name)
             if m is None:
                 if _CAM_NORM.search(name):
@@ -73,19 +98,46 @@ def discover(
                 else:
                     ignored += 1
                 continue
-            subject = canonical_subject(m["subject"])
-            take = canonical_take(m["take"])
-            assert subject is not None and take is not None  # the regex admits only these
+            rest = m["rest"] or ""
+            fk, meta = _FRAME_KIND.match(rest), _META.match(rest)
+            if not (m["gt"] or fk or meta):
+                ignored += 1  # another file inside the take folder
+                continue
+            subject, take = prof.folder_name(m["subject"]), prof.folder_name(m["take"])
             key = f"{datasets[si]}/{subject}/{m['task']}/{take}"
             tf = takes.get(key)
             if tf is None:
-                tf = takes[key] = TakeFiles(datasets[si], profiles[si], subject, m["task"], take)
-            if m["kind"] == "3d_objects":
-                tf.objects[int(m["frame"])] = (si, name)
-            elif m["kind"] == "spatial_relations":
-                tf.relations[int(m["frame"])] = (si, name)
+                tf = takes[key] = TakeFiles(datasets[si], prof, subject, m["task"], take)
+                if (problem := _task_problem(m["task"])) is not None:
+                    tf.problems.append(problem)
+            if name in twice:
+                tf.problems.append(f"{name}: the member name occurs twice in its source")
+            kind = "gt" if m["gt"] else fk["kind"] if fk else "metadata"
+            if kind != "gt":
+                folders.setdefault((key, kind), set()).add((si, name[: m.end("take")]))
+            if fk:
+                f = _FRAME_FILE.match(fk["file"])
+                if f is None:
+                    tf.problems.append(
+                        f"{name}: unexpected file name in {fk['kind']}/ (expected frame_<n>.json, "
+                        "n without leading zeros)"
+                    )
+                    continue
+                (tf.objects if fk["kind"] == "3d_objects" else tf.relations)[int(f["frame"])] = (
+                    si,
+                    name,
+                )
             elif m["gt"]:
                 tf.ground_truth.append((si, name))
             else:
+                if tf.metadata is not None:
+                    tf.problems.append(f"two metadata.csv: {tf.metadata[1]} and {name}")
                 tf.metadata = (si, name)
+    for (key, kind), where in folders.items():
+        if len(where) > 1:
+            a, b = sorted(where)[:2]
+            takes[key].problems.append(
+                f"{kind} files of one take from two folders: {a[1]} (source {a[0]}) and "
+                f"{b[1]} (source {b[0]}); two recordings would be merged"
+            )
     return Layout(dict(sorted(takes.items())), cam_norm, ignored)

@@ -18,7 +18,9 @@ from operator import itemgetter
 import numpy as np
 import orjson
 
+from bimacs_pipeline import input_rules as rules
 from bimacs_pipeline.errors import IngestError
+from bimacs_pipeline.input_rules import NumberRule
 
 _BOX = itemgetter("x0", "x1", "y0", "y1", "z0", "z1")
 _BOX_KEYS = ("x0", "x1", "y0", "y1", "z0", "z1")
@@ -79,90 +81,168 @@ def _entry(o: dict) -> tuple:
     )
 
 
-def _validate_objects(doc: object, where: str) -> None:
+def _is_number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _validate_entry(o: object, i: int, where: str, box: NumberRule) -> None:
+    """Every rule of one 3d_objects entry (input_rules), in the order a reader would check."""
+    if not isinstance(o, dict):
+        raise IngestError(where, f"entry {i}: expected an object, got {type(o).__name__}")
+    for key in ("instance_name", "class_name", "bounding_box"):
+        if key not in o:
+            raise IngestError(where, f"entry {i}: missing field {key!r}")
+    for key in ("instance_name", "class_name"):
+        if not isinstance(o[key], str):
+            raise IngestError(where, f"entry {i}: {key} is not a string")
+        if not o[key].strip() or len(o[key]) > rules.MAX_NAME_CHARS:
+            raise IngestError(
+                where, f"entry {i}: {key} must have 1 to {rules.MAX_NAME_CHARS} characters"
+            )
+    for key in ("bounding_box", "past_bounding_box"):
+        b = o.get(key)
+        if key == "past_bounding_box" and b is None:
+            continue
+        if not isinstance(b, dict) or any(k not in b for k in _BOX_KEYS):
+            raise IngestError(where, f"entry {i}: {key} lacks one of {', '.join(_BOX_KEYS)}")
+        for k in _BOX_KEYS:
+            box.check_scalar(b[k], f"{where}: entry {i}: {key}.{k}")
+    for key, rule in (("certainty", rules.CERTAINTY), ("class_index", rules.CLASS_INDEX)):
+        if o.get(key) is not None:
+            rule.check_scalar(o[key], f"{where}: entry {i}")
+    colour = o.get("colour")
+    if colour is not None:
+        if not isinstance(colour, list) or len(colour) != 3:
+            raise IngestError(where, f"entry {i}: colour must be a list of 3 integers")
+        for c in colour:
+            rules.COLOUR.check_scalar(c, f"{where}: entry {i}")
+
+
+def _validate_objects(doc: object, where: str, box: NumberRule) -> None:
     """Slow path: say exactly what is wrong with one decoded 3d_objects file."""
     if not isinstance(doc, list):
         raise IngestError(where, f"expected a JSON list of objects, got {type(doc).__name__}")
+    if len(doc) > rules.MAX_ENTRIES_PER_FRAME:
+        raise IngestError(
+            where, f"{len(doc)} entries, more than {rules.MAX_ENTRIES_PER_FRAME} per frame"
+        )
     for i, o in enumerate(doc):
-        if not isinstance(o, dict):
-            raise IngestError(where, f"entry {i}: expected an object, got {type(o).__name__}")
-        for key in ("instance_name", "class_name", "bounding_box"):
-            if key not in o:
-                raise IngestError(where, f"entry {i}: missing field {key!r}")
-        for key in ("bounding_box", "past_bounding_box"):
-            box = o.get(key)
-            if key == "past_bounding_box" and box is None:
-                continue
-            if not isinstance(box, dict) or any(k not in box for k in _BOX_KEYS):
-                raise IngestError(where, f"entry {i}: {key} lacks one of {', '.join(_BOX_KEYS)}")
-            bad = [k for k in _BOX_KEYS if not isinstance(box[k], (int, float))]
-            if bad:
-                raise IngestError(where, f"entry {i}: {key}.{bad[0]} is not a number")
-        for key in ("instance_name", "class_name"):
-            if not isinstance(o[key], str):
-                raise IngestError(where, f"entry {i}: {key} is not a string")
+        _validate_entry(o, i, where, box)
 
 
 _INST, _CLS = itemgetter("instance_name"), itemgetter("class_name")
 _BB, _PB = itemgetter("bounding_box"), itemgetter("past_bounding_box")
 _CERT, _CIDX, _COL = itemgetter("certainty"), itemgetter("class_index"), itemgetter("colour")
+_NUMBER = {int, float}
+
+
+def _numbers(values: list, types: set[type] = _NUMBER) -> list:
+    """``values`` when every one is of ``types`` (bool is not a number here), else TypeError:
+    numpy would quietly convert ``"1.5"`` and ``True``."""
+    if not set(map(type, values)) <= types:
+        raise TypeError("a field has the wrong type")
+    return values
 
 
 def _columns_fast(flat: list[dict]) -> tuple:
     """All fields present and well-formed (the common case): one C-level pass per field."""
     E = len(flat)
-    box = np.fromiter(chain.from_iterable(map(_BOX, map(_BB, flat))), np.float64, 6 * E)
-    past = np.fromiter(chain.from_iterable(map(_BOX, map(_PB, flat))), np.float64, 6 * E)
-    colour = np.fromiter(chain.from_iterable(map(_COL, flat)), np.int16, 3 * E)
+    box = _numbers(list(chain.from_iterable(map(_BOX, map(_BB, flat)))))
+    past = _numbers(list(chain.from_iterable(map(_BOX, map(_PB, flat)))))
+    colours = list(map(_COL, flat))
+    if set(map(type, colours)) != {list} or set(map(len, colours)) != {3}:
+        raise TypeError("colour is not a list of three")
+    colour = _numbers(list(chain.from_iterable(colours)), {int})
+    instance, class_name = list(map(_INST, flat)), list(map(_CLS, flat))
+    if E and not (set(map(type, instance)) == set(map(type, class_name)) == {str}):
+        raise TypeError("instance or class name is not a string")
+    if E and max(map(len, chain(instance, class_name))) > rules.MAX_NAME_CHARS:
+        raise ValueError("a name is too long")
     return (
-        list(map(_INST, flat)),
-        list(map(_CLS, flat)),
-        np.fromiter(map(_CIDX, flat), np.int16, E),
-        np.fromiter(map(_CERT, flat), np.float64, E),
-        colour.reshape(E, 3),
-        box.reshape(E, 6),
-        past.reshape(E, 6),
+        instance,
+        class_name,
+        np.array(_numbers(list(map(_CIDX, flat)), {int}), np.int64).reshape(E),
+        np.array(_numbers(list(map(_CERT, flat))), np.float64).reshape(E),
+        np.array(colour, np.int64).reshape(E, 3),
+        np.array(box, np.float64).reshape(E, 6),
+        np.array(past, np.float64).reshape(E, 6),
     )
 
 
 def _columns_general(flat: list[dict]) -> tuple:
-    """Optional fields absent somewhere (no past box, colour or certainty)."""
+    """Optional fields absent somewhere (no past box, colour or certainty); already validated."""
     rows = [_entry(o) for o in flat]
     num = np.array([r[2:] for r in rows], dtype=np.float64).reshape(len(rows), 17)
     return (
         [r[0] for r in rows],
         [r[1] for r in rows],
-        num[:, 0].astype(np.int16),
+        num[:, 0].astype(np.int64),
         num[:, 1],
-        num[:, 2:5].astype(np.int16),
+        num[:, 2:5].astype(np.int64),
         num[:, 5:11],
         num[:, 11:17],
     )
 
 
-def parse_objects(blobs: Sequence[bytes], where: Callable[[int], str]) -> RawDetections:
-    """Parse the 3d_objects files of frames 0..T-1 (``blobs[t]``); ``where(t)`` names file t."""
+def _check_values(cols: tuple, frame: np.ndarray, pos: np.ndarray, where: Callable[[int], str],
+                  box: NumberRule) -> None:  # fmt: skip
+    """The range rules of input_rules on whole columns (vectorised); the first break is named."""
+    _, _, class_index, certainty, colour, bbox, past = cols
+    boxes = [f"bounding_box.{k}" for k in _BOX_KEYS]
+    # (field names per column, values (E, k), mask of breaks (E, k), the rule)
+    checks = [
+        (boxes, bbox, box.bad(bbox), f"|v| <= {box.hi:g}"),
+        (["past_" + n for n in boxes], past, box.bad(past), f"|v| <= {box.hi:g}"),
+        (["certainty"], certainty[:, None], rules.CERTAINTY.bad(certainty)[:, None],
+         rules.CERTAINTY.describe()),
+        (["class_index"], class_index[:, None], rules.CLASS_INDEX.bad(class_index)[:, None],
+         rules.CLASS_INDEX.describe()),
+        (["colour"] * 3, colour, rules.COLOUR.bad(colour) & (colour != -1),
+         rules.COLOUR.describe()),
+    ]  # fmt: skip
+    for names, b in ((boxes, bbox), (["past_" + n for n in boxes], past)):
+        inverted = np.isfinite(b).all(axis=1, keepdims=True) & (b[:, 0::2] > b[:, 1::2])
+        checks.append((names[0::2], b[:, 0::2], inverted, "min <= max (x0 <= x1, ...)"))
+    for names, values, bad, rule in checks:
+        rows = np.flatnonzero(bad.any(axis=1))
+        if len(rows):
+            e = int(rows[0])
+            c = int(np.argmax(bad[e]))
+            raise IngestError(
+                where(int(frame[e])),
+                f"entry {int(pos[e])}: {names[c]} = {values[e, c]!r} breaks {rule}",
+            )
+
+
+def parse_objects(
+    blobs: Sequence[bytes], where: Callable[[int], str], scale_to_m: float = 1.0
+) -> RawDetections:
+    """Parse the 3d_objects files of frames 0..T-1 (``blobs[t]``); ``where(t)`` names file t.
+
+    Every entry is checked against :mod:`bimacs_pipeline.input_rules` (``scale_to_m``: the file
+    unit, for the coordinate bound)."""
+    box = rules.box_rule(scale_to_m)
     docs = [_loads_frame(b, where, t) for t, b in enumerate(blobs)]
-    try:
-        flat = [o for doc in docs for o in doc]  # type: ignore[union-attr]
-        try:
-            cols = _columns_fast(flat)
-        except (KeyError, TypeError, ValueError):
-            cols = _columns_general(flat)
-        if not set(map(type, chain(cols[0], cols[1]))) <= {str}:
-            raise TypeError("instance or class name is not a string")
-    except (KeyError, TypeError, AttributeError, ValueError):
+    if any(type(d) is not list or len(d) > rules.MAX_ENTRIES_PER_FRAME for d in docs):
         for t, doc in enumerate(docs):
-            _validate_objects(doc, where(t))
-        raise
+            _validate_objects(doc, where(t), box)
+    flat = [o for doc in docs for o in doc]  # type: ignore[union-attr]
+    try:
+        cols = _columns_fast(flat)
+    except (KeyError, TypeError, AttributeError, ValueError, OverflowError):
+        for t, doc in enumerate(docs):  # names the file, field and rule, or passes
+            _validate_objects(doc, where(t), box)
+        cols = _columns_general(flat)  # valid, with optional fields absent
     counts = np.fromiter(map(len, docs), dtype=np.int64, count=len(docs))  # type: ignore[arg-type]
     frame = np.repeat(np.arange(len(docs), dtype=np.int32), counts)
     starts = np.repeat(np.cumsum(counts) - counts, counts)
     pos = (np.arange(len(frame)) - starts).astype(np.int16)
-    instance, class_name, class_index, certainty, colour, box, past = cols
+    _check_values(cols, frame, pos, where, box)
+    instance, class_name, class_index, certainty, colour, bbox, past = cols
     return RawDetections(
-        frame, pos, instance, class_name, class_index, certainty, colour, box, past, counts
-    )
+        frame, pos, instance, class_name, class_index.astype(np.int16), certainty,
+        colour.astype(np.int16), bbox, past, counts,
+    )  # fmt: skip
 
 
 @dataclass
@@ -188,14 +268,16 @@ def parse_relations(
     frames = sorted(blobs)
     docs = [_loads_frame(blobs[t], where, t) for t in frames]
     try:
+        if any(type(d) is not list or len(d) > rules.MAX_RELATIONS_PER_FRAME for d in docs):
+            raise TypeError("not a list, or too long")
         flat = [r for doc in docs for r in doc]  # type: ignore[union-attr]
         lens = np.fromiter(map(len, docs), dtype=np.int64, count=len(docs))  # type: ignore[arg-type]
         R = len(flat)
         # one C-level pass per field; no per-relation tuples (they would wake the GC)
-        sp = np.fromiter(map(_SUBJ, flat), dtype=np.int64, count=R)
-        op = np.fromiter(map(_OBJ, flat), dtype=np.int64, count=R)
+        sp = np.array(_numbers(list(map(_SUBJ, flat)), {int}), dtype=np.int64).reshape(R)
+        op = np.array(_numbers(list(map(_OBJ, flat)), {int}), dtype=np.int64).reshape(R)
         names = list(map(_NAME, flat))
-    except (KeyError, TypeError, ValueError):
+    except (KeyError, TypeError, ValueError, OverflowError):
         for t, doc in zip(frames, docs):
             if not isinstance(doc, list) or any(
                 not isinstance(r, dict) or any(k not in r for k in _REL_KEYS) for r in doc
@@ -203,14 +285,18 @@ def parse_relations(
                 raise IngestError(
                     where(t), f"expected a list of {{{', '.join(_REL_KEYS)}}}"
                 ) from None
-            if any(not isinstance(r[k], int) for r in doc for k in _REL_KEYS[:2]):
+            if len(doc) > rules.MAX_RELATIONS_PER_FRAME:
+                raise IngestError(
+                    where(t), f"{len(doc)} relations, more than {rules.MAX_RELATIONS_PER_FRAME}"
+                ) from None
+            if any(type(r[k]) is not int or abs(r[k]) > 2**62 for r in doc for k in _REL_KEYS[:2]):
                 raise IngestError(where(t), "subject_index/object_index must be integers") from None
         raise
     frame = np.repeat(np.array(frames, dtype=np.int32), lens)
     try:
         rel = np.fromiter(map(relation_ids.__getitem__, names), dtype=np.int8, count=R)
     except (KeyError, TypeError):
-        j = next(i for i, n in enumerate(names) if n not in relation_ids)
+        j = next(i for i, n in enumerate(names) if type(n) is not str or n not in relation_ids)
         raise IngestError(where(int(frame[j])), f"unknown relation name {names[j]!r}") from None
     n = counts[frame] if len(frame) else np.zeros(0, dtype=np.int64)
     bad = np.flatnonzero((sp < 0) | (sp >= n) | (op < 0) | (op >= n))

@@ -32,6 +32,10 @@ from bimacs_pipeline.vocab import AXIS_RELATION_PAIRS, RELATION_ID, RELATIONS
 
 GtFormat = Literal["kit", "objects", "auto"]
 
+#: ``subject0`` -> ``subject_0`` (the OptiTrack variant writes both spellings of one subject,
+#: formats doc section 2); digits with a leading zero are no alias (``subject_01`` stays itself)
+SUBJECT_UNDERSCORE: tuple[tuple[str, str], ...] = ((r"^subject(0|[1-9][0-9]*)$", r"subject_\1"),)
+
 
 @dataclass(frozen=True)
 class SourceProfile:
@@ -54,6 +58,15 @@ class SourceProfile:
     default_fps: float = 30.0
     #: regular expressions matched against a source's folder names to auto-detect the profile
     root_patterns: tuple[str, ...] = ()
+    #: the only folder-name aliases: (pattern, replacement) applied to subject and take folder
+    #: names; any other spelling is its own name (takes are keyed by their exact folders)
+    folder_aliases: tuple[tuple[str, str], ...] = SUBJECT_UNDERSCORE
+
+    def folder_name(self, name: str) -> str:
+        """A subject or take folder's name under this profile's declared aliases."""
+        for pattern, repl in self.folder_aliases:
+            name = re.sub(pattern, repl, name)
+        return name
 
     @property
     def scale_to_m(self) -> float:
@@ -153,21 +166,21 @@ OPTITRACK = SourceProfile(
 
 PROFILES: dict[str, SourceProfile] = {p.name: p for p in (KIT, ZED, OPTITRACK)}
 
-_SUBJECT = re.compile(r"^subject_?(\d+)$")
-_TAKE = re.compile(r"^take_?(\d+)$")
+_SUBJECT = re.compile(r"^subject_?\d+$")
+_TAKE = re.compile(r"^take_?\d+$")
 
 
 @lru_cache(maxsize=4096)
-def canonical_subject(folder: str) -> str | None:
-    """``subject0`` and ``subject_0`` -> ``subject_0``; ``None`` for a non-subject folder."""
-    m = _SUBJECT.match(folder)
-    return f"subject_{int(m.group(1))}" if m else None
+def canonical_subject(folder: str, profile: str = "kit") -> str | None:
+    """``subject0`` and ``subject_0`` -> ``subject_0`` (the declared alias), ``subject_01`` stays
+    itself; ``None`` for a non-subject folder."""
+    return PROFILES[profile].folder_name(folder) if _SUBJECT.match(folder) else None
 
 
 @lru_cache(maxsize=4096)
-def canonical_take(name: str) -> str | None:
-    m = _TAKE.match(name)
-    return f"take_{int(m.group(1))}" if m else None
+def canonical_take(name: str, profile: str = "kit") -> str | None:
+    """The take folder's name (exact: ``take_00`` is not ``take_0``); ``None`` for another."""
+    return PROFILES[profile].folder_name(name) if _TAKE.match(name) else None
 
 
 def detect_profile(folder_names: list[str]) -> SourceProfile | None:

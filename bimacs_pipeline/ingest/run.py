@@ -7,7 +7,14 @@ then takes from a queue, each with the bytes of its members that the parent hold
 (``mp_context``, e.g. ``multiprocessing.get_context("spawn")``). A bad take is recorded and
 skipped; ``strict`` stops at the first. A rerun compares each take's input fingerprint (zip
 CRCs, file sizes and mtimes, or the header of a tar member) and options with its ``take.json``
-and skips the take when both are unchanged.
+and skips the take when both are unchanged and its tables still have the sha256 recorded in
+``take.json`` (a changed table is re-ingested, and reported).
+
+Crash safety (docs/reliability.md): a take's ``take.json`` is removed before its tables are
+replaced and written after them, and before any listed take is re-ingested the manifest is
+rewritten without it; so after a kill at any moment the manifest lists only takes whose tables
+match it, and the next run re-ingests what was cut off. Temporary files of dead processes are
+removed at the start of the next run.
 """
 
 from __future__ import annotations
@@ -30,11 +37,13 @@ import orjson
 
 from bimacs_pipeline.errors import BimacsError, IngestError
 from bimacs_pipeline.ingest.layout import Layout, Member, TakeFiles, discover
-from bimacs_pipeline.ingest.manifest import write_manifest
+from bimacs_pipeline.ingest.manifest import MANIFEST, write_manifest
 from bimacs_pipeline.ingest.parse import loads
 from bimacs_pipeline.ingest.profiles import PROFILES, SourceProfile, detect_profile
 from bimacs_pipeline.ingest.sources import TAR_SUFFIXES, Source, open_source
 from bimacs_pipeline.ingest.take import TakeOptions, ingest_take, take_dir
+from bimacs_pipeline.input_rules import check_dataset_name
+from bimacs_pipeline.io import remove_stale, sha256_file
 
 
 @dataclass
@@ -53,6 +62,8 @@ class IngestResult:
     out: Path
     results: list[TakeResult]
     ignored_members: int = 0
+    #: things the run changed about what was asked (``-j`` capped, leftovers removed)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def failed(self) -> list[TakeResult]:
@@ -91,11 +102,25 @@ def _run_take(
     )
 
 
+def _tasks_until_orphaned(tasks: Queue, parent: int) -> Iterator[tuple]:
+    """Tasks until a None, or until the parent is gone (killed: no None will ever come)."""
+    while True:
+        try:
+            task = tasks.get(timeout=1.0)
+        except Empty:
+            if os.getppid() != parent:
+                return
+            continue
+        if task is None:
+            return
+        yield task
+
+
 def _worker(
-    sources: list[Source], out: Path, options: TakeOptions, tasks: Queue, done: Queue
+    sources: list[Source], out: Path, options: TakeOptions, tasks: Queue, done: Queue, parent: int
 ) -> None:
     """One worker process: ingest (take, fingerprint, held bytes) tasks until a None."""
-    for tf, fp, held in iter(tasks.get, None):
+    for tf, fp, held in _tasks_until_orphaned(tasks, parent):
         done.put(_run_take(tf, sources, held, out, options, fp))
 
 
@@ -118,27 +143,38 @@ def _take_results(
     options: TakeOptions,
     jobs: int,
     ctx: BaseContext,
+    stop: Callable[[], bool] = lambda: False,
 ) -> Iterator[TakeResult]:
     """The takes' results as they finish: here (``jobs == 1``) or in ``jobs`` workers, at most
-    one task queued ahead per worker; closing the iterator lets the running takes finish."""
+    one task queued ahead per worker. Once ``stop()`` is true no further take is started, but
+    the results of every take already handed to a worker still come (they write their tables:
+    a result left out would be a take in the manifest that the run did not report)."""
     if jobs == 1:
-        yield from (_run_take(tf, sources, {}, out, options, fp) for tf, fp in todo)
+        for tf, fp in todo:
+            yield _run_take(tf, sources, {}, out, options, fp)
+            if stop():
+                return
         return
     tasks, done = ctx.Queue(), ctx.Queue()
     own = [s.for_worker() for s in sources]
-    workers = [ctx.Process(target=_worker, args=(own, out, options, tasks, done), daemon=True)
-               for _ in range(jobs)]  # fmt: skip
+    args = (own, out, options, tasks, done, os.getpid())
+    workers = [ctx.Process(target=_worker, args=args, daemon=True) for _ in range(jobs)]
     for w in workers:
         w.start()
     waiting = iter(todo)
     try:
+        handed = 0
         for tf, fp in islice(waiting, 2 * jobs):
             tasks.put((tf, fp, _held(tf, sources)))
-        for _ in todo:
+            handed += 1
+        while handed:
             r = _next_result(done, workers)
-            for tf, fp in islice(waiting, 1):
-                tasks.put((tf, fp, _held(tf, sources)))
-            yield r
+            handed -= 1
+            yield r  # the caller sees it before deciding whether to stop
+            if not stop():
+                for tf, fp in islice(waiting, 1):
+                    tasks.put((tf, fp, _held(tf, sources)))
+                    handed += 1
     finally:
         for _ in workers:
             tasks.put(None)
@@ -154,17 +190,48 @@ def _fingerprint(tf: TakeFiles, sources: list[Source], options: TakeOptions) -> 
     return h.hexdigest()
 
 
-def _done(tf: TakeFiles, out: Path, fingerprint: str) -> dict | None:
+def _done(tf: TakeFiles, out: Path, fingerprint: str) -> tuple[dict | None, str | None]:
+    """The take's record when it can be reused: same fingerprint, and every table present with
+    the sha256 it was written with. Else (None, why it is re-ingested, or None when new)."""
     p = take_dir(out, tf) / "take.json"
     try:
         rec = orjson.loads(p.read_bytes())
     except (OSError, orjson.JSONDecodeError):
-        return None
+        return None, None
     if rec.get("input_fingerprint") != fingerprint:
-        return None
-    if any(not (p.parent / f["path"]).exists() for f in rec.get("files", {}).values()):
-        return None
-    return rec
+        return None, None
+    for f in rec.get("files", {}).values():
+        table = p.parent / f["path"]
+        if not table.exists():
+            return None, f"{table.name} was missing; re-ingested"
+        if sha256_file(table) != f.get("sha256"):
+            return None, f"{table.name} changed since it was written (sha256); re-ingested"
+    return rec, None
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _remove_leftovers(out: Path) -> list[str]:
+    """Temporary files of killed ingest runs (``.<name>.tmp-<pid>``) under ``out``."""
+    cands = [*out.glob(".*.tmp-*"), *(out / "takes").glob("*/*/*/*/.*.tmp-*")]
+    return [f"removed {p.relative_to(out)}, left by a killed run" for p in remove_stale(cands)]
+
+
+def _set_aside(out: Path, redo: list[str]) -> None:
+    """Before takes listed in the manifest are re-ingested: the manifest without them."""
+    try:
+        listed = {t["take_id"] for t in orjson.loads((out / MANIFEST).read_bytes())["takes"]}
+    except (OSError, orjson.JSONDecodeError, KeyError, TypeError):
+        return
+    pending = sorted(set(redo) & listed)
+    if pending:
+        why = "being re-ingested (a run was interrupted if this stays here)"
+        write_manifest(out, dict.fromkeys(pending, why), cam_norm=[])
 
 
 def expand_release_folders(paths: Iterable[str | Path]) -> list[Path]:
@@ -228,6 +295,8 @@ def ingest(
     ``mp_context`` starts the workers (default: the platform's start method).
     """
     out = Path(out)
+    if name is not None:
+        check_dataset_name(name)
     sources, profiles = resolve_sources(paths, source)
     names = [s.names() for s in sources]  # reads tar sources once, in the parent
     datasets = [name or p.name for p in profiles]
@@ -237,29 +306,42 @@ def ingest(
             ", ".join(str(s.path) for s in sources),
             "no takes found (expected <subject>/<task>/<take>/3d_objects/frame_<i>.json)",
         )
+    warnings = _remove_leftovers(out) if out.is_dir() else []
     results: dict[str, TakeResult] = {}
     todo: list[tuple[TakeFiles, str]] = []
+    why_redo: dict[str, str] = {}
     for tf in layout.takes.values():
         fp = _fingerprint(tf, sources, options)
-        rec = _done(tf, out, fp)
+        rec, why = (None, None) if tf.problems else _done(tf, out, fp)
         if rec is not None:
             results[tf.take_id] = TakeResult(
                 tf.take_id, "skipped", rec["n_frames"], len(rec["instances"]), rec["fps"]
             )
         else:
             todo.append((tf, fp))
+            if why:
+                why_redo[tf.take_id] = why
     total = len(layout.takes)
     if on_progress:
         on_progress("total", len(results), total)
-    jobs = max(1, min(jobs or os.cpu_count() or 1, len(todo) or 1))
-    finished = _take_results(todo, sources, out, options, jobs, mp_context or mp.get_context())
+    _set_aside(out, [tf.take_id for tf, _ in todo if not tf.problems])
+    cores = _cores()
+    if jobs is not None and jobs > cores:
+        warnings.append(f"-j {jobs} capped at the {cores} cores this process may use")
+    jobs = max(1, min(jobs or cores, cores, len(todo) or 1))
+    failed_once = False
+    finished = _take_results(
+        todo, sources, out, options, jobs, mp_context or mp.get_context(),
+        stop=lambda: strict and failed_once,
+    )  # fmt: skip
     with closing(finished):
         for r in finished:
+            if r.take_id in why_redo:
+                r.notes.insert(0, why_redo[r.take_id])
             results[r.take_id] = r
+            failed_once = failed_once or r.status == "failed"
             if on_progress:
                 on_progress("take", len(results), total)
-            if strict and r.status == "failed":
-                break
     ordered = [results[k] for k in layout.takes if k in results]
     write_manifest(
         out,
@@ -269,4 +351,4 @@ def ingest(
             for si, n in layout.cam_norm
         ],
     )
-    return IngestResult(out, ordered, layout.ignored)
+    return IngestResult(out, ordered, layout.ignored, warnings)

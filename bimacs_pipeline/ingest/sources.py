@@ -12,6 +12,13 @@ member bytes (what pickling keeps too), and reopens what it needs on first use: 
 shared with the parent, whatever the start method. The bytes a tar source holds in memory
 (:meth:`Source.held`) travel with each take's task instead, so an archive is decompressed once,
 by the parent.
+
+Resource limits (:mod:`bimacs_pipeline.input_rules`) are checked from the headers before a member
+is read: its size (the file's, the zip directory's, the tar header's) and, in a zip, its
+expansion over the compressed size; reads stop one byte past the limit whatever a header says. A
+member over a limit fails the take it belongs to, naming ``archive:member``; a tar archive whose
+wanted members exceed the bytes it may hold fails as a whole. :meth:`Source.names` lists a name
+as often as the source holds it, so that a duplicated archive member is seen (layout.py).
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import zipfile
 from abc import ABC, abstractmethod
 from pathlib import Path
 
+from bimacs_pipeline import input_rules as rules
 from bimacs_pipeline.errors import IngestError
 
 _WANTED_SUFFIXES = (".json", ".csv")
@@ -47,11 +55,20 @@ class Source(ABC):
         return self._names
 
     def read(self, name: str) -> bytes:
-        """The bytes of one member."""
+        """The bytes of one member (at most ``input_rules.MAX_MEMBER_BYTES``)."""
         try:
-            return self._read(name)
-        except (OSError, KeyError, zipfile.BadZipFile) as e:
-            raise IngestError(f"{self.path}:{name}", f"cannot read member ({e})") from e
+            data = self._read(name)
+        except (OSError, KeyError, zipfile.BadZipFile, EOFError) as e:
+            raise IngestError(self.describe(name), f"cannot read member ({e})") from e
+        if len(data) > rules.MAX_MEMBER_BYTES:
+            self._too_big(name, len(data))
+        return data
+
+    def _too_big(self, name: str, size: int) -> None:
+        raise IngestError(
+            self.describe(name),
+            f"member of {size:,} bytes or more, above the limit of {rules.MAX_MEMBER_BYTES:,}",
+        )
 
     @abstractmethod
     def digest_hint(self, name: str) -> str:
@@ -103,7 +120,9 @@ class FolderSource(Source):
 
     def _read(self, name: str) -> bytes:
         with open(f"{self.path}/{name}", "rb") as f:
-            return f.read()
+            if os.fstat(f.fileno()).st_size > rules.MAX_MEMBER_BYTES:
+                self._too_big(name, os.fstat(f.fileno()).st_size)
+            return f.read(rules.MAX_MEMBER_BYTES + 1)
 
     def digest_hint(self, name: str) -> str:
         return _stat_hint(f"{self.path}/{name}")
@@ -119,7 +138,8 @@ class FileSource(Source):
         return [self.path.name]
 
     def _read(self, name: str) -> bytes:
-        return self.path.read_bytes()
+        with open(self.path, "rb") as f:
+            return f.read(rules.MAX_MEMBER_BYTES + 1)
 
     def digest_hint(self, name: str) -> str:
         return _stat_hint(self.path)
@@ -150,7 +170,20 @@ class ZipSource(Source):
         return [n for n in self._zipfile().namelist() if n.endswith(_WANTED_SUFFIXES)]
 
     def _read(self, name: str) -> bytes:
-        return self._zipfile().read(name)
+        info = self._zipfile().getinfo(name)
+        if info.file_size > rules.MAX_MEMBER_BYTES:
+            self._too_big(name, info.file_size)
+        if (
+            info.file_size > rules.EXPANSION_MIN_BYTES
+            and info.file_size > rules.MAX_EXPANSION * max(info.compress_size, 1)
+        ):
+            raise IngestError(
+                self.describe(name),
+                f"member expands {info.file_size / max(info.compress_size, 1):.0f} times "
+                f"(limit {rules.MAX_EXPANSION})",
+            )
+        with self._zipfile().open(info) as f:
+            return f.read(rules.MAX_MEMBER_BYTES + 1)
 
     def digest_hint(self, name: str) -> str:
         info = self._zipfile().getinfo(name)
@@ -163,6 +196,8 @@ class TarSource(Source):
     def __init__(self, path: Path) -> None:
         super().__init__(path)
         self._members: tuple[dict[str, bytes], dict[str, str]] | None = None  # bytes, hints
+        self._all: list[str] = []  # every wanted name, as often as the archive holds it
+        self._oversize: dict[str, int] = {}  # member -> size, over the limit: never read
 
     def __getstate__(self) -> dict:
         return {**super().__getstate__(), "_members": None}  # bytes travel with the tasks
@@ -171,6 +206,7 @@ class TarSource(Source):
         if self._members is None:
             blobs: dict[str, bytes] = {}
             hints: dict[str, str] = {}
+            held = 0
             gc_was = gc.isenabled()
             gc.disable()  # tens of thousands of TarInfo objects accumulate; none are cyclic
             try:
@@ -180,11 +216,22 @@ class TarSource(Source):
                     for member in tar:
                         if member.isfile() and member.name.endswith(_WANTED_SUFFIXES):
                             name = member.name.removeprefix("./")
+                            self._all.append(name)
+                            hints[name] = f"tar:{member.size}:{member.mtime}:{member.chksum}"
+                            if member.size > rules.MAX_MEMBER_BYTES:  # from the header
+                                self._oversize[name] = member.size
+                                blobs[name] = b""
+                                continue
+                            held += member.size
+                            if held > rules.MAX_HELD_BYTES:
+                                raise EOFError(
+                                    f"its members exceed {rules.MAX_HELD_BYTES:,} bytes "
+                                    "(input_rules.MAX_HELD_BYTES)"
+                                )
                             raw.seek(member.offset_data)
                             blobs[name] = raw.read(member.size)
                             if len(blobs[name]) != member.size:
                                 raise EOFError(f"member {name} is truncated")
-                            hints[name] = f"tar:{member.size}:{member.mtime}:{member.chksum}"
             except (tarfile.TarError, EOFError, OSError) as e:
                 raise IngestError(self.path, f"not a readable tar archive ({e})") from e
             finally:
@@ -194,16 +241,19 @@ class TarSource(Source):
         return self._members
 
     def _list(self) -> list[str]:
-        return list(self._load()[0])
+        self._load()
+        return list(self._all)
 
     def _read(self, name: str) -> bytes:
+        if name in self._oversize:
+            self._too_big(name, self._oversize[name])
         return self._load()[0][name]
 
     def digest_hint(self, name: str) -> str:
         return self._load()[1][name]
 
     def held(self, name: str) -> bytes | None:
-        return self._load()[0][name]
+        return None if name in self._oversize else self._load()[0][name]
 
 
 def open_source(path: str | Path) -> Source:

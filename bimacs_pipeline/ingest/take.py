@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from bimacs_pipeline import input_rules as rules
 from bimacs_pipeline.errors import IngestError
 from bimacs_pipeline.ingest.canonical import (
     DuplicatePolicy,
@@ -26,7 +27,7 @@ from bimacs_pipeline.ingest.canonical import (
 from bimacs_pipeline.ingest.labels import NO_LABEL, GroundTruth, frame_labels, parse_ground_truth
 from bimacs_pipeline.ingest.layout import Member, TakeFiles
 from bimacs_pipeline.ingest.parse import loads, parse_objects, parse_relations
-from bimacs_pipeline.io import atomic_write_json, atomic_write_parquet, sha256_file
+from bimacs_pipeline.io import atomic_write_json, atomic_write_parquet, inside, sha256_file
 from bimacs_pipeline.schema import INGEST_FORMAT_VERSION, LABELS
 from bimacs_pipeline.vocab import HANDS, OBJECTS, RELATION_ID
 
@@ -43,13 +44,17 @@ class TakeOptions:
 
 
 def take_dir(out: Path, tf: TakeFiles) -> Path:
-    return out / "takes" / tf.dataset / tf.subject / tf.task / tf.take
+    """``out/takes/<dataset>/<subject>/<task>/<take>``; every part was checked to be a plain
+    name (layout, input_rules), and the folder is checked to lie inside ``out`` regardless."""
+    return inside(out, "takes", tf.dataset, tf.subject, tf.task, tf.take)
 
 
 def _contiguous(frames: dict[int, Member], where: str, what: str) -> int:
     if not frames:
         raise IngestError(where, f"no {what} frame files")
     n = max(frames) + 1
+    if n > rules.MAX_FRAMES:
+        raise IngestError(where, f"{what}: frame_{n - 1}.json beyond {rules.MAX_FRAMES} frames")
     if len(frames) != n:
         missing = sorted(set(range(n)) - set(frames))
         more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
@@ -62,16 +67,32 @@ def _contiguous(frames: dict[int, Member], where: str, what: str) -> int:
 
 
 def _read_fps(data: bytes, where: str) -> tuple[float, int | None]:
-    rows = {
-        r["name"]: r["value"]
-        for r in csv.DictReader(io.StringIO(data.decode("utf-8")))
-        if r.get("name")
-    }
+    """fps and frameCount of a ``metadata.csv`` (rows ``name,type,value``), by the rules of
+    input_rules: CSV values are text, so a number is what parses as one."""
     try:
-        fps = float(rows["fps"])
-        count = int(rows["frameCount"]) if "frameCount" in rows else None
-    except (KeyError, ValueError) as e:
-        raise IngestError(where, f"metadata.csv lacks a numeric fps ({e})") from None
+        rows = {
+            r["name"]: r["value"]
+            for r in csv.DictReader(io.StringIO(data.decode("utf-8")))
+            if r.get("name")
+        }
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise IngestError(where, f"not a readable CSV file ({e})") from None
+    if "fps" not in rows:
+        raise IngestError(where, "metadata.csv has no fps row")
+    try:
+        fps = float(str(rows["fps"]).strip())
+    except ValueError:
+        raise IngestError(where, f"fps = {rows['fps']!r} is not a number") from None
+    rules.FPS.check_scalar(fps, where)
+    count = None
+    if rows.get("frameCount") is not None:
+        try:
+            count = int(str(rows["frameCount"]).strip())
+        except ValueError:
+            raise IngestError(
+                where, f"frameCount = {rows['frameCount']!r} is not an integer"
+            ) from None
+        rules.FRAME_COUNT.check_scalar(count, where)
     return fps, count
 
 
@@ -157,12 +178,19 @@ def _ingest_take(
     """Ingest one take; returns its take.json record. Raises :class:`IngestError` on bad input."""
     profile = tf.profile
     take_where = f"take {tf.take_id}"
+    if tf.problems:  # names, conflicts, duplicates found by the layout: nothing is read
+        more = f" (and {len(tf.problems) - 1} more problem(s))" if len(tf.problems) > 1 else ""
+        raise IngestError(take_where, tf.problems[0] + more)
     T = _contiguous(tf.objects, take_where, "3d_objects")
     blobs = [read(tf.objects[t]) for t in range(T)]
-    raw = parse_objects(blobs, lambda t: describe(tf.objects[t]))
+    raw = parse_objects(blobs, lambda t: describe(tf.objects[t]), profile.scale_to_m)
     del blobs
     obj_where = describe(tf.objects[0]).replace("frame_0.json", "frame_{frame}.json")
     ct = canonicalise(raw, profile, obj_where, options.duplicates)
+    if len(ct.instances) > rules.MAX_INSTANCES:
+        raise IngestError(
+            obj_where, f"{len(ct.instances)} instances, more than {rules.MAX_INSTANCES} per take"
+        )
     notes: list[str] = []
 
     rel_frames = {t: m for t, m in tf.relations.items() if t < T}
@@ -253,6 +281,9 @@ def _ingest_take(
         labels_info["format"] = None
 
     folder = take_dir(out, tf)
+    # the take's record goes first and comes back last: a kill in between leaves a folder
+    # without take.json, which no manifest lists and the next run re-ingests
+    (folder / "take.json").unlink(missing_ok=True)
     files: dict[str, dict] = {}
     for name, table in (
         ("objects", ct.objects),
