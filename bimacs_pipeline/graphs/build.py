@@ -5,6 +5,12 @@ resampling to the common rate), infer target objects where the ground truth name
 write the recording and its augmented copies (mirror, speed factors) as take graphs. After all
 takes: the leave-one-subject-out split and, per fold, the normalisation statistics of its
 training takes (augmented copies included), then ``shards.json``.
+
+Verified before use: every ingest table must have the sha256 the manifest records (a changed
+table is an error naming it: re-ingest), and an up-to-date shard folder is reused only when its
+files still have the sha256 its ``shards.json`` records (else it is rebuilt). ``shards.json`` is
+removed before new files are moved into place, so a kill leaves no metadata that describes
+other files; stale ``.building-<pid>`` folders are removed by the next build.
 """
 
 from __future__ import annotations
@@ -12,7 +18,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +27,10 @@ import orjson
 from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.graphs.format import META_FILE, SHARD_FORMAT_VERSION, ShardMeta
+from bimacs_pipeline.graphs.store import shard_problems
 from bimacs_pipeline.graphs.take_graph import take_graph
 from bimacs_pipeline.graphs.writer import ShardWriter
-from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.manifest import Manifest, read_manifest
 from bimacs_pipeline.ingest.takearrays import TakeArrays, load_take
 from bimacs_pipeline.io import sha256_file
 from bimacs_pipeline.preprocess import Moments, Standardiser, augment, preprocess
@@ -36,6 +43,23 @@ class BuildResult:
     out: Path
     skipped: bool
     meta: ShardMeta
+    #: what the build found and repaired (changed shards rebuilt, leftovers removed)
+    notes: list[str] = field(default_factory=list)
+
+
+def verify_inputs(manifest: Manifest) -> None:
+    """Every table the manifest lists, present with its recorded sha256; else a
+    :class:`BimacsError` naming the file."""
+    for t in manifest.takes:
+        for table, f in t["files"].items():
+            path = manifest.take_path(t, table)
+            if not path.is_file():
+                raise BimacsError(f"{path}: missing; re-ingest the dataset (`bimacs ingest`)")
+            if sha256_file(path) != f.get("sha256"):
+                raise BimacsError(
+                    f"{path}: sha256 differs from the manifest's; the table changed after "
+                    "ingest: re-ingest the dataset (`bimacs ingest`)"
+                )
 
 
 def _needs_targets(take: TakeArrays) -> bool:
@@ -99,17 +123,23 @@ def build_graphs(
     manifest = read_manifest(dataset)
     if not manifest.takes:
         raise BimacsError(f"{dataset}: the manifest lists no takes")
+    verify_inputs(manifest)
     fp = _fingerprint(manifest.data, cfg)
+    notes: list[str] = []
     if not force and (out / META_FILE).exists():
         try:
             old = ShardMeta.read(out)
             if old.source.get("fingerprint") == fp and set(formats) <= set(old.formats):
-                return BuildResult(out, True, old)
+                changed = shard_problems(out, old)
+                if not changed:
+                    return BuildResult(out, True, old)
+                notes.append(f"rebuilt: {changed[0]}")
         except BimacsError:
             pass  # unreadable or another version: rebuild
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     writer = ShardWriter(out, formats)
+    notes += [f"removed {p.name}, left by a killed build" for p in writer.removed]
     summaries: list[dict] = []
     moments_by_take: dict[str, Moments] = {}
     report_takes = []
@@ -145,6 +175,7 @@ def build_graphs(
     except BaseException:
         writer.close(commit=False)
         raise
+    (out / META_FILE).unlink(missing_ok=True)  # the old metadata never describes new files
     written = writer.close()
     split, norm = split_and_normalisation(summaries, moments_by_take)
     sizes = {
@@ -189,4 +220,4 @@ def build_graphs(
         formats=list(formats),
     )
     meta.write(out)
-    return BuildResult(out, False, meta)
+    return BuildResult(out, False, meta, notes)

@@ -110,14 +110,23 @@ class ShardMeta:
             raise FormatVersionError(
                 f"{path}: no shard metadata; run `bimacs build-graphs`"
             ) from None
-        v = d.get("format_version")
+        except orjson.JSONDecodeError as e:
+            raise FormatVersionError(
+                f"{path}: not valid JSON ({e}); rebuild with `bimacs build-graphs --force`"
+            ) from None
+        v = d.get("format_version") if isinstance(d, dict) else None
         if v != SHARD_FORMAT_VERSION:
             raise FormatVersionError(
                 f"{path}: graph shard format version {v}, this toolkit "
                 f"reads {SHARD_FORMAT_VERSION}; rebuild with "
                 "`bimacs build-graphs`"
             )
-        return cls(**d)
+        try:
+            return cls(**d)
+        except TypeError as e:
+            raise FormatVersionError(
+                f"{path}: not shard metadata ({e}); rebuild with `bimacs build-graphs --force`"
+            ) from None
 
 
 def write_schema_files(folder: Path) -> list[Path]:

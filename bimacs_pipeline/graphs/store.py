@@ -3,6 +3,11 @@
 :class:`GraphStore` concatenates the takes along one global frame axis (``F`` frames in all)
 and pads nodes to the largest take (``N`` = max nodes); a window is then a set of indices into
 these arrays, so memory per training sample does not grow with H or P.
+
+A read verifies first: every file it reads must have the sha256 that the build recorded in
+``shards.json["report"]["sha256"]`` (folders built before checksums were recorded have none and
+are read as they are); a changed file is a :class:`BimacsError` naming it, never arrays built
+from changed bytes.
 """
 
 from __future__ import annotations
@@ -15,7 +20,9 @@ import h5py
 import numpy as np
 import pyarrow.parquet as pq
 
+from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.graphs.format import HDF5_FILE, PARQUET_DIR, ShardMeta
+from bimacs_pipeline.io import sha256_file
 
 
 @dataclass
@@ -155,9 +162,40 @@ def _read_parquet(folder: Path, meta: ShardMeta) -> list[dict[str, np.ndarray]]:
     return out
 
 
-def read_store(folder: str | Path, fmt: Literal["hdf5", "parquet"] = "hdf5") -> GraphStore:
-    """Load a shard folder (either format: same content) into a :class:`GraphStore`."""
+def shard_problems(folder: Path, meta: ShardMeta, prefix: str | None = None) -> list[str]:
+    """``file: problem`` for every recorded file (under ``prefix``, a name in the folder) that is
+    missing or whose sha256 differs from ``shards.json``'s."""
+    out = []
+    for rel, want in meta.report.get("sha256", {}).items():
+        if prefix is not None and not (rel == prefix or rel.startswith(prefix + "/")):
+            continue
+        path = folder / rel
+        if not path.is_file():
+            out.append(f"{path}: missing")
+        elif sha256_file(path) != want:
+            out.append(f"{path}: sha256 differs from the one recorded in shards.json")
+    return out
+
+
+def verify_shards(folder: Path, meta: ShardMeta, prefix: str | None = None) -> None:
+    """:func:`shard_problems` as one :class:`BimacsError` (the first problem, and how many)."""
+    problems = shard_problems(folder, meta, prefix)
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise BimacsError(
+            f"{problems[0]}{more}; the shards changed after they were built: rebuild with "
+            "`bimacs build-graphs --force`"
+        )
+
+
+def read_store(
+    folder: str | Path, fmt: Literal["hdf5", "parquet"] = "hdf5", verify: bool = True
+) -> GraphStore:
+    """Load a shard folder (either format: same content) into a :class:`GraphStore`; with
+    ``verify`` the files read are checked against their recorded sha256 first."""
     folder = Path(folder)
     meta = ShardMeta.read(folder)
+    if verify:
+        verify_shards(folder, meta, HDF5_FILE if fmt == "hdf5" else PARQUET_DIR)
     per_take = _read_hdf5(folder, meta) if fmt == "hdf5" else _read_parquet(folder, meta)
     return _assemble(meta, per_take)

@@ -1,7 +1,8 @@
 """Writing take graphs into a shard folder (Parquet and HDF5), atomically.
 
 Everything is written under temporary names and renamed into place when the whole build has
-succeeded; ``shards.json`` is written last.
+succeeded; ``shards.json`` is written last. The temporary folder carries the builder's process id
+(``.building-<pid>``), so that the next build removes what a killed one left.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import pyarrow.parquet as pq
 
 from bimacs_pipeline.graphs.format import HDF5_FILE, PARQUET_DIR, TABLES
 from bimacs_pipeline.graphs.take_graph import TakeGraph
+from bimacs_pipeline.io import remove_stale
 from bimacs_pipeline.vocab import TASK_ID
 
 HANDS_COL = ("left", "right")
@@ -75,6 +77,8 @@ class ShardWriter:
         self.out = out
         self.formats = formats
         self._tmp = out / f".building-{os.getpid()}"
+        # what killed builds left (their process is gone): .building-<pid>, .old-<pid>-*
+        self.removed = remove_stale([*out.glob(".building-*"), *out.glob(".old-*")])
         shutil.rmtree(self._tmp, ignore_errors=True)
         (self._tmp / PARQUET_DIR).mkdir(parents=True)
         self._pq: dict[str, pq.ParquetWriter] = {}

@@ -15,7 +15,7 @@ import orjson
 
 from bimacs_pipeline import __version__
 from bimacs_pipeline.errors import FormatVersionError
-from bimacs_pipeline.io import atomic_write_json
+from bimacs_pipeline.io import atomic_write_json, inside
 from bimacs_pipeline.schema import INGEST_FORMAT_VERSION
 from bimacs_pipeline.vocab import DEFAULT_VOCABULARY
 
@@ -74,7 +74,9 @@ class Manifest:
         return self.data["takes"]
 
     def take_path(self, take: dict, table: str) -> Path:
-        return self.root / take["path"] / take["files"][table]["path"]
+        """The table's file; a path in the manifest that leads outside the dataset folder is a
+        :class:`BimacsError`."""
+        return inside(self.root, *take["path"].split("/"), take["files"][table]["path"])
 
 
 def read_manifest(root: str | Path) -> Manifest:
