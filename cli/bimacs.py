@@ -4,18 +4,27 @@ Fixed choices are :class:`~enum.StrEnum` options (typer lists and checks them). 
 pipeline's own declarations (the source profiles, ``DuplicatePolicy``, ``SynthConfig.format``,
 ``GraphConfig.relations``) because importing those at start-up would cost a second on every
 command; a test keeps each equal to its declaration.
+
+Errors: every command runs under :func:`_command`, which turns a :class:`BimacsError` (bad
+input, a refused file, a failed check) into one line ``error: ...`` and exit 2, and any other
+exception into one line naming its type and exit 3; the global ``--debug`` option
+(``bimacs --debug ingest ...``) lets the traceback through instead.
 """
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
+import click
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
 from bimacs_pipeline.errors import BimacsError
 
@@ -25,6 +34,56 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 console = Console(stderr=True)
+_debug = {"on": False}
+
+
+@app.callback()
+def _options(
+    debug: Annotated[
+        bool, typer.Option("--debug", help="show the traceback of an error instead of one line")
+    ] = False,
+) -> None:
+    """KIT Bimanual Actions dataset pipeline."""
+    _debug["on"] = debug
+
+
+def _fail(message: str, code: int) -> None:
+    console.print(Text("error: ", style="red") + Text(message), soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def _command(name: str | None = None) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """``app.command`` with the error mapping of the module docstring."""
+
+    def register(fn: Callable[..., Any]) -> Callable[..., Any]:
+        @functools.wraps(fn)
+        def run(*args: Any, **kwargs: Any) -> Any:
+            try:
+                return fn(*args, **kwargs)
+            except (
+                click.ClickException,
+                click.exceptions.Exit,
+                click.Abort,
+                typer.Exit,
+                typer.Abort,
+            ):
+                raise
+            except BimacsError as e:
+                if _debug["on"]:
+                    raise
+                _fail(" ".join(str(e).split()), 2)
+            except Exception as e:
+                if _debug["on"]:
+                    raise
+                _fail(
+                    f"unexpected {type(e).__name__}: {' '.join(str(e).split())} "
+                    "(run `bimacs --debug ...` for the traceback)",
+                    3,
+                )
+
+        return app.command(name)(run)
+
+    return register
 
 
 Profile = StrEnum("Profile", ["auto", "kit", "zed", "optitrack"])
@@ -33,7 +92,7 @@ ReleaseFormat = StrEnum("ReleaseFormat", ["zip", "dir"])
 Relations = StrEnum("Relations", ["files", "recompute"])
 
 
-@app.command()
+@_command()
 def ingest(
     sources: Annotated[list[Path], typer.Argument(help="folders, release zips, .tar.xz archives")],
     out: Annotated[Path, typer.Option("--out", "-o", help="dataset folder to write")],
@@ -63,23 +122,21 @@ def ingest(
         def on_progress(kind: str, done: int, total: int) -> None:
             progress.update(task, total=total, completed=done)
 
-        try:
-            result = run(
-                sources,
-                out,
-                source=source.value,
-                name=name,
-                options=TakeOptions(
-                    duplicates=duplicates.value,  # type: ignore[arg-type]
-                    allow_missing_labels=allow_missing_labels,
-                ),
-                strict=strict,
-                jobs=jobs or None,
-                on_progress=on_progress,
-            )
-        except BimacsError as e:
-            console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-            raise typer.Exit(2) from None
+        result = run(
+            sources,
+            out,
+            source=source.value,
+            name=name,
+            options=TakeOptions(
+                duplicates=duplicates.value,  # type: ignore[arg-type]
+                allow_missing_labels=allow_missing_labels,
+            ),
+            strict=strict,
+            jobs=jobs or None,
+            on_progress=on_progress,
+        )
+    for w in result.warnings:
+        console.print(Text("warning: ", style="yellow") + Text(w), soft_wrap=True)
     table = Table(title=f"ingest -> {out}")
     table.add_column("take", no_wrap=True)
     for col in ("status", "frames", "instances", "fps"):
@@ -107,7 +164,7 @@ def ingest(
         raise typer.Exit(1)
 
 
-@app.command()
+@_command()
 def synth(
     out: Annotated[Path, typer.Argument(help="folder to write the release files into")],
     subjects: Annotated[int, typer.Option(help="subjects")] = 3,
@@ -143,7 +200,7 @@ def synth(
         console.print(str(p))
 
 
-@app.command("build-graphs")
+@_command("build-graphs")
 def build_graphs_cmd(
     dataset: Annotated[Path, typer.Argument(help="an ingested dataset folder")],
     out: Annotated[Path, typer.Option("--out", "-o", help="shard folder to write")],
@@ -169,7 +226,10 @@ def build_graphs_cmd(
 
     d = {}  # partial: from_dict keeps the defaults (a window's stride left out follows its S)
     if config is not None:
-        d.update(orjson.loads(config.read_bytes()))
+        try:
+            d.update(orjson.loads(config.read_bytes()))
+        except (OSError, orjson.JSONDecodeError, TypeError, ValueError) as e:
+            raise typer.BadParameter(f"--config {config}: {e}") from None
     for key, val in (("H", H), ("S", S), ("P", P), ("n_past", n_past)):
         if val is not None:
             d["window"] = {**d.get("window", {}), key: val}
@@ -195,19 +255,17 @@ def build_graphs_cmd(
         def on_progress(done: int, total: int, take_id: str) -> None:
             prog.update(task, total=total, completed=done, description=take_id)
 
-        try:
-            res = build_graphs(
-                dataset,
-                out,
-                cfg,
-                formats=tuple(formats.split(",")),
-                force=force,
-                on_progress=on_progress,
-            )
-        except BimacsError as e:
-            console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-            raise typer.Exit(2) from None
+        res = build_graphs(
+            dataset,
+            out,
+            cfg,
+            formats=tuple(formats.split(",")),
+            force=force,
+            on_progress=on_progress,
+        )
     rep = res.meta.report
+    for note in res.notes:
+        console.print(note, soft_wrap=True)
     if res.skipped:
         console.print(f"up to date: {out} (use --force to rebuild)")
     table = Table(title=f"build-graphs -> {out}")
@@ -245,7 +303,7 @@ def _print_rows(title: str, head: list[str], rows: list[list[str]]) -> None:
     Console(width=max(Console().width, 140)).print(table)
 
 
-@app.command()
+@_command()
 def stats(
     folder: Annotated[Path, typer.Argument(help="an ingested dataset or a shard folder")],
     out: Annotated[
@@ -256,11 +314,7 @@ def stats(
     from bimacs_pipeline.inspect.stats import TABLES, compute_stats
     from bimacs_pipeline.inspect.stats_report import write_stats
 
-    try:
-        result = compute_stats(folder)
-    except BimacsError as e:
-        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-        raise typer.Exit(2) from None
+    result = compute_stats(folder)
     for title, rows_of in TABLES.items():
         _print_rows(f"{title}: {folder}", *rows_of(result))
     if out is not None:
@@ -268,7 +322,7 @@ def stats(
             console.print(str(p))
 
 
-@app.command()
+@_command()
 def validate(
     folder: Annotated[Path, typer.Argument(help="an ingested dataset or a shard folder")],
 ) -> None:
@@ -287,7 +341,7 @@ def validate(
         raise typer.Exit(1)
 
 
-@app.command()
+@_command()
 def show(
     folder: Annotated[Path, typer.Argument(help="an ingested dataset or a shard folder")],
     take: Annotated[str, typer.Argument(help="take id, or its unique end (subject/task/take)")],
@@ -300,15 +354,11 @@ def show(
     """Top and side views, the relation graph and both hands' timelines at one frame, as PNG."""
     from bimacs_pipeline.inspect.show import show_take
 
-    try:
-        path, view, f = show_take(folder, take, out, frame=frame, frames=frames)
-    except BimacsError as e:
-        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-        raise typer.Exit(2) from None
+    path, view, f = show_take(folder, take, out, frame=frame, frames=frames)
     console.print(f"{path}: {view.take_id}, frame {f} of {view.n_frames}")
 
 
-@app.command("export-lerobot")
+@_command("export-lerobot")
 def export_lerobot_cmd(
     dataset: Annotated[Path, typer.Argument(help="an ingested dataset folder")],
     out: Annotated[Path, typer.Option("--out", "-o", help="folder to write the export into")],
@@ -319,11 +369,7 @@ def export_lerobot_cmd(
     """Write the dataset in the LeRobot v3.0 layout: one episode per take."""
     from bimacs_pipeline.export.lerobot import export_lerobot
 
-    try:
-        res = export_lerobot(dataset, out, fps=fps)
-    except BimacsError as e:
-        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-        raise typer.Exit(2) from None
+    res = export_lerobot(dataset, out, fps=fps)
     feats = res.info["features"]
     _print_rows(
         f"export-lerobot -> {out} (LeRobot {res.info['codebase_version']})",
@@ -338,7 +384,7 @@ def export_lerobot_cmd(
     )
 
 
-@app.command()
+@_command()
 def schemas(
     folder: Annotated[Path, typer.Argument(help="folder to write into")] = Path("schemas"),
 ) -> None:
