@@ -52,8 +52,11 @@ class NumberRule:
     nan_ok: bool = False
     inf_ok: bool = False
 
+    #: how the rule reads in an error (default: ``name in [lo, hi]``)
+    text: str = ""
+
     def describe(self) -> str:
-        return f"{self.name} in [{self.lo:g}, {self.hi:g}]"
+        return self.text or f"{self.name} in [{self.lo:g}, {self.hi:g}]"
 
     def bad(self, values: np.ndarray) -> np.ndarray:
         """Boolean mask of the values that break the rule (vectorised)."""
@@ -65,16 +68,16 @@ class NumberRule:
             ok |= np.isinf(v)
         return ~ok
 
-    def check_scalar(self, value: object, where: str) -> float:
-        """One value from a file: its type, then its range; returns it as a float."""
+    def check_scalar(self, value: object, where: str, field: str | None = None) -> float:
+        """One value from a file: its type, then its range; returns it as a float. ``field``
+        names it in the error (default: the rule's name)."""
+        what = f"{field or self.name} = {value!r}"
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise IngestError(where, f"{self.name} = {value!r} is not a number")
+            raise IngestError(where, f"{what} is not a number")
         if self.integer and not isinstance(value, int):
-            raise IngestError(where, f"{self.name} = {value!r} is not an integer")
-        if self.integer and abs(value) > 2**53:
-            raise IngestError(where, f"{self.name} = {value!r} breaks {self.describe()}")
-        if self.bad(np.array([float(value)]))[0]:
-            raise IngestError(where, f"{self.name} = {value!r} breaks {self.describe()}")
+            raise IngestError(where, f"{what} is not an integer")
+        if (self.integer and abs(value) > 2**53) or self.bad(np.array([float(value)]))[0]:
+            raise IngestError(where, f"{what} breaks {self.describe()}")
         return float(value)
 
 
@@ -112,7 +115,7 @@ def box_rule(scale_to_m: float) -> NumberRule:
     """Box coordinates in the file's unit: finite within :data:`BOX_MAX_ABS_M` metres, or NaN/inf
     (a missing box)."""
     lim = BOX_MAX_ABS_M / scale_to_m
-    return NumberRule("coordinate", -lim, lim, nan_ok=True, inf_ok=True)
+    return NumberRule("coordinate", -lim, lim, nan_ok=True, inf_ok=True, text=f"|v| <= {lim:g}")
 
 
 def name_problem(name: str, what: str) -> str | None:

@@ -29,7 +29,7 @@ def inside(root: str | Path, *parts: str) -> Path:
     root = Path(root)
     for part in parts:
         if not part or "\0" in part or Path(part).is_absolute() or part in (".", ".."):
-            raise BimacsError(f"{root}: refusing to write to the name {part!r}")
+            raise BimacsError(f"{root}: the name {part!r} would lie outside the folder")
     path = root.joinpath(*parts)
     base = root.resolve()
     if not path.resolve().is_relative_to(base):

@@ -106,16 +106,22 @@ def _validate_entry(o: object, i: int, where: str, box: NumberRule) -> None:
         if not isinstance(b, dict) or any(k not in b for k in _BOX_KEYS):
             raise IngestError(where, f"entry {i}: {key} lacks one of {', '.join(_BOX_KEYS)}")
         for k in _BOX_KEYS:
-            box.check_scalar(b[k], f"{where}: entry {i}: {key}.{k}")
+            box.check_scalar(b[k], where, f"entry {i}: {key}.{k}")
+        if all(math.isfinite(b[k]) for k in _BOX_KEYS):
+            for lo, hi in zip(_BOX_KEYS[0::2], _BOX_KEYS[1::2]):
+                if b[lo] > b[hi]:
+                    raise IngestError(
+                        where, f"entry {i}: {key}.{lo} = {b[lo]!r} breaks min <= max ({lo} <= {hi})"
+                    )
     for key, rule in (("certainty", rules.CERTAINTY), ("class_index", rules.CLASS_INDEX)):
         if o.get(key) is not None:
-            rule.check_scalar(o[key], f"{where}: entry {i}")
+            rule.check_scalar(o[key], where, f"entry {i}: {key}")
     colour = o.get("colour")
     if colour is not None:
         if not isinstance(colour, list) or len(colour) != 3:
             raise IngestError(where, f"entry {i}: colour must be a list of 3 integers")
         for c in colour:
-            rules.COLOUR.check_scalar(c, f"{where}: entry {i}")
+            rules.COLOUR.check_scalar(c, where, f"entry {i}: colour")
 
 
 def _validate_objects(doc: object, where: str, box: NumberRule) -> None:
@@ -191,8 +197,8 @@ def _check_values(cols: tuple, frame: np.ndarray, pos: np.ndarray, where: Callab
     boxes = [f"bounding_box.{k}" for k in _BOX_KEYS]
     # (field names per column, values (E, k), mask of breaks (E, k), the rule)
     checks = [
-        (boxes, bbox, box.bad(bbox), f"|v| <= {box.hi:g}"),
-        (["past_" + n for n in boxes], past, box.bad(past), f"|v| <= {box.hi:g}"),
+        (boxes, bbox, box.bad(bbox), box.describe()),
+        (["past_" + n for n in boxes], past, box.bad(past), box.describe()),
         (["certainty"], certainty[:, None], rules.CERTAINTY.bad(certainty)[:, None],
          rules.CERTAINTY.describe()),
         (["class_index"], class_index[:, None], rules.CLASS_INDEX.bad(class_index)[:, None],
@@ -203,6 +209,7 @@ def _check_values(cols: tuple, frame: np.ndarray, pos: np.ndarray, where: Callab
     for names, b in ((boxes, bbox), (["past_" + n for n in boxes], past)):
         inverted = np.isfinite(b).all(axis=1, keepdims=True) & (b[:, 0::2] > b[:, 1::2])
         checks.append((names[0::2], b[:, 0::2], inverted, "min <= max (x0 <= x1, ...)"))
+    # (the messages match those of _validate_entry: one wording per rule)
     for names, values, bad, rule in checks:
         rows = np.flatnonzero(bad.any(axis=1))
         if len(rows):
@@ -210,7 +217,7 @@ def _check_values(cols: tuple, frame: np.ndarray, pos: np.ndarray, where: Callab
             c = int(np.argmax(bad[e]))
             raise IngestError(
                 where(int(frame[e])),
-                f"entry {int(pos[e])}: {names[c]} = {values[e, c]!r} breaks {rule}",
+                f"entry {int(pos[e])}: {names[c]} = {values[e, c].item()!r} breaks {rule}",
             )
 
 
