@@ -32,7 +32,7 @@ from bimacs_pipeline.graphs.take_graph import take_graph
 from bimacs_pipeline.graphs.writer import ShardWriter
 from bimacs_pipeline.ingest.manifest import Manifest, read_manifest
 from bimacs_pipeline.ingest.takearrays import TakeArrays, load_take
-from bimacs_pipeline.io import sha256_file
+from bimacs_pipeline.io import remove_stale, sha256_file
 from bimacs_pipeline.preprocess import Moments, Standardiser, augment, preprocess
 from bimacs_pipeline.targets import apply_inferred_targets
 from bimacs_pipeline.vocab import DEFAULT_VOCABULARY, TASK_ID
@@ -125,21 +125,22 @@ def build_graphs(
         raise BimacsError(f"{dataset}: the manifest lists no takes")
     verify_inputs(manifest)
     fp = _fingerprint(manifest.data, cfg)
-    notes: list[str] = []
+    # what killed builds left (their process is gone): .building-<pid>, .old-<pid>-*
+    stale = remove_stale([*out.glob(".building-*"), *out.glob(".old-*")]) if out.is_dir() else []
+    notes = [f"removed {p.name}, left by a killed build" for p in stale]
     if not force and (out / META_FILE).exists():
         try:
             old = ShardMeta.read(out)
             if old.source.get("fingerprint") == fp and set(formats) <= set(old.formats):
                 changed = shard_problems(out, old)
                 if not changed:
-                    return BuildResult(out, True, old)
+                    return BuildResult(out, True, old, notes)
                 notes.append(f"rebuilt: {changed[0]}")
         except BimacsError:
             pass  # unreadable or another version: rebuild
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     writer = ShardWriter(out, formats)
-    notes += [f"removed {p.name}, left by a killed build" for p in writer.removed]
     summaries: list[dict] = []
     moments_by_take: dict[str, Moments] = {}
     report_takes = []

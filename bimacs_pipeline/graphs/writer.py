@@ -2,7 +2,7 @@
 
 Everything is written under temporary names and renamed into place when the whole build has
 succeeded; ``shards.json`` is written last. The temporary folder carries the builder's process id
-(``.building-<pid>``), so that the next build removes what a killed one left.
+(``.building-<pid>``), so that the next build removes what a killed one left (``build.py``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import pyarrow.parquet as pq
 
 from bimacs_pipeline.graphs.format import HDF5_FILE, PARQUET_DIR, TABLES
 from bimacs_pipeline.graphs.take_graph import TakeGraph
-from bimacs_pipeline.io import remove_stale
 from bimacs_pipeline.vocab import TASK_ID
 
 HANDS_COL = ("left", "right")
@@ -77,8 +76,6 @@ class ShardWriter:
         self.out = out
         self.formats = formats
         self._tmp = out / f".building-{os.getpid()}"
-        # what killed builds left (their process is gone): .building-<pid>, .old-<pid>-*
-        self.removed = remove_stale([*out.glob(".building-*"), *out.glob(".old-*")])
         shutil.rmtree(self._tmp, ignore_errors=True)
         (self._tmp / PARQUET_DIR).mkdir(parents=True)
         self._pq: dict[str, pq.ParquetWriter] = {}
