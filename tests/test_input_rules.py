@@ -146,7 +146,7 @@ def test_a_broken_rule_fails_its_take_alone_naming_file_field_rule(tmp_path, cas
     assert res["take_1"].status == "failed"
     err = res["take_1"].error
     assert RULES[case][1] in err, err
-    assert "unexpected" not in err, err  # an IngestError, not a caught traceback
+    assert "Traceback" not in err, err  # an IngestError, not a caught bug
     assert "take_1" in err  # the file (or take) is named
     m = read_manifest(out)  # the manifest is always written, with the good take
     assert [t["take"] for t in m.takes] == ["take_0"]

@@ -32,7 +32,12 @@ CANONICAL_FRAME = {
 def _take_records(out: Path) -> list[dict]:
     recs = []
     for p in sorted((out / "takes").glob("*/*/*/*/take.json")):
-        rec = orjson.loads(p.read_bytes())
+        try:
+            rec = orjson.loads(p.read_bytes())
+        except (OSError, orjson.JSONDecodeError):
+            continue  # not written by ingest (which writes it atomically): never listed
+        if not isinstance(rec, dict) or "take_id" not in rec or "n_frames" not in rec:
+            continue
         rec["path"] = p.parent.relative_to(out).as_posix()
         recs.append(rec)
     return recs

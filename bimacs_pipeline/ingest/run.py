@@ -343,12 +343,15 @@ def ingest(
             if on_progress:
                 on_progress("take", len(results), total)
     ordered = [results[k] for k in layout.takes if k in results]
+    cam_norm = []
+    for si, n in layout.cam_norm:  # a bad cam_norm file is reported; the manifest is written
+        try:
+            cam_norm.append(
+                (sources[si].describe(n), loads(sources[si].read(n), sources[si].describe(n)))
+            )
+        except IngestError as e:
+            warnings.append(f"{e}; left out of the manifest's cam_norm")
     write_manifest(
-        out,
-        {r.take_id: r.error for r in ordered if r.status == "failed"},
-        cam_norm=[
-            (sources[si].describe(n), loads(sources[si].read(n), sources[si].describe(n)))
-            for si, n in layout.cam_norm
-        ],
+        out, {r.take_id: r.error for r in ordered if r.status == "failed"}, cam_norm=cam_norm
     )
     return IngestResult(out, ordered, layout.ignored, warnings)
