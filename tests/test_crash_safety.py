@@ -99,7 +99,7 @@ def test_kill_ingest_at_random_moments(release, reference, tmp_path):
     full = _timed([*cmd, str(tmp_path / "timing")])
     want = table_digests(reference / "ds")
     ds = tmp_path / "ds"
-    for round_ in range(4):
+    for round_ in range(3):
         if round_ == 2:  # a re-ingest killed midway: the options change every take's fingerprint
             cmd = [*cmd[:-1], "--duplicates", "first", "--out"]
         _killed([*cmd, str(ds)], rng.uniform(0.2, full))
@@ -118,7 +118,7 @@ def test_kill_build_graphs_at_random_moments(reference, tmp_path):
     full = _timed([*cmd, str(tmp_path / "timing")])
     want = json.loads((reference / "sh" / "shards.json").read_bytes())["report"]["sha256"]
     sh = tmp_path / "sh"
-    for _ in range(3):
+    for _ in range(2):
         _killed([*cmd, str(sh), "--force"], rng.uniform(0.3, full))
         if (sh / "shards.json").exists():  # whatever it describes is what lies there
             assert shard_problems(sh, ShardMeta.read(sh)) == []

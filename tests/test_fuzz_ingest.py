@@ -185,6 +185,7 @@ def test_mutated_frames_ingest_or_fail_clearly(base, mutation):
         _check_run(box, src, box / "out", profile)
 
 
+@pytest.mark.filterwarnings("ignore:Duplicate name:UserWarning")  # two hostile names may agree
 @FUZZ
 @given(task=NAMES, take=NAMES, frame=NAMES, where=st.sampled_from(["task", "take", "frame"]))
 @example(task="..", take="take_0", frame="frame_0.json", where="task")
