@@ -1,7 +1,8 @@
 """Writing take graphs into a shard folder (Parquet and HDF5), atomically.
 
 Everything is written under temporary names and renamed into place when the whole build has
-succeeded; ``shards.json`` is written last.
+succeeded; ``shards.json`` is written last. The temporary folder carries the builder's process id
+(``.building-<pid>``), so that the next build removes what a killed one left (``build.py``).
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ import orjson
 
 from bimacs_pipeline import __version__
 from bimacs_pipeline.errors import FormatVersionError
-from bimacs_pipeline.io import atomic_write_json
+from bimacs_pipeline.io import atomic_write_json, inside
 from bimacs_pipeline.schema import INGEST_FORMAT_VERSION
 from bimacs_pipeline.vocab import DEFAULT_VOCABULARY
 
@@ -32,7 +32,12 @@ CANONICAL_FRAME = {
 def _take_records(out: Path) -> list[dict]:
     recs = []
     for p in sorted((out / "takes").glob("*/*/*/*/take.json")):
-        rec = orjson.loads(p.read_bytes())
+        try:
+            rec = orjson.loads(p.read_bytes())
+        except (OSError, orjson.JSONDecodeError):
+            continue  # not written by ingest (which writes it atomically): never listed
+        if not isinstance(rec, dict) or "take_id" not in rec or "n_frames" not in rec:
+            continue
         rec["path"] = p.parent.relative_to(out).as_posix()
         recs.append(rec)
     return recs
@@ -74,7 +79,9 @@ class Manifest:
         return self.data["takes"]
 
     def take_path(self, take: dict, table: str) -> Path:
-        return self.root / take["path"] / take["files"][table]["path"]
+        """The table's file; a path in the manifest that leads outside the dataset folder is a
+        :class:`BimacsError`."""
+        return inside(self.root, *take["path"].split("/"), take["files"][table]["path"])
 
 
 def read_manifest(root: str | Path) -> Manifest:
