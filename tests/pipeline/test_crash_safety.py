@@ -19,10 +19,9 @@ from bimacs_pipeline.graphs.format import ShardMeta
 from bimacs_pipeline.graphs.store import shard_problems
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.run import ingest
-
-from ._kill import BIMACS, dead_pid, small_release, table_digests
-from ._mini import write_take
-from .test_ingest_errors import BAD_CASES
+from tests._kill import BIMACS, dead_pid, small_release, table_digests
+from tests._mini import write_take
+from tests.pipeline.test_ingest_errors import BAD_CASES
 
 
 @pytest.fixture(scope="module")

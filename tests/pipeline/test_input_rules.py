@@ -13,8 +13,7 @@ from bimacs_pipeline import input_rules
 from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.run import ingest
-
-from ._mini import obj, scene, write_take
+from tests._mini import obj, scene, write_take
 
 TAKE = "bimacs_derived_data/subject_1/task_1_k_cooking"
 

@@ -8,8 +8,7 @@ from typer.testing import CliRunner
 
 from bimacs_pipeline.errors import BimacsError
 from bimacs_taskgraph_cli.bimacs import app
-
-from ._mini import write_take
+from tests._mini import write_take
 
 
 @pytest.mark.parametrize(

@@ -23,8 +23,7 @@ from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.inspect.validate import validate
 from bimacs_pipeline.synth import SynthConfig, generate
-
-from .conftest import ZED_TAR
+from tests.conftest import ZED_TAR
 
 FUZZ = settings(
     max_examples=40,

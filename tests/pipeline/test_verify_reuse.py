@@ -12,8 +12,7 @@ from bimacs_pipeline.graphs.store import read_store
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.run import ingest
 from bimacs_taskgraph_cli.bimacs import app
-
-from ._kill import flip_byte, small_release, table_digests
+from tests._kill import flip_byte, small_release, table_digests
 
 
 @pytest.fixture(scope="module")
