@@ -4,22 +4,26 @@ A :class:`Bundle` is what training writes (every epoch's ``last/``, the selected
 what ``taskgraph export`` copies for deployment and what the planner and finetuning load. On
 disk it is a folder:
 
-* ``config.json``: format version, model name, model config (its ``window`` is the shards'
+* ``config.json``: format version (3), model name, model config (its ``window`` is the shards'
   :class:`~bimacs_pipeline.graphs.config.WindowSpec`), vocabulary, standardiser (the fold's
   statistics), graph config (how the training shards were built: relation settings,
   preprocessing; its window is the model's), code version (package metadata), test metrics
   where known, provenance (training config, epoch, history, training and validation take ids,
-  what it was exported from);
+  what it was exported from), the sha256 of the weight files (``sha256``);
 * ``model.safetensors``: the weights;
 * ``README.md``: a generated model card (written, never read);
 * ``optimizer.safetensors``, training checkpoints only (``save_pretrained(path, optimizer)``):
   the optimizer's tensors, its parameter groups as JSON in the file's metadata. A training
   checkpoint is a bundle plus this file; export drops it.
 
-Loading reads JSON and safetensors only (nothing is unpickled, no code runs) and refuses, with
-the file and the problem named: a foreign format version, an unknown model or config key, a
-vocabulary or window other than the caller expects (the data being evaluated), a graph config
-whose window is not the model's, and weights that do not fit the model the config builds.
+Loading reads JSON and safetensors only (nothing is unpickled, no code runs) and refuses with
+a :class:`BundleError` naming the file and the problem, before anything is allocated: a foreign
+format version, any value of ``config.json`` outside its declared type and bounds
+(:mod:`taskgraph_models.bundle_schema`), a vocabulary or window other than the caller expects
+(the data being evaluated), a graph config whose window is not the model's, a model above
+``MAX_PARAMETERS``; then a weight file whose checksum differs (truncated, bit-flipped: "re-export
+the bundle"), weights that do not fit the model the config builds, and weights holding NaN or
+infinity. Saving refuses non-finite weights (naming the tensor) and writes nothing.
 """
 
 from __future__ import annotations
@@ -34,28 +38,32 @@ from typing import Any
 
 import orjson
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
-from bimacs_pipeline.config_io import from_dict, to_dict
-from bimacs_pipeline.errors import BimacsError
+from bimacs_pipeline.config_io import to_dict
 from bimacs_pipeline.graphs.config import GraphConfig, WindowSpec
+from bimacs_pipeline.io import sha256_file
 from bimacs_pipeline.preprocess.standardise import Standardiser
 from bimacs_pipeline.vocab import Vocabulary
 from taskgraph_models import __version__
+from taskgraph_models.bundle_schema import (
+    BUNDLE_FORMAT_VERSION,
+    CARD,
+    CONFIG,
+    MAX_PARAMETERS,
+    OPTIMIZER,
+    WEIGHTS,
+    BundleError,
+    read_raw,
+    validate_config,
+)
 from taskgraph_models.models.base import TaskGraphModel
 from taskgraph_models.models.configuration import ModelConfig, VocabSizes
-from taskgraph_models.models.registry import build_model, count_parameters, get_spec, make_config
+from taskgraph_models.models.registry import build_model, count_parameters, make_config
 
-#: 2: one ``config.json`` (format 1 was ``checkpoint.json`` with a separate window entry)
-BUNDLE_FORMAT_VERSION = 2
-CONFIG, WEIGHTS, OPTIMIZER, CARD = (
-    "config.json", "model.safetensors", "optimizer.safetensors", "README.md"
-)  # fmt: skip
+__all__ = ["BUNDLE_FORMAT_VERSION", "CONFIG", "OPTIMIZER", "WEIGHTS", "Bundle", "BundleError"]
 
-
-class BundleError(BimacsError):
-    """A bundle that cannot be used as asked (version, vocabulary, window or shape mismatch)."""
 
 
 @functools.cache
@@ -68,18 +76,56 @@ def code_version() -> str:
 
 
 def read_config(path: Path) -> dict[str, Any]:
-    """``config.json`` of the bundle at ``path``, its format version checked."""
-    p = Path(path) / CONFIG
+    """``config.json`` of the bundle at ``path``, parsed, its format version checked (a cheap
+    look: :meth:`Bundle.from_pretrained` validates every value)."""
+    return read_raw(path)[1]
+
+
+def _sha256(file: Path) -> str:
     try:
-        d = orjson.loads(p.read_bytes())
-    except FileNotFoundError:
-        raise BundleError(f"{p}: no bundle here") from None
-    if d.get("format_version") != BUNDLE_FORMAT_VERSION:
-        raise BundleError(
-            f"{p}: bundle format version {d.get('format_version')}, "
-            f"this toolkit reads {BUNDLE_FORMAT_VERSION}"
-        )
-    return d
+        return sha256_file(file)
+    except OSError as e:
+        raise BundleError(f"{file}: cannot be read: {e.strerror or e}") from None
+
+
+def verify_checksums(path: Path, sha256: dict[str, str]) -> None:
+    """Each weight file of the bundle at ``path`` against the checksum its ``config.json``
+    records; a weight file present but not recorded (or recorded but absent) is refused too."""
+    path = Path(path)
+    for name in (WEIGHTS, OPTIMIZER):
+        file, want = path / name, sha256.get(name)
+        if want is None:
+            if file.exists():
+                raise BundleError(f"{file}: not listed in {CONFIG}'s sha256; the bundle is "
+                                  "incomplete or was altered: re-export it")  # fmt: skip
+            if name == WEIGHTS:
+                raise BundleError(f"{path / CONFIG}: sha256 has no entry for {WEIGHTS}")
+            continue
+        if not file.exists():
+            raise BundleError(f"{file}: missing (its checksum is in {CONFIG})")
+        if _sha256(file) != want:
+            raise BundleError(f"{file}: checksum mismatch, the file is corrupt or truncated; "
+                              "re-export the bundle (or retrain the checkpoint)")  # fmt: skip
+
+
+def non_finite(state: dict[str, torch.Tensor]) -> list[str]:
+    """Names of the floating-point tensors of ``state`` that hold NaN or infinity."""
+    return [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+
+
+def _mismatch(config: ModelConfig, vocabulary: Vocabulary, graph_config: GraphConfig,
+              expect_vocabulary: Vocabulary | None = None,
+              expect_window: WindowSpec | None = None) -> list[str]:  # fmt: skip
+    out = []
+    if VocabSizes.from_vocabulary(vocabulary) != config.vocab:
+        out.append(f"model sized for {config.vocab}, vocabulary has {vocabulary}")
+    if graph_config.window != config.window:
+        out.append(f"graph config window {graph_config.window} but model {config.window}")
+    if expect_vocabulary is not None and (diff := vocabulary.mismatch(expect_vocabulary)):
+        out.append(f"vocabulary differs from the data's: {'; '.join(diff)}")
+    if expect_window is not None and expect_window != config.window:
+        out.append(f"window {config.window} but the data has {expect_window}")
+    return out
 
 
 @dataclass
@@ -112,33 +158,32 @@ class Bundle:
                  window: WindowSpec | None = None) -> list[str]:  # fmt: skip
         """What does not fit: its own parts to each other, and to the data's ``vocabulary`` and
         ``window`` where given (empty when everything fits)."""
-        out = []
-        if VocabSizes.from_vocabulary(self.vocabulary) != self.config.vocab:
-            out.append(f"model sized for {self.config.vocab}, vocabulary has {self.vocabulary}")
-        if self.graph_config.window != self.window:
-            out.append(f"graph config window {self.graph_config.window} but model {self.window}")
-        if vocabulary is not None and (diff := self.vocabulary.mismatch(vocabulary)):
-            out.append(f"vocabulary differs from the data's: {'; '.join(diff)}")
-        if window is not None and window != self.window:
-            out.append(f"window {self.window} but the data has {window}")
-        return out
+        return _mismatch(self.config, self.vocabulary, self.graph_config, vocabulary, window)
 
     # ------------------------------------------------------------------ save
     def save_pretrained(self, path: Path, optimizer: torch.optim.Optimizer | None = None) -> Path:
         """Write the folder atomically (a temporary folder, then a rename); with ``optimizer``
-        a training checkpoint."""
+        a training checkpoint. ``config.json`` records the weight files' sha256. Weights (or
+        optimizer state) holding NaN or infinity are refused, and nothing is written."""
         path = Path(path)
+        state = {k: v.detach().contiguous() for k, v in self.model.state_dict().items()}
+        opt_state = optimizer.state_dict() if optimizer is not None else None
+        opt_tensors = _optimizer_tensors(opt_state) if opt_state is not None else {}
+        if bad := non_finite(state) + [f"optimizer {k}" for k in non_finite(opt_tensors)]:
+            raise BundleError(f"{path}: not written: non-finite values (NaN or inf) in tensor "
+                              f"{', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}")  # fmt: skip
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
-        state = {k: v.detach().contiguous() for k, v in self.model.state_dict().items()}
         save_file(state, tmp / WEIGHTS)
-        (tmp / CONFIG).write_bytes(
-            orjson.dumps(self.to_dict(), option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY)
-        )
+        sha256 = {WEIGHTS: sha256_file(tmp / WEIGHTS)}
+        if opt_state is not None:
+            groups = orjson.dumps(opt_state["param_groups"]).decode()
+            save_file(opt_tensors, tmp / OPTIMIZER, metadata={"param_groups": groups})
+            sha256[OPTIMIZER] = sha256_file(tmp / OPTIMIZER)
+        opts = orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY
+        (tmp / CONFIG).write_bytes(orjson.dumps(self.to_dict() | {"sha256": sha256}, option=opts))
         (tmp / CARD).write_text(model_card(self))
-        if optimizer is not None:
-            _save_optimizer(optimizer.state_dict(), tmp / OPTIMIZER)
         old = path.with_name(f".{path.name}.old-{os.getpid()}")
         if path.exists():
             os.replace(path, old)
@@ -158,28 +203,31 @@ class Bundle:
     @classmethod
     def from_pretrained(cls, path: Path, expect_vocabulary: Vocabulary | None = None,
                         expect_window: WindowSpec | None = None) -> Bundle:  # fmt: skip
-        """Rebuild the model from ``config.json``, load the weights (eval mode), check it all."""
+        """Validate ``config.json`` (every value, ``bundle_schema``), check its parts against
+        each other and the data, bound the model's size, verify the weight files' checksums,
+        then build the model and load the weights (eval mode). Anything wrong is a
+        :class:`BundleError` naming the file and the problem."""
         path = Path(path)
-        d = read_config(path)
-        try:
-            spec = get_spec(d["model"])
-            model = build_model(d["model"], config=from_dict(spec.config_class, d["model_config"]))
-            parts = {
-                "vocabulary": Vocabulary.from_dict(d["vocabulary"]),
-                "standardiser": Standardiser.from_dict(d["standardiser"]),
-                "graph_config": GraphConfig.from_dict(d["graph_config"]),
-            }
-        except (KeyError, TypeError, ValueError) as e:
-            raise BundleError(f"{path / CONFIG}: cannot be read: {e}") from None
-        try:
-            bundle = cls(d["model"], model, **parts, metrics=d.get("metrics", {}),
-                         provenance=d.get("provenance", {}),
-                         code_version=d.get("code_version", "unknown"))  # fmt: skip
-        except ValueError as e:
-            raise BundleError(f"{path / CONFIG}: {e}") from None
-        if problems := bundle.mismatch(expect_vocabulary, expect_window):
-            raise BundleError(f"{path / CONFIG}: {'; '.join(problems)}")
-        state, own = load_file(path / WEIGHTS), model.state_dict()
+        cfg = path / CONFIG
+        f = validate_config(path)
+        config = f.model_config_
+        parts = {"vocabulary": f.vocabulary, "graph_config": f.graph_config,
+                 "standardiser": Standardiser.from_dict(f.standardiser.model_dump())}  # fmt: skip
+        if problems := _mismatch(config, f.vocabulary, f.graph_config, expect_vocabulary,
+                                 expect_window):  # fmt: skip
+            raise BundleError(f"{cfg}: {'; '.join(problems)}")
+        try:  # nothing is allocated on the meta device: the size is checked first
+            with torch.device("meta"):
+                n = count_parameters(build_model(f.model, config=config))["total"]
+        except (ValueError, TypeError) as e:
+            raise BundleError(f"{cfg}: model_config builds no {f.model} model: {e}") from None
+        if n > MAX_PARAMETERS:
+            raise BundleError(f"{cfg}: model_config describes {n:,} parameters, more than "
+                              f"{MAX_PARAMETERS:,}")  # fmt: skip
+        if f.format_version >= 3:
+            verify_checksums(path, f.sha256)
+        model = build_model(f.model, config=config)
+        state, own = _load_tensors(path / WEIGHTS), model.state_dict()
         missing, extra = sorted(set(own) - set(state)), sorted(set(state) - set(own))
         bad = [f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
                for k in set(own) & set(state) if state[k].shape != own[k].shape]  # fmt: skip
@@ -188,30 +236,48 @@ class Bundle:
                 f"{path / WEIGHTS}: weights do not fit the model built from {CONFIG} "
                 f"(missing {missing[:3]}, unexpected {extra[:3]}, shapes {bad[:3]})"
             )
+        if nan := non_finite(state):
+            raise BundleError(f"{path / WEIGHTS}: non-finite values (NaN or inf) in tensor "
+                              f"{', '.join(nan[:3])}")  # fmt: skip
         model.load_state_dict(state)
         model.eval()
-        return bundle
+        return cls(f.model, model, **parts, metrics=f.metrics, provenance=f.provenance,
+                   code_version=f.code_version)  # fmt: skip
 
 
-def _save_optimizer(state: dict[str, Any], file: Path) -> None:
-    """The tensors as ``<param index>.<name>``, the parameter groups as JSON metadata."""
-    tensors = {f"{i}.{k}": v.detach().contiguous()
-               for i, s in state["state"].items() for k, v in s.items()}  # fmt: skip
-    groups = orjson.dumps(state["param_groups"]).decode()
-    save_file(tensors, file, metadata={"param_groups": groups})
+def _load_tensors(file: Path) -> dict[str, torch.Tensor]:
+    """A safetensors file, any failure to read it a :class:`BundleError` naming it."""
+    try:
+        return load_file(file)
+    except FileNotFoundError:
+        raise BundleError(f"{file}: missing") from None
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise BundleError(f"{file}: not a readable safetensors file (corrupt or truncated; "
+                          f"re-export): {e}") from None  # fmt: skip
+
+
+def _optimizer_tensors(state: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The optimizer's tensors as ``<param index>.<name>`` (its groups go to the metadata)."""
+    return {f"{i}.{k}": v.detach().contiguous()
+            for i, s in state["state"].items() for k, v in s.items()}  # fmt: skip
 
 
 def load_optimizer_state(path: Path) -> dict[str, Any] | None:
-    """The optimizer state dict of a training checkpoint, or None for a plain bundle."""
+    """The optimizer state dict of a training checkpoint, or None for a plain bundle (its
+    checksum is verified by :meth:`Bundle.from_pretrained`, which a resume calls first)."""
     file = Path(path) / OPTIMIZER
     if not file.exists():
         return None
     state: dict[int, dict[str, torch.Tensor]] = {}
-    with safe_open(file, "pt") as f:
-        for key in f.keys():  # noqa: SIM118 (safe_open is not a mapping)
-            i, name = key.split(".", 1)
-            state.setdefault(int(i), {})[name] = f.get_tensor(key)
-        groups = orjson.loads(f.metadata()["param_groups"])
+    try:
+        with safe_open(file, "pt") as f:
+            for key in f.keys():  # noqa: SIM118 (safe_open is not a mapping)
+                i, name = key.split(".", 1)
+                state.setdefault(int(i), {})[name] = f.get_tensor(key)
+            groups = orjson.loads(f.metadata()["param_groups"])
+    except (SafetensorError, OSError, ValueError, KeyError, TypeError) as e:
+        raise BundleError(f"{file}: not a readable optimizer state (corrupt; delete the "
+                          f"checkpoint to restart the run): {e}") from None  # fmt: skip
     return {"state": state, "param_groups": groups}
 
 

@@ -103,7 +103,7 @@ def test_bundle_refuses_mismatches(store, tmp_path):
 
     refused(lambda e: e["graph_config"]["window"].update(H=9) or e, "graph config window")
     refused(lambda e: e["model_config"].update(d_mp=32) or e, r"model\.safetensors: weights do not")
-    refused(lambda e: e["model_config"].update(K=3) or e, "unknown config keys")
+    refused(lambda e: e["model_config"].update(K=3) or e, r"model_config\.K: unknown key")
     refused(lambda e: e | {"format_version": 99}, r"config\.json: bundle format version 99")
 
 

@@ -11,21 +11,50 @@ blocks; Transformer: 8 layers with 16 heads). Where the paper is silent the defa
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal, Self
+from typing import Annotated, Any, Literal, Self
+
+from pydantic import AfterValidator, Field
 
 from bimacs_pipeline.config_io import from_dict, to_dict
 from bimacs_pipeline.graphs.config import WindowSpec
 from bimacs_pipeline.vocab import ACTIONS, OBJECTS, RELATIONS, TASKS, Vocabulary
+
+#: Bounds of every size a config carries. They are checked where a config is read from a file
+#: (``taskgraph_models.bundle_schema``: a bundle's ``config.json`` is validated against these
+#: annotations before anything is allocated) and are far above any trained model: the paper's
+#: models have d_MP = 64, at most 20 blocks, 16 heads, H = P = 10 and n_past = 20.
+MAX_WIDTH = 4096  # d_mp and every hidden width
+MAX_DEPTH = 256  # blocks, layers, iterations (one module each: bounded construction time)
+MAX_HEADS = 256
+MAX_CLASSES = 10_000  # entries of one vocabulary
+MAX_WINDOW = 1000  # H, S, P, n_past and stride of a model's window
+
+Width = Annotated[int, Field(ge=1, le=MAX_WIDTH)]
+Depth = Annotated[int, Field(ge=1, le=MAX_DEPTH)]
+Heads = Annotated[int, Field(ge=1, le=MAX_HEADS)]
+Classes = Annotated[int, Field(ge=1, le=MAX_CLASSES)]
+Rate = Annotated[float, Field(ge=0.0, lt=1.0)]  # dropout
+
+
+def _window_within_bounds(w: WindowSpec) -> WindowSpec:
+    """The window's own check is positivity (the pipeline's :class:`WindowSpec`); a model adds
+    the upper bound, since the window sizes its positions and decoder slots."""
+    if big := {k: v for k, v in to_dict(w).items() if v > MAX_WINDOW}:
+        raise ValueError(f"window sizes must be at most {MAX_WINDOW}, got {big}")
+    return w
+
+
+Window = Annotated[WindowSpec, AfterValidator(_window_within_bounds)]
 
 
 @dataclass(frozen=True)
 class VocabSizes:
     """Class counts. Object targets have ``n_objects + 1`` classes (the last is "no object")."""
 
-    n_actions: int = len(ACTIONS)
-    n_objects: int = len(OBJECTS)
-    n_relations: int = len(RELATIONS)
-    n_tasks: int = len(TASKS)
+    n_actions: Classes = len(ACTIONS)  # noqa: RUF009 (an int of a constant tuple)
+    n_objects: Classes = len(OBJECTS)  # noqa: RUF009
+    n_relations: Classes = len(RELATIONS)  # noqa: RUF009
+    n_tasks: Classes = len(TASKS)  # noqa: RUF009
 
     @property
     def n_object_classes(self) -> int:
@@ -42,11 +71,11 @@ class DecoderConfig:
     is the model's ``d_mp``, its RoPE base the model's ``rope_base``, its P horizon slots and
     their RoPE positions (``stride`` apart) the model's ``window``."""
 
-    n_layers: int = 2
-    n_heads: int = 4
-    d_ff: int = 64  # silent: feed-forward width of the decoder layers (tuned for the counts)
-    mlp_hidden: int = 32  # silent: hidden width of the 2-layer classifier MLPs (tuned)
-    motion_hidden: int = 32  # silent: hidden width of the per-object motion head (tuned)
+    n_layers: Depth = 2
+    n_heads: Heads = 4
+    d_ff: Width = 64  # silent: feed-forward width of the decoder layers (tuned for the counts)
+    mlp_hidden: Width = 32  # silent: hidden width of the 2-layer classifier MLPs (tuned)
+    motion_hidden: Width = 32  # silent: hidden width of the per-object motion head (tuned)
     #: silent: what stage 2 and the queries receive of the stage-1 prediction
     stage2_input: Literal["softmax", "argmax"] = "softmax"
     #: silent: in training, feed the ground-truth a_{t+1}, o_{t+1}, a_F, o_F (where labelled)
@@ -62,27 +91,27 @@ class DecoderConfig:
     copy_skip: bool = True
     #: initial gain: the model starts close to repeating (AdamW moves a scalar by about lr per
     #: step, so a gain learnt from 0 takes thousands of steps to reach a useful size)
-    copy_init: float = 4.0
+    copy_init: Annotated[float, Field(ge=-1e3, le=1e3)] = 4.0
     #: silent: predict motion as a displacement from each object's current position (the
     #: models that see geometry; measured in docs/training.md). Dreher's config turns it off:
     #: it would hand geometry to an encoder that must not see it
     motion_residual: bool = True
-    dropout: float = 0.0  # silent
+    dropout: Rate = 0.0  # silent
     #: silent: dropout on the pooled scene summary mean_H g_u where the stage-1/2 classifiers
     #: read it (0: off)
-    stage_dropout: float = 0.0
+    stage_dropout: Rate = 0.0
 
 
 @dataclass(frozen=True)
 class ModelConfig:
     """What every model shares: the window, vocabulary, width, decoder."""
 
-    d_mp: int = 64
+    d_mp: Width = 64
     #: the shards' window (P sizes the decoder; H, S and n_past are what the model was trained
     #: on: the models accept any)
-    window: WindowSpec = field(default_factory=WindowSpec)
+    window: Window = field(default_factory=WindowSpec)
     vocab: VocabSizes = field(default_factory=VocabSizes)
-    rope_base: float = 10000.0  # silent: the RoFormer default
+    rope_base: Annotated[float, Field(gt=1.0, le=1e12)] = 10000.0  # silent: the RoFormer default
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
 
     def to_dict(self) -> dict[str, Any]:
@@ -96,31 +125,31 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class MPNNConfig(ModelConfig):
-    K: int = 3  # message-passing iterations, separate weights per iteration
-    temporal_heads: int = 2
-    block_hidden: int = 48  # silent: width of alpha(W2 .) and alpha(W3 .) in the updates (tuned)
+    K: Depth = 3  # message-passing iterations, separate weights per iteration
+    temporal_heads: Heads = 2
+    block_hidden: Width = 48  # silent: width of alpha(W2 .) and alpha(W3 .) in the updates (tuned)
     aggregation: Literal["mean", "sum"] = "mean"  # silent: incoming edges -> node
 
 
 @dataclass(frozen=True)
 class DreherConfig(ModelConfig):
     decoder: DecoderConfig = field(default_factory=lambda: DecoderConfig(motion_residual=False))
-    iterations: int = 10  # one block, weights shared across the iterations
-    block_hidden: int = 64  # silent: as for the MPNN (tuned)
+    iterations: Depth = 10  # one block, weights shared across the iterations
+    block_hidden: Width = 64  # silent: as for the MPNN (tuned)
     aggregation: Literal["mean", "sum"] = "mean"  # silent
     use_task: bool = True  # silent: the task id as the global input, as for the MPNN
 
 
 @dataclass(frozen=True)
 class LagamtzisConfig(ModelConfig):
-    n_blocks: int = 20  # 36 in the original; 20 in the paper for parameter comparability
+    n_blocks: Depth = 20  # 36 in the original; 20 in the paper for parameter comparability
 
 
 @dataclass(frozen=True)
 class TransformerConfig(ModelConfig):
-    n_layers: int = 8
-    n_heads: int = 16
-    d_ff: int = 64  # silent: feed-forward width (tuned)
+    n_layers: Depth = 8
+    n_heads: Heads = 16
+    d_ff: Width = 64  # silent: feed-forward width (tuned)
 
 
 @dataclass(frozen=True)
