@@ -1,12 +1,21 @@
-"""``taskgraph``: the model zoo's command line."""
+"""``taskgraph``: the model zoo's command line.
+
+Every command reports the toolkit's errors the same way (:class:`_Commands`): the project's own
+(``BimacsError`` and its subclasses: ``BundleError``, ``TrainingDivergedError``, the pipeline's),
+an unusable input (``ValueError``, e.g. a pydantic validation error, a corrupt Parquet or CSV
+file) and a path the user gave that cannot be read (``OSError``) become one line
+``error: <file>: <problem>`` on stderr and exit code 2; ``taskgraph --debug <command>`` shows the
+traceback instead. Anything else is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
 from dataclasses import replace
 from enum import Enum, StrEnum
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated, Any, NoReturn
 
+import click
 import typer
 from rich.console import Console
 from rich.progress import (
@@ -18,6 +27,8 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 from rich.table import Table
+from rich.text import Text
+from typer.core import TyperGroup
 
 from bimacs_pipeline.errors import BimacsError
 from taskgraph_models.models import MODELS
@@ -26,12 +37,49 @@ from taskgraph_models.training.trainer import TrainConfig
 #: --model choices: the registry's names and "all"
 ModelName = Enum("ModelName", {n: n for n in (*MODELS, "all")}, type=str)
 
+#: what a user can cause with an input: one line and exit code 2 (``--debug``: the traceback)
+USER_ERRORS = (BimacsError, ValueError, KeyError, OSError, FloatingPointError)
+
+
+def error_line(e: BaseException) -> str:
+    """An error as one line naming the file where the error knows it."""
+    if isinstance(e, OSError) and e.filename is not None:
+        msg = f"{e.filename}: {e.strerror or e}"
+    elif isinstance(e, KeyError) and len(e.args) == 1 and isinstance(e.args[0], str):
+        msg = e.args[0]  # str(KeyError) would quote it
+    else:
+        msg = str(e) or type(e).__name__
+    return " ".join(msg.split())
+
+
+class _Commands(TyperGroup):
+    """The command group: maps :data:`USER_ERRORS` of any command to :func:`_fail`."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except USER_ERRORS as e:
+            if ctx.params.get("debug"):
+                raise
+            _fail(error_line(e))
+
+
 app = typer.Typer(
+    cls=_Commands,
     help="Task-graph models: training, cross-validation, finetuning, export.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
 )
 console = Console(stderr=True)
+
+
+@app.callback()
+def _options(
+    debug: Annotated[
+        bool, typer.Option("--debug", help="show the traceback of an error instead of one line")
+    ] = False,
+) -> None:
+    """Task-graph models: training, cross-validation, finetuning, export."""
 
 _DEFAULT = TrainConfig()
 
@@ -115,7 +163,7 @@ def _models(chosen: list[ModelName]) -> list[str]:
 
 
 def _fail(message: str) -> NoReturn:
-    console.print(f"[red]error:[/red] {message}", soft_wrap=True)
+    console.print(Text.assemble(("error:", "red"), " ", message), soft_wrap=True)
     raise typer.Exit(2)
 
 
@@ -198,37 +246,34 @@ def cv(
     from taskgraph_models.training.cv import cross_validate, n_runs
 
     names = _models(model)
-    try:
-        store = read_store(shards)
-        cfg = _train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
-                         paper_settings, translate_m)  # fmt: skip
-        with _rich_progress() as prog:
-            bar = prog.add_task("cv", total=n_runs(store, names, seeds, task, subject))
-            label = ["cv"]
+    store = read_store(shards)
+    cfg = _train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
+                     paper_settings, translate_m)  # fmt: skip
+    with _rich_progress() as prog:
+        bar = prog.add_task("cv", total=n_runs(store, names, seeds, task, subject))
+        label = ["cv"]
 
-            def on_run(m: str, s: str, seed: int, what: str) -> None:
-                if what == "done":
-                    prog.advance(bar)
-                label[0] = f"{m} | held out {s} | seed {seed}"
-                prog.update(bar, description=f"{label[0]}: {what}")
+        def on_run(m: str, s: str, seed: int, what: str) -> None:
+            if what == "done":
+                prog.advance(bar)
+            label[0] = f"{m} | held out {s} | seed {seed}"
+            prog.update(bar, description=f"{label[0]}: {what}")
 
-            def on_step(epoch: int, step: int, loss: float) -> None:
-                prog.update(bar, description=f"{label[0]} [epoch {epoch} step {step} "
-                                             f"loss {loss:.3g}]")  # fmt: skip
+        def on_step(epoch: int, step: int, loss: float) -> None:
+            prog.update(bar, description=f"{label[0]} [epoch {epoch} step {step} "
+                                         f"loss {loss:.3g}]")  # fmt: skip
 
-            df = cross_validate(
-                store,
-                names,
-                out,
-                seeds=tuple(range(seeds)),
-                cfg=cfg,
-                tasks=task,
-                subjects=subject,
-                on_run=on_run,
-                on_step=on_step,
-            )
-    except (BimacsError, ValueError, KeyError) as e:
-        _fail(str(e))
+        df = cross_validate(
+            store,
+            names,
+            out,
+            seeds=tuple(range(seeds)),
+            cfg=cfg,
+            tasks=task,
+            subjects=subject,
+            on_run=on_run,
+            on_step=on_step,
+        )
     if not len(df):
         _fail("no fold has both training and test takes")
     _print_summary(out / "summary.md")
@@ -250,11 +295,8 @@ def baselines(
     from taskgraph_models.training.cv import floor_rows
     from taskgraph_models.training.report import markdown, summarise, write_results
 
-    try:
-        store = read_store(shards)
-        df = pd.DataFrame(floor_rows(store, task, subject))
-    except (BimacsError, ValueError, KeyError) as e:
-        _fail(str(e))
+    store = read_store(shards)
+    df = pd.DataFrame(floor_rows(store, task, subject))
     if not len(df):
         _fail("no fold has both training and test takes")
     if out is not None:
@@ -287,27 +329,24 @@ def train(
     from taskgraph_models.training.trainer import train_run
 
     (name,) = _models([model])
-    try:
-        store = read_store(shards)
-        tr, te = loso_takes(store, test_subject)
-        norm = (
-            store.meta.normalisation["folds"][test_subject]
-            if test_subject
-            else store.meta.normalisation["all"]
-        )
-        cfg = _train_cfg(epochs, batch, lr, seed, max_steps, device, validation, patience,
-                         paper_settings, translate_m)  # fmt: skip
-        with _rich_progress() as prog:
-            bar = prog.add_task(name, total=cfg.epochs)
-            step_cb = _epoch_printer(prog, bar, name)
+    store = read_store(shards)
+    tr, te = loso_takes(store, test_subject)
+    norm = (
+        store.meta.normalisation["folds"][test_subject]
+        if test_subject
+        else store.meta.normalisation["all"]
+    )
+    cfg = _train_cfg(epochs, batch, lr, seed, max_steps, device, validation, patience,
+                     paper_settings, translate_m)  # fmt: skip
+    with _rich_progress() as prog:
+        bar = prog.add_task(name, total=cfg.epochs)
+        step_cb = _epoch_printer(prog, bar, name)
 
-            def on_step(epoch: int, step: int, loss: float) -> None:
-                prog.update(bar, completed=epoch)
-                step_cb(epoch, step, loss)
+        def on_step(epoch: int, step: int, loss: float) -> None:
+            prog.update(bar, completed=epoch)
+            step_cb(epoch, step, loss)
 
-            res = train_run(store, tr, te, name, out, cfg, norm, on_step=on_step)
-    except (BimacsError, ValueError, KeyError, FloatingPointError) as e:
-        _fail(str(e))
+        res = train_run(store, tr, te, name, out, cfg, norm, on_step=on_step)
     if res.resumed_from is not None:
         console.print(f"resumed from epoch {res.resumed_from}")
     console.print(
@@ -359,25 +398,22 @@ def finetune(
     from taskgraph_models.training.finetune import table_one, target_split
 
     cfg = _train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience)
-    try:
-        store = read_store(shards)
-        with _rich_progress() as prog:
-            bar = prog.add_task("finetune", total=None)
-            on_step = _epoch_printer(prog, bar, "finetune")
-            if protocol:
-                table_one(checkpoint, store, out, cfg, seeds=tuple(range(seeds)), on_step=on_step)
-            else:
-                tr, te, how = target_split(store)
-                res = run_finetune(checkpoint, store, tr, te, out, replace(cfg, seed=0),
-                                   on_step=on_step)  # fmt: skip
+    store = read_store(shards)
+    with _rich_progress() as prog:
+        bar = prog.add_task("finetune", total=None)
+        on_step = _epoch_printer(prog, bar, "finetune")
         if protocol:
-            _print_summary(out / "summary.md")
+            table_one(checkpoint, store, out, cfg, seeds=tuple(range(seeds)), on_step=on_step)
         else:
-            console.print(
-                f"{how}; finetuned checkpoint: {out}/final; metrics {res.metrics}", soft_wrap=True
-            )
-    except BimacsError as e:
-        _fail(str(e))
+            tr, te, how = target_split(store)
+            res = run_finetune(checkpoint, store, tr, te, out, replace(cfg, seed=0),
+                               on_step=on_step)  # fmt: skip
+    if protocol:
+        _print_summary(out / "summary.md")
+    else:
+        console.print(
+            f"{how}; finetuned checkpoint: {out}/final; metrics {res.metrics}", soft_wrap=True
+        )
 
 
 @app.command()
@@ -388,12 +424,9 @@ def export(
     """Write the deployable bundle the planner loads (a checkpoint without optimizer state)."""
     from taskgraph_models.bundle import Bundle
 
-    try:
-        bundle = Bundle.from_pretrained(checkpoint)  # validates version, config and shapes
-        bundle.provenance["exported_from"] = str(checkpoint)
-        path = bundle.save_pretrained(out)
-    except BimacsError as e:
-        _fail(str(e))
+    bundle = Bundle.from_pretrained(checkpoint)  # validates version, config and shapes
+    bundle.provenance["exported_from"] = str(checkpoint)
+    path = bundle.save_pretrained(out)
     console.print(f"bundle: {path}")
 
 
@@ -479,18 +512,15 @@ def plan_eval_cmd(
     from taskgraph_models.planning.planner import PlannerConfig
 
     policy = policy.value
-    try:
-        lib = ProMPLibrary.load(library) if library else build_library(["cooking", "clear_up"], 15)
-        bundle = None
-        if policy == "model":
-            if checkpoint is None:
-                raise typer.BadParameter("--checkpoint is required with --policy model")
-            bundle = Bundle.from_pretrained(checkpoint)
-        cfg = PlannerConfig(k=k, decide_on=decide_on.value, rollout_sigma_m=rollout_sigma_m)
-        plan_eval(task, trials, lib, out, bundle, cfg=cfg, seed=seed, policy=policy,
-                  max_seconds=max_seconds)  # fmt: skip
-    except BimacsError as e:
-        _fail(str(e))
+    lib = ProMPLibrary.load(library) if library else build_library(["cooking", "clear_up"], 15)
+    bundle = None
+    if policy == "model":
+        if checkpoint is None:
+            raise typer.BadParameter("--checkpoint is required with --policy model")
+        bundle = Bundle.from_pretrained(checkpoint)
+    cfg = PlannerConfig(k=k, decide_on=decide_on.value, rollout_sigma_m=rollout_sigma_m)
+    plan_eval(task, trials, lib, out, bundle, cfg=cfg, seed=seed, policy=policy,
+              max_seconds=max_seconds)  # fmt: skip
     _print_summary(out / "summary.md")
     console.print(f"trials: {out}/trials.csv; one trial: {out}/trial0.png")
 

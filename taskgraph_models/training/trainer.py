@@ -28,6 +28,7 @@ import orjson
 import torch
 
 from bimacs_pipeline.config_io import to_dict
+from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.io import atomic_write_json
 from bimacs_pipeline.vocab import Vocabulary
@@ -41,6 +42,11 @@ from taskgraph_models.training.schedule import lr_factor
 
 #: TrainConfig fields that say where and how fast a run executes, not what it computes
 EXECUTION_FIELDS = ("epochs", "device", "threads")
+
+
+class TrainingDivergedError(BimacsError, FloatingPointError):
+    """The loss or the gradient became NaN or infinite: training stops at that step, before
+    the optimizer applies it, so ``last/`` keeps the last finite epoch."""
 
 
 @dataclass(frozen=True)
@@ -226,19 +232,25 @@ def train_run(
             with autocast:
                 out = model(batch)
                 loss = loss_fn(out, batch).total
+            value = loss.item()
+            if not np.isfinite(value):
+                raise TrainingDivergedError(f"{run_dir}: training loss is {value} at epoch "
+                                            f"{epoch} step {step}; stopped before applying it "
+                                            f"({last} holds the last finite epoch)")  # fmt: skip
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                if not torch.isfinite(norm):
+                    raise TrainingDivergedError(f"{run_dir}: gradient norm is {norm.item()} at "
+                                                f"epoch {epoch} step {step}; stopped before "
+                                                "applying it")  # fmt: skip
             opt.step()
             fit_acc.add({k: v.detach() for k, v in out.items()}, batch)
-            value = loss.item()
             total += value
             n += 1
             if on_step:
                 on_step(epoch, step, value)
-        if not np.isfinite(total):
-            raise FloatingPointError(f"{run_dir}: training loss is not finite in epoch {epoch}")
         seconds = time.perf_counter() - t0
         entry = {
             "epoch": epoch,
@@ -260,7 +272,9 @@ def train_run(
             epoch_bundle.save_pretrained(best_dir)
         epoch_bundle.save_pretrained(last, optimizer=opt)
     if best is not None:
-        model = Bundle.from_pretrained(best_dir, vocab, window).model
+        # a rerun of a finished run finds best/ removed: final/ holds the same epoch
+        src = best_dir if (best_dir / CONFIG).exists() else run_dir / "final"
+        model = Bundle.from_pretrained(src, vocab, window).model
         model.to(device)
     best_epoch = best["epoch"] if best is not None else (history[-1]["epoch"] if history else None)
     metrics = evaluate(model, test_ds, device=device) if test_ds is not None else {}
