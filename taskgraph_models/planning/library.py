@@ -26,10 +26,15 @@ from typing import Any
 
 import numpy as np
 
-from bimacs_pipeline.errors import FormatVersionError
+from bimacs_pipeline.errors import BimacsError, FormatVersionError
 from bimacs_pipeline.io import atomic_write_bytes
 from bimacs_pipeline.vocab import ACTIONS
 from taskgraph_models.planning.promp import ProMP
+
+
+class LibraryError(BimacsError):
+    """A ProMP library file that cannot be read."""
+
 
 LIBRARY_FORMAT = "promp_library"
 LIBRARY_FORMAT_VERSION = 1
@@ -202,5 +207,16 @@ class ProMPLibrary:
 
     @classmethod
     def load(cls, path: str | Path) -> ProMPLibrary:
-        """Read a library written by :meth:`save`; a format-version mismatch raises."""
-        return cls.from_dict(json.loads(Path(path).read_text()), where=str(path))
+        """Read a library written by :meth:`save`; a format-version mismatch raises, and so
+        does a file that is not one (truncated, edited): a :class:`LibraryError` naming it."""
+        try:
+            d = json.loads(Path(path).read_bytes())
+        except ValueError as e:  # JSON or UTF-8
+            raise LibraryError(f"{path}: not valid JSON (truncated or corrupt): {e}") from None
+        if not isinstance(d, dict):
+            raise LibraryError(f"{path}: not a ProMP library (a JSON object expected)")
+        try:
+            return cls.from_dict(d, where=str(path))
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise LibraryError(f"{path}: not a readable ProMP library "
+                               f"({type(e).__name__}: {e})") from None  # fmt: skip
