@@ -208,6 +208,7 @@ def _rich_progress() -> Progress:
         TimeElapsedColumn(),
         TimeRemainingColumn(),
         console=console,
+        disable=not console.is_terminal,  # a log gets the results, not a bar's last frame
     )
 
 
@@ -479,9 +480,19 @@ def collect_eval(
     files = sorted(root.rglob("trials.csv"))
     if not files:
         _fail(f"no trials.csv below {root}")
-    df = pd.concat([pd.read_csv(f) for f in files], ignore_index=True)
+    tables = []
+    for f in files:
+        try:
+            tables.append(pd.read_csv(f))
+        except (ValueError, pd.errors.ParserError) as e:  # also empty or not UTF-8
+            _fail(f"{f}: not a readable trials table: {error_line(e)}")
+    df = pd.concat(tables, ignore_index=True)
+    try:
+        md = table_two(df)
+    except KeyError as e:
+        _fail(f"{root}: a trials.csv below lacks the column {e}; rerun plan-eval")
     atomic_write_bytes(root / "table2.csv", df.to_csv(index=False).encode())
-    atomic_write_bytes(root / "table2.md", table_two(df).encode())
+    atomic_write_bytes(root / "table2.md", md.encode())
     _print_summary(root / "table2.md")
 
 
