@@ -154,7 +154,7 @@ def validate_config(path: Path) -> BundleFileBase:
     the model config is ``.model_config_`` (an instance of the model's config class)."""
     raw, d = read_raw(path)
     p = Path(path) / CONFIG
-    if d.get("model") not in MODELS:
+    if not isinstance(d.get("model"), str) or d["model"] not in MODELS:
         raise BundleError(f"{p}: model: unknown model {_short(d.get('model'))}; "
                           f"known: {', '.join(MODELS)}")  # fmt: skip
     try:
