@@ -10,6 +10,7 @@ import orjson
 import pytest
 from typer.testing import CliRunner
 
+from bimacs_pipeline.graphs import read_store
 from bimacs_taskgraph_cli.taskgraph import app
 from taskgraph_models.bundle import BundleError
 from tests._tiny_bundle import tiny_run
@@ -44,6 +45,11 @@ def inputs(tmp_path_factory) -> dict[str, Path]:
     (bad / "eval" / "a").mkdir(parents=True)
     (bad / "eval" / "a" / "trials.csv").write_bytes(b"\xff\xfe\x00garbage\x00")
     (bad / "a_file").write_text("not a folder")
+    # a cross-validation folder whose first run looks finished but has damaged metrics
+    subject = read_store(shards).meta.split["subjects"][0]
+    seed0 = bad / "cv" / "decoder_only" / subject.replace("/", "_") / "seed0"
+    shutil.copytree(run / "final", seed0 / "final")
+    (seed0 / "metrics.json").write_text('{"test": {"a_next": 0.5')
     return {"shards": shards, "run": run, "bad": bad, "missing": root / "nowhere"}
 
 
@@ -60,6 +66,11 @@ def _cases(i: dict[str, Path], out: Path) -> dict[str, tuple[list[str], Path]]:
             bad / "resume" / "last" / "config.json",
         ),
         "cv: no shards": (["cv", "--shards", str(missing), *o], missing / "shards.json"),
+        "cv: damaged metrics of a finished run": (
+            ["cv", "--shards", s, "--out", str(bad / "cv"), "--model", "decoder_only",
+             "--seeds", "1"],
+            bad / "cv" / "decoder_only",
+        ),
         "baselines: no shards": (["baselines", "--shards", str(missing)], missing / "shards.json"),
         "finetune: no checkpoint": (
             ["finetune", "--checkpoint", str(missing), "--shards", s, *o],

@@ -302,4 +302,11 @@ def finished(run_dir: Path) -> dict | None:
     if not p.exists() or not (Path(run_dir) / "final" / CONFIG).exists():
         return None
     read_config(Path(run_dir) / "final")  # refuses a foreign format version
-    return orjson.loads(p.read_bytes())
+    try:
+        out = orjson.loads(p.read_bytes())
+    except orjson.JSONDecodeError as e:  # written atomically: an edited or damaged file
+        raise BimacsError(f"{p}: not valid JSON ({e}); delete {run_dir} to rerun it") from None
+    if not isinstance(out, dict) or not isinstance(out.get("test"), dict):
+        raise BimacsError(f"{p}: not a run's metrics (no 'test' object); delete {run_dir} to "
+                          "rerun it")  # fmt: skip
+    return out
