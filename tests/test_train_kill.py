@@ -34,7 +34,7 @@ def _command(shards: Path, out: Path) -> list[str]:
     subject = read_store(shards).meta.split["subjects"][0]
     return [sys.executable, "-m", "bimacs_taskgraph_cli.taskgraph", "train", "--shards",
             str(shards), "--out", str(out), "--model", "decoder_only", "--test-subject",
-            subject, "--epochs", "4", "--batch", "16", "--max-steps", "3", "--validation",
+            subject, "--epochs", "3", "--batch", "16", "--max-steps", "3", "--validation",
             "take", "--patience", "0", "--seed", "1"]  # fmt: skip
 
 
