@@ -217,7 +217,7 @@ def test_quirks_reported(manifest, raw_real):
 def test_rerun_skips_everything_and_changes_nothing(real_dataset):
     from bimacs_pipeline.ingest.run import ingest
 
-    from .conftest import REAL_TARS
+    from tests.conftest import REAL_TARS
 
     before = {p: p.stat().st_mtime_ns for p in real_dataset.rglob("*.parquet")}
     result = ingest(list(REAL_TARS), real_dataset, jobs=1)
