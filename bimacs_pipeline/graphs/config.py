@@ -52,6 +52,11 @@ class RelationSettings:
         )
 
 
+#: the largest H, S, P, n_past or stride a window may have (a window from a file sizes
+#: allocations: shards.json, a bundle's config.json)
+MAX_WINDOW = 1000
+
+
 @dataclass(frozen=True)
 class WindowSpec:
     """The graph window of a sample at frame t: H history frames ``t - (H-1)S, ..., t``, P
@@ -69,9 +74,10 @@ class WindowSpec:
     def __post_init__(self) -> None:
         if self.stride is None:
             object.__setattr__(self, "stride", self.S)
-        bad = {k: v for k, v in to_dict(self).items() if not (isinstance(v, int) and v > 0)}
+        bad = {k: v for k, v in to_dict(self).items()
+               if not (isinstance(v, int) and not isinstance(v, bool) and 0 < v <= MAX_WINDOW)}
         if bad:
-            raise ValueError(f"window sizes must be positive integers, got {bad}")
+            raise ValueError(f"window sizes must be integers in 1..{MAX_WINDOW}, got {bad}")
 
 
 @dataclass(frozen=True)

@@ -122,11 +122,13 @@ class ShardMeta:
                 "`bimacs build-graphs`"
             )
         try:
-            return cls(**d)
-        except TypeError as e:
+            meta = cls(**d)
+            meta.graph_config  # noqa: B018 (validated here, so that a bad window names the file)
+        except (TypeError, ValueError, KeyError) as e:
             raise FormatVersionError(
                 f"{path}: not shard metadata ({e}); rebuild with `bimacs build-graphs --force`"
             ) from None
+        return meta
 
 
 def write_schema_files(folder: Path) -> list[Path]:

@@ -16,7 +16,7 @@ from typing import Annotated, Any, Literal, Self
 from pydantic import AfterValidator, Field
 
 from bimacs_pipeline.config_io import from_dict, to_dict
-from bimacs_pipeline.graphs.config import WindowSpec
+from bimacs_pipeline.graphs.config import MAX_WINDOW, WindowSpec
 from bimacs_pipeline.vocab import ACTIONS, OBJECTS, RELATIONS, TASKS, Vocabulary
 
 #: Bounds of every size a config carries. They are checked where a config is read from a file
@@ -27,7 +27,6 @@ MAX_WIDTH = 4096  # d_mp and every hidden width
 MAX_DEPTH = 256  # blocks, layers, iterations (one module each: bounded construction time)
 MAX_HEADS = 256
 MAX_CLASSES = 10_000  # entries of one vocabulary
-MAX_WINDOW = 1000  # H, S, P, n_past and stride of a model's window
 
 Width = Annotated[int, Field(ge=1, le=MAX_WIDTH)]
 Depth = Annotated[int, Field(ge=1, le=MAX_DEPTH)]
@@ -37,8 +36,8 @@ Rate = Annotated[float, Field(ge=0.0, lt=1.0)]  # dropout
 
 
 def _window_within_bounds(w: WindowSpec) -> WindowSpec:
-    """The window's own check is positivity (the pipeline's :class:`WindowSpec`); a model adds
-    the upper bound, since the window sizes its positions and decoder slots."""
+    """The pipeline's :class:`WindowSpec` checks its own bounds (1..``MAX_WINDOW``) when built;
+    this re-checks a window pydantic assembled from a file."""
     if big := {k: v for k, v in to_dict(w).items() if v > MAX_WINDOW}:
         raise ValueError(f"window sizes must be at most {MAX_WINDOW}, got {big}")
     return w

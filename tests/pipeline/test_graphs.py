@@ -14,6 +14,7 @@ import pytest
 
 from bimacs_pipeline.errors import FormatVersionError
 from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
+from bimacs_pipeline.graphs.format import ShardMeta
 from bimacs_pipeline.graphs.take_graph import relation_masks
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.takearrays import load_take
@@ -78,6 +79,12 @@ def test_rerun_is_skipped_and_version_mismatch_refused(real_dataset, shards, tmp
     (bad / "shards.json").write_text(json.dumps(meta))
     with pytest.raises(FormatVersionError, match="version 999"):
         read_store(bad)
+    meta["format_version"] = json.loads((shards / "shards.json").read_text())["format_version"]
+    for H in (10**7, 0, 2.5, True):  # a window from a file sizes allocations: bounded ints only
+        meta["config"]["window"]["H"] = H
+        (bad / "shards.json").write_text(json.dumps(meta))
+        with pytest.raises(FormatVersionError, match=r"shards\.json.*window sizes"):
+            ShardMeta.read(bad)
 
 
 def test_readers_pandas_polars_duckdb_h5py(shards):

@@ -216,7 +216,6 @@ def test_quirks_reported(manifest, raw_real):
 
 def test_rerun_skips_everything_and_changes_nothing(real_dataset):
     from bimacs_pipeline.ingest.run import ingest
-
     from tests.conftest import REAL_TARS
 
     before = {p: p.stat().st_mtime_ns for p in real_dataset.rglob("*.parquet")}
