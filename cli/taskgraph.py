@@ -523,8 +523,8 @@ def plan_eval_cmd(
                      "validation motion RMSE]"),
     ] = None,
     pair_rule: Annotated[
-        PairRule, typer.Option(help="mask and p(a) p(o): p(a) p(o | feasible for a), or product")
-    ] = PairRule.object_given_action,
+        PairRule, typer.Option(help="mask and p(a) p(o): product, or p(a) p(o | feasible for a)")
+    ] = PairRule.product,
 ) -> None:
     """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE)."""
     from taskgraph_models.bundle import Bundle

@@ -7,9 +7,9 @@ After each executed primitive, per hand independently (bimanual boundaries are a
    combined into pair probabilities p(a, o) = p(a) p(o) (the decoder predicts them with
    separate heads);
 2. a symbolic precondition mask zeroes infeasible pairs (the scene's ``precondition_mask``: no
-   grasping what is held, no placing what is not held, ...); by default the object
-   distribution is renormalised over the objects feasible for each action
-   (``pair_rule="object_given_action"``, :meth:`Planner.masked`);
+   grasping what is held, no placing what is not held, ...); ``pair_rule=
+   "object_given_action"`` renormalises the object distribution over the objects feasible
+   for each action instead (:meth:`Planner.masked`);
 3. the top-k pairs (k = 4, paper) are scored: the model's motion prediction for the hand,
    conditioned on the candidate (the candidate becomes the hand's current pair and the newest
    entry of its action history, as if started now; all k candidates in one batched forward)
@@ -88,8 +88,9 @@ class PlannerConfig:
     #: selected epoch (DEFAULT_ROLLOUT_SIGMA_M where it recorded none); 0 compares the rollout
     #: as if it were exact (a few cm of error then rule out every moving primitive against idle)
     rollout_sigma_m: float | None = None
-    #: how the mask combines with p(a) p(o): "object_given_action" or "product" (Planner.masked)
-    pair_rule: str = "object_given_action"
+    #: how the mask combines with p(a) p(o): "product" (the paper's reading) or
+    #: "object_given_action" (Planner.masked); measured, the product did better (results.md)
+    pair_rule: str = "product"
     #: silent, off: after a primitive ends, do not pick the same (action, object) again at once
     exclude_repeat: bool = False
     fps: float = 30.0

@@ -230,7 +230,8 @@ def test_two_hands_queried_together_never_take_the_same_instance(library):
 def test_object_given_action_renormalises_over_the_feasible_objects(library):
     """Under the mask, p(a) p(o | o feasible for a): an action keeps its whole probability when
     one of its objects is feasible; "product" keeps the plain masked product."""
-    p, prod = _planner(library), _planner(library, PlannerConfig(pair_rule="product"))
+    p = _planner(library, PlannerConfig(pair_rule="object_given_action"))
+    prod = _planner(library)  # the default: the paper's masked product
     pa, po = np.array([0.6, 0.4]), np.array([0.7, 0.2, 0.1])  # 2 actions, 3 object classes
     joint = pa[:, None] * po[None, :]
     mask = np.array([[False, True, False], [True, True, False]])  # action 0: only object 1
