@@ -217,8 +217,16 @@ def _rich_progress() -> Progress:
     )
 
 
-def _epoch_printer(prog: Progress, bar, label: str):
+def _epoch_printer(prog: Progress, bar, label: str, count_epochs: bool = False):
+    """An ``on_step`` callback: the bar's description shows epoch, step and loss; with
+    ``count_epochs`` the bar advances by one for every epoch begun after the first (a new run
+    starting at epoch 0 counts too), for a bar whose total is the epochs of all runs."""
+    last = [None]
+
     def on_step(epoch: int, step: int, loss: float) -> None:
+        if count_epochs and last[0] is not None and epoch != last[0]:
+            prog.advance(bar)
+        last[0] = epoch
         prog.update(bar, description=f"{label} [epoch {epoch} step {step} loss {loss:.3g}]")
 
     return on_step
@@ -406,8 +414,9 @@ def finetune(
     cfg = _train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience)
     store = read_store(shards)
     with _rich_progress() as prog:
-        bar = prog.add_task("finetune", total=None)
-        on_step = _epoch_printer(prog, bar, "finetune")
+        runs = 2 * seeds if protocol else 1  # Table I: target only and finetuned, per seed
+        bar = prog.add_task("finetune", total=runs * cfg.epochs)  # epochs (early stops end sooner)
+        on_step = _epoch_printer(prog, bar, "finetune", count_epochs=True)
         if protocol:
             table_one(checkpoint, store, out, cfg, seeds=tuple(range(seeds)), on_step=on_step)
         else:
@@ -541,8 +550,10 @@ def plan_eval_cmd(
         bundle = Bundle.from_pretrained(checkpoint)
     cfg = PlannerConfig(k=k, decide_on=decide_on.value, rollout_sigma_m=rollout_sigma_m,
                         pair_rule=pair_rule.value)  # fmt: skip
-    plan_eval(task, trials, lib, out, bundle, cfg=cfg, seed=seed, policy=policy,
-              max_seconds=max_seconds)  # fmt: skip
+    with _rich_progress() as prog:
+        bar = prog.add_task(f"plan-eval {task}", total=trials)
+        plan_eval(task, trials, lib, out, bundle, cfg=cfg, seed=seed, policy=policy,
+                  max_seconds=max_seconds, on_trial=lambda i, r: prog.advance(bar))  # fmt: skip
     _print_summary(out / "summary.md")
     console.print(f"trials: {out}/trials.csv; one trial: {out}/trial0.png")
 

@@ -21,7 +21,7 @@ infeasibility rate): it separates *what to do* from *how to move*.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -154,10 +154,12 @@ def run_trial(bench: Bench, library: ProMPLibrary, bundle: Bundle | None = None,
 def plan_eval(task_name: str, trials: int, library: ProMPLibrary, out: Path,
               bundle: Bundle | None = None, label: str | None = None,
               cfg: PlannerConfig = PlannerConfig(), seed: int = 0, policy: str = "model",
-              max_seconds: float = 60.0) -> pd.DataFrame:  # fmt: skip
+              max_seconds: float = 60.0, on_trial: Callable[[int, TrialResult], None] | None = None
+              ) -> pd.DataFrame:  # fmt: skip
     """``trials`` trials in the simulated tabletop (one generator of scenes seeded with
     ``seed``); writes ``trials.csv``, ``summary.md`` and ``trial0.png`` to ``out``. The rows
-    are labelled ``label``, by default the bundle's model name (the policy for the experts)."""
+    are labelled ``label``, by default the bundle's model name (the policy for the experts);
+    ``on_trial(i, result)`` is called after each trial (progress)."""
     env = TabletopEnv(task_name, max_seconds=max_seconds)
     task, task_id = env.task, TASK_ID[env.task.name]
     if policy != "model":
@@ -169,6 +171,8 @@ def plan_eval(task_name: str, trials: int, library: ProMPLibrary, out: Path,
         s = seed if i == 0 else None  # later scenes continue the first trial's generator
         r = run_trial(env, library, bundle, cfg, policy, s, task_id)
         first = first or r
+        if on_trial is not None:
+            on_trial(i, r)
         rows.append({"model": label, "task": task.short, "trial": i,
                      "success_rate": r.success_rate, "infeasibility_rate": r.infeasibility_rate,
                      "motion_rmse_m": r.motion_rmse_m, "queries": r.queries,

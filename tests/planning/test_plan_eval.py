@@ -182,3 +182,11 @@ def _digits(csv: str) -> list[list[str]]:
             return x
 
     return [[cell(x) for x in line.split(",")] for line in csv.splitlines()]
+
+
+def test_plan_eval_reports_each_trial(library, tmp_path):
+    seen = []
+    df = plan_eval("cooking", 2, ProMPLibrary.load(library), tmp_path, policy="expert", seed=3,
+                   on_trial=lambda i, r: seen.append((i, r.success_rate)))  # fmt: skip
+    assert [i for i, _ in seen] == [0, 1]
+    assert [s for _, s in seen] == df["success_rate"].tolist()
