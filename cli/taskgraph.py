@@ -534,6 +534,7 @@ def plan_eval_cmd(
     pair_rule: Annotated[
         PairRule, typer.Option(help="mask and p(a) p(o): product, or p(a) p(o | feasible for a)")
     ] = PairRule.product,
+    device: DeviceOpt = Device.cpu,
 ) -> None:
     """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE)."""
     from taskgraph_models.bundle import Bundle
@@ -549,7 +550,7 @@ def plan_eval_cmd(
             raise typer.BadParameter("--checkpoint is required with --policy model")
         bundle = Bundle.from_pretrained(checkpoint)
     cfg = PlannerConfig(k=k, decide_on=decide_on.value, rollout_sigma_m=rollout_sigma_m,
-                        pair_rule=pair_rule.value)  # fmt: skip
+                        pair_rule=pair_rule.value, device=device.value)  # fmt: skip
     with _rich_progress() as prog:
         bar = prog.add_task(f"plan-eval {task}", total=trials)
         plan_eval(task, trials, lib, out, bundle, cfg=cfg, seed=seed, policy=policy,

@@ -42,6 +42,7 @@ import torch
 from bimacs_pipeline.relations import RelationConfig
 from bimacs_pipeline.vocab import ACTIONS
 from taskgraph_models.bundle import Bundle
+from taskgraph_models.device import resolve_device, to_device
 from taskgraph_models.planning.ensemble import TemporalEnsemble
 from taskgraph_models.planning.library import ProMPLibrary
 from taskgraph_models.planning.online import ActionHistory, OnlineGraphBuilder
@@ -94,6 +95,8 @@ class PlannerConfig:
     #: silent, off: after a primitive ends, do not pick the same (action, object) again at once
     exclude_repeat: bool = False
     fps: float = 30.0
+    #: where the model runs: cpu (tested), cuda, or auto (cuda where present)
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         if self.decide_on not in ("segment", "step"):
@@ -148,7 +151,8 @@ class Planner:
     def __init__(self, bundle: Bundle, library: ProMPLibrary, object_ids: np.ndarray,
                  task_id: int, relation_config: RelationConfig,
                  cfg: PlannerConfig = PlannerConfig()) -> None:  # fmt: skip
-        self.model, self.library, self.cfg = bundle.model.eval(), library, cfg
+        self.device = resolve_device(cfg.device)
+        self.model, self.library, self.cfg = bundle.model.to(self.device).eval(), library, cfg
         self.sigma = rollout_sigma(bundle, cfg)  # m, the rollout's error std
         self.spec = bundle.window
         self.n_objects = len(bundle.vocabulary.objects)
@@ -164,6 +168,10 @@ class Planner:
         self.frame = -1
         self.forwards = 0
 
+    def _batch(self) -> dict[str, torch.Tensor]:
+        """The model input for the newest frame, on the planner's device."""
+        return to_device(self.builder.batch(self.history), self.device)
+
     # ------------------------------------------------------------------ observation
     @torch.no_grad()
     def observe(self, boxes: np.ndarray, valid: np.ndarray | None = None) -> None:
@@ -172,13 +180,13 @@ class Planner:
         self.builder.push(boxes, valid)
         if self.frame % self.spec.S:
             return
-        out = self.model(self.builder.batch(self.history))
+        out = self.model(self._batch())
         self.forwards += 1
         step = self.frame // self.spec.S
         for h in range(2):
-            self.act_ens[h].add(step, out["horizon_action"][0, h].softmax(-1).numpy())
-            self.obj_ens[h].add(step, out["horizon_object"][0, h].softmax(-1).numpy())
-        motion = self.metres(out["motion"][0].permute(1, 0, 2).double().numpy())  # (P, N, 3)
+            self.act_ens[h].add(step, out["horizon_action"][0, h].softmax(-1).cpu().numpy())
+            self.obj_ens[h].add(step, out["horizon_object"][0, h].softmax(-1).cpu().numpy())
+        motion = self.metres(out["motion"][0].permute(1, 0, 2).double().cpu().numpy())  # (P, N, 3)
         self.motion_ens.add(
             step, motion, self.builder.batch_node_valid()[None].repeat(self.spec.P, 0)
         )
@@ -196,10 +204,10 @@ class Planner:
     @torch.no_grad()
     def segment_probabilities(self) -> np.ndarray:
         """(2, A, O + 1) p(a_F) p(o_F) per hand from a forward on the current state."""
-        out = self.model(self.builder.batch(self.history))
+        out = self.model(self._batch())
         self.forwards += 1
-        pa = out["future_action"][0].softmax(-1).double().numpy()  # (2, A)
-        po = out["future_object"][0].softmax(-1).double().numpy()  # (2, O + 1)
+        pa = out["future_action"][0].softmax(-1).double().cpu().numpy()  # (2, A)
+        po = out["future_object"][0].softmax(-1).double().cpu().numpy()  # (2, O + 1)
         return pa[:, :, None] * po[:, None, :]
 
     def pair_probabilities(self, hand: int) -> np.ndarray:
@@ -248,7 +256,7 @@ class Planner:
         decoder runs on every candidate of every hand in one batch; bootstrapped windows
         re-encode the predicted history.
         """
-        base = self.builder.batch(self.history)
+        base = self._batch()
         rows = [(h, node, c) for h, node, cands in requests for c in cands]
         B = len(rows)
         batch = {k: v.expand(B, *v.shape[1:]).clone() for k, v in base.items()}
@@ -268,8 +276,9 @@ class Planner:
         enc = type(enc)(**{k: v.expand(B, *v.shape[1:]) for k, v in enc.__dict__.items()})
         out = self.model.decoder(enc, batch)
         self.forwards += 1
-        nodes = torch.tensor([node for _, node, _ in rows])
-        xyz = self.metres(out["motion"][torch.arange(B), nodes].double().numpy())  # (B, P, 3)
+        nodes = torch.tensor([node for _, node, _ in rows], device=self.device)
+        ids = torch.arange(B, device=self.device)
+        xyz = self.metres(out["motion"][ids, nodes].double().cpu().numpy())  # (B, P, 3)
         H, P, stride = self.spec.H, self.spec.P, self.spec.stride
         for _ in range(self.cfg.rollout_steps - 1):
             # bootstrap: the predicted window becomes the newest history (positions valid,
@@ -293,7 +302,7 @@ class Planner:
             }
             out = self.model(batch)
             self.forwards += 1
-            more = self.metres(out["motion"][torch.arange(B), nodes].double().numpy())
+            more = self.metres(out["motion"][ids, nodes].double().cpu().numpy())
             xyz = np.concatenate([xyz, more], axis=1)  # (B, L, 3)
         split = np.cumsum([len(c) for _, _, c in requests])[:-1]
         return np.split(xyz, split)

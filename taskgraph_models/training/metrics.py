@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from taskgraph_models.batch import IGNORE
+from taskgraph_models.device import to_device
 
 #: metric name -> (output key, label key)
 ACCURACIES = {
@@ -73,13 +74,6 @@ class MetricAccumulator:
             res[f"{name}_bal"] = float((hits[seen] / sup[seen]).mean())
         res["motion_rmse_m"] = (self.sq_err / self.n_motion) ** 0.5 if self.n_motion else nan
         return res
-
-
-def to_device(batch: dict[str, Tensor], device: str | torch.device) -> dict[str, Tensor]:
-    """The batch on ``device``: unchanged on the CPU, pinned and copied non-blocking elsewhere."""
-    if torch.device(device).type == "cpu":
-        return batch
-    return {k: v.pin_memory().to(device, non_blocking=True) for k, v in batch.items()}
 
 
 @torch.no_grad()

@@ -34,10 +34,11 @@ from bimacs_pipeline.io import atomic_write_json
 from bimacs_pipeline.vocab import Vocabulary
 from taskgraph_models.bundle import CONFIG, Bundle, load_optimizer_state, read_config
 from taskgraph_models.data import GraphWindows, validation_takes
+from taskgraph_models.device import resolve_device, to_device
 from taskgraph_models.models import build_model
 from taskgraph_models.training.floors import floor_metrics
 from taskgraph_models.training.loss import TaskLoss
-from taskgraph_models.training.metrics import MetricAccumulator, evaluate, to_device
+from taskgraph_models.training.metrics import MetricAccumulator, evaluate
 from taskgraph_models.training.schedule import lr_factor
 
 #: TrainConfig fields that say where and how fast a run executes, not what it computes
@@ -92,17 +93,6 @@ class RunResult:
     history: list[dict] = field(default_factory=list)
     resumed_from: int | None = None
     best_epoch: int | None = None
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` -> cuda where available, else cpu; refuses cuda where there is none."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} asked for but torch sees no CUDA device")
-    if name != "cpu" and not name.startswith("cuda"):
-        raise ValueError(f"device {name!r}: use auto, cpu or cuda")
-    return torch.device(name)
 
 
 def _seed_all(seed: int) -> None:

@@ -131,7 +131,7 @@ def test_translation_augmentation_keeps_displacements(real_store):
 
 
 def test_device_is_resolved_or_refused_clearly():
-    from taskgraph_models.training.trainer import resolve_device
+    from taskgraph_models.device import resolve_device
 
     assert resolve_device("cpu").type == "cpu"
     assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")

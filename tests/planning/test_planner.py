@@ -288,3 +288,15 @@ def test_rollout_sigma_comes_from_the_bundle_validation(library):
     b.provenance = {}
     assert rollout_sigma(b, PlannerConfig()) == DEFAULT_ROLLOUT_SIGMA_M
     assert p.sigma == DEFAULT_ROLLOUT_SIGMA_M  # the test bundle records no training
+
+
+def test_planner_device(library):
+    """cpu is the tested default; auto resolves to what torch sees; cuda without CUDA refused."""
+    p = _planner(library, PlannerConfig(device="auto"))
+    assert p.device.type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert next(p.model.parameters()).device.type == p.device.type
+    _run(p, FakeScene())
+    assert p.query(FakeScene(), 0, 2).decision is not None
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA"):
+            _planner(library, PlannerConfig(device="cuda"))

@@ -1,0 +1,28 @@
+"""Where a model runs: the device named on the command line, and batches moved onto it.
+
+Shared by training and planning (planning never imports training). CPU is the tested default;
+on CUDA, batches are pinned and copied non-blocking.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> cuda where available, else cpu; refuses cuda where there is none."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} asked for but torch sees no CUDA device")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise ValueError(f"device {name!r}: use auto, cpu or cuda")
+    return torch.device(name)
+
+
+def to_device(batch: dict[str, Tensor], device: str | torch.device) -> dict[str, Tensor]:
+    """The batch on ``device``: unchanged on the CPU, pinned and copied non-blocking elsewhere."""
+    if torch.device(device).type == "cpu":
+        return batch
+    return {k: v.pin_memory().to(device, non_blocking=True) for k, v in batch.items()}
