@@ -43,6 +43,7 @@ from bimacs_pipeline.relations import RelationConfig
 from bimacs_pipeline.vocab import ACTIONS
 from taskgraph_models.bundle import Bundle
 from taskgraph_models.device import resolve_device, to_device
+from taskgraph_models.models.base import Encoded
 from taskgraph_models.planning.ensemble import TemporalEnsemble
 from taskgraph_models.planning.library import ProMPLibrary
 from taskgraph_models.planning.online import ActionHistory, OnlineGraphBuilder
@@ -202,9 +203,19 @@ class Planner:
 
     # ------------------------------------------------------------------ decision
     @torch.no_grad()
-    def segment_probabilities(self) -> np.ndarray:
-        """(2, A, O + 1) p(a_F) p(o_F) per hand from a forward on the current state."""
-        out = self.model(self._batch())
+    def _encoded(self) -> tuple[dict[str, torch.Tensor], Encoded]:
+        """The current state's model input and its encoding: a query computes them once for
+        its decision and every round of candidate rollouts (the state does not change)."""
+        base = self._batch()
+        return base, self.model.encode(base)
+
+    @torch.no_grad()
+    def segment_probabilities(self, state: tuple[dict[str, torch.Tensor], Encoded] | None = None
+                              ) -> np.ndarray:  # fmt: skip
+        """(2, A, O + 1) p(a_F) p(o_F) per hand from a forward on the current state
+        (``state``: :meth:`_encoded`, computed here when not given)."""
+        base, enc = state or self._encoded()
+        out = self.model.decoder(enc, base)
         self.forwards += 1
         pa = out["future_action"][0].softmax(-1).double().cpu().numpy()  # (2, A)
         po = out["future_object"][0].softmax(-1).double().cpu().numpy()  # (2, O + 1)
@@ -248,15 +259,17 @@ class Planner:
         return min(names, key=lambda n: float(np.linalg.norm(scene.target_xyz(n) - hand_xyz)))
 
     @torch.no_grad()
-    def _rollouts(self, requests: list[tuple[int, int, list[Candidate]]]) -> list[np.ndarray]:
+    def _rollouts(self, requests: list[tuple[int, int, list[Candidate]]],
+                  state: tuple[dict[str, torch.Tensor], Encoded] | None = None
+                  ) -> list[np.ndarray]:  # fmt: skip
         """Predicted hand centres (len(cands), L, 3) in metres per (hand, hand node, candidates).
 
         The candidates change only the decoder's input (the hand's current pair and its action
         history, as if the candidate had started now), so the scene is encoded once and the
         decoder runs on every candidate of every hand in one batch; bootstrapped windows
-        re-encode the predicted history.
+        re-encode the predicted history. ``state``: :meth:`_encoded`, computed when not given.
         """
-        base = self._batch()
+        base, enc = state or self._encoded()
         rows = [(h, node, c) for h, node, cands in requests for c in cands]
         B = len(rows)
         batch = {k: v.expand(B, *v.shape[1:]).clone() for k, v in base.items()}
@@ -272,7 +285,6 @@ class Planner:
             batch["past_object"][i, h, -1] = c.object_class
             batch["past_start"][i, h, -1], batch["past_mask"][i, h, -1] = now, True
             batch["action"][i, h], batch["object"][i, h] = c.action, c.object_class
-        enc = self.model.encode(base)
         enc = type(enc)(**{k: v.expand(B, *v.shape[1:]) for k, v in enc.__dict__.items()})
         out = self.model.decoder(enc, batch)
         self.forwards += 1
@@ -345,8 +357,9 @@ class Planner:
     def query_hands(self, scene: Scene, hands: list[tuple[int, int]]) -> list[QueryResult]:
         """Query several free hands at once, each independently; their candidates share one
         encoder and one decoder forward per (re)query round."""
+        state = self._encoded()  # one encoding of the scene for the whole query
         if self.cfg.decide_on == "segment":
-            seg = self.segment_probabilities()
+            seg = self.segment_probabilities(state)
             joint = {h: self.masked(seg[h], scene.precondition_mask(h)) for h, _ in hands}
         else:
             joint = {h: self.masked(self.pair_probabilities(h), scene.precondition_mask(h))
@@ -368,7 +381,7 @@ class Planner:
             if not requests:
                 break
             scored = []
-            for (h, _, cands), roll in zip(requests, self._rollouts(requests)):
+            for (h, _, cands), roll in zip(requests, self._rollouts(requests, state)):
                 self._motion_scores(scene, h, cands, roll)
                 res[h].candidates = cands
                 scored.append((h, max(cands, key=lambda c: c.score)))
