@@ -44,6 +44,17 @@ def _cuts(t: pa.Table, K: int) -> tuple[np.ndarray, bool]:
     return np.searchsorted(k, np.arange(K + 1)), bool(np.all(np.diff(k) >= 0))
 
 
+def _sorted_rows(v: Validation, rel: str, t: pa.Table, K: int
+                 ) -> tuple[np.ndarray, np.ndarray] | None:  # fmt: skip
+    """Row offsets (K + 1,) and each row's take (rows,) of a table with any number of rows per
+    take; None (reported) when take_idx is not sorted."""
+    cuts, ordered = _cuts(t, K)
+    if not ordered:
+        v.add(rel, "rows are not sorted by take_idx")
+        return None
+    return cuts, np.repeat(np.arange(K), np.diff(cuts))
+
+
 def _per_take_counts(v: Validation, rel: str, t: pa.Table, want: np.ndarray) -> np.ndarray | None:
     """Row offsets when every take has ``want[k]`` rows (in take_idx order), else None."""
     cuts, ordered = _cuts(t, len(want))
@@ -114,11 +125,8 @@ def _consistency(v: Validation, meta: ShardMeta, t: dict[str, pa.Table]) -> dict
 
     rel = f"{base}/edges.parquet"
     ed = t["edges"]
-    ecut, ordered = _cuts(ed, K)
-    if not ordered:
-        v.add(rel, "rows are not sorted by take_idx")
-    else:
-        k = np.repeat(np.arange(K), np.diff(ecut))
+    if (rows := _sorted_rows(v, rel, ed, K)) is not None:
+        ecut, k = rows
         f, s, o = column(ed, "frame"), column(ed, "subject"), column(ed, "object")
         if np.any(f >= T[k]) or np.any(f < 0):
             v.add(rel, "frame beyond the take's n_frames")
@@ -132,11 +140,8 @@ def _consistency(v: Validation, meta: ShardMeta, t: dict[str, pa.Table]) -> dict
 
     rel = f"{base}/segments.parquet"
     sg = t["segments"]
-    scut, ordered = _cuts(sg, K)
-    if not ordered:
-        v.add(rel, "rows are not sorted by take_idx")
-    else:
-        k = np.repeat(np.arange(K), np.diff(scut))
+    if (rows := _sorted_rows(v, rel, sg, K)) is not None:
+        scut, k = rows
         start, end, hand = column(sg, "start"), column(sg, "end"), column(sg, "hand")
         if np.any((start < 0) | (end <= start) | (end > T[k])):
             v.add(rel, "segments that are empty or outside their take's frames")
