@@ -38,7 +38,9 @@ def inside(root: str | Path, *parts: str) -> Path:
 
 
 def pid_alive(pid: int) -> bool:
-    """Whether a process of this id exists (a reused id reads as alive: leftovers then wait)."""
+    """Whether a process of this id exists and runs (a reused id reads as alive: leftovers then
+    wait). A zombie, killed but not yet reaped by its new parent (a killed run's workers are
+    reparented to init, which may reap them late), is dead: it writes nothing any more."""
     if pid == os.getpid():
         return True
     try:
@@ -47,7 +49,11 @@ def pid_alive(pid: int) -> bool:
         return False
     except PermissionError:
         return True
-    return True
+    try:  # Linux: the state letter follows the ")" that closes the command name
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True  # no /proc (or the process just ended): as alive, the safe side
+    return stat[stat.rindex(")") + 2 :][:1] != "Z"
 
 
 def remove_stale(paths: list[Path]) -> list[Path]:

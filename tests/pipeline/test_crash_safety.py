@@ -10,6 +10,7 @@ import random
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
@@ -128,3 +129,24 @@ def test_kill_build_graphs_at_random_moments(reference, tmp_path):
 
 def test_graph_config_of_the_reference_is_the_default(reference):
     assert ShardMeta.read(reference / "sh").config == GraphConfig().to_dict()
+
+
+def test_a_zombie_writer_counts_as_dead():
+    """A killed worker that its new parent has not reaped yet writes nothing: its leftovers go."""
+    from bimacs_pipeline.io import pid_alive
+
+    live = subprocess.Popen(["sleep", "30"])
+    done = subprocess.Popen(["true"])  # exits at once and stays a zombie until waited for
+    try:
+        deadline = time.monotonic() + 10
+        stat = Path(f"/proc/{done.pid}/stat")
+        while stat.read_text().rsplit(")", 1)[1].split()[0] != "Z":
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert not pid_alive(done.pid)
+        assert pid_alive(live.pid) and pid_alive(os.getpid())
+    finally:
+        live.kill()
+        live.wait()
+        done.wait()
+    assert not pid_alive(done.pid)
