@@ -534,6 +534,9 @@ def plan_eval_cmd(
     pair_rule: Annotated[
         PairRule, typer.Option(help="mask and p(a) p(o): product, or p(a) p(o | feasible for a)")
     ] = PairRule.product,
+    break_idle_deadlock: Annotated[
+        bool, typer.Option(help="never both hands idle at once (the paper's planner: off)")
+    ] = True,
     device: DeviceOpt = Device.cpu,
 ) -> None:
     """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE)."""
@@ -550,7 +553,8 @@ def plan_eval_cmd(
             raise typer.BadParameter("--checkpoint is required with --policy model")
         bundle = Bundle.from_pretrained(checkpoint)
     cfg = PlannerConfig(k=k, decide_on=decide_on.value, rollout_sigma_m=rollout_sigma_m,
-                        pair_rule=pair_rule.value, device=device.value)  # fmt: skip
+                        pair_rule=pair_rule.value, device=device.value,
+                        break_idle_deadlock=break_idle_deadlock)  # fmt: skip
     with _rich_progress() as prog:
         bar = prog.add_task(f"plan-eval {task}", total=trials)
         plan_eval(task, trials, lib, out, bundle, cfg=cfg, seed=seed, policy=policy,

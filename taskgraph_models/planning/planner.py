@@ -95,6 +95,12 @@ class PlannerConfig:
     pair_rule: str = "product"
     #: silent, off: after a primitive ends, do not pick the same (action, object) again at once
     exclude_repeat: bool = False
+    #: never both hands idle at once: a hand may not choose idle while the other hand's
+    #: current primitive is idle too (of two hands deciding together, the one with the lower
+    #: p(idle)). Both waiting is a fixed point: the scene stands still, the history does not
+    #: change, and every later query sees the same input and returns the same idle. False: the
+    #: paper's planner, which stalls there (results.md, Table II ablations)
+    break_idle_deadlock: bool = True
     fps: float = 30.0
     #: where the model runs: cpu (tested), cuda, or auto (cuda where present)
     device: str = "cpu"
@@ -350,6 +356,22 @@ class Planner:
         return [Candidate(int(ai), int(oi), self._instance_for(scene, hand, int(oi)),
                           float(joint[ai, oi])) for ai, oi in zip(a, o)]  # fmt: skip
 
+    def _break_idle_deadlock(self, joint: dict[int, np.ndarray]) -> None:
+        """Zero idle in ``joint`` (hand -> masked (A, O + 1) pairs) where both hands would
+        otherwise wait at once (``PlannerConfig.break_idle_deadlock``); a hand with no other
+        feasible pair keeps idle."""
+        idle = ACTIONS.index("idle")
+        others_idle = [h for h in (0, 1) if h not in joint and self.history.current(h)[0] == idle]
+        if others_idle:
+            forced = list(joint)
+        elif len(joint) == 2 and all(self.history.current(h)[0] == idle for h in joint):
+            forced = [min(joint, key=lambda h: joint[h][idle].sum())]
+        else:
+            return
+        for h in forced:
+            if np.delete(joint[h], idle, axis=0).sum() > 0:
+                joint[h][idle] = 0.0
+
     def query(self, scene: Scene, hand: int, hand_node: int) -> QueryResult:
         """Choose the next primitive of ``hand`` (see the module docstring)."""
         return self.query_hands(scene, [(hand, hand_node)])[0]
@@ -369,6 +391,8 @@ class Planner:
                 if self.history.segments[h]:
                     a, o, _ = self.history.segments[h][-1]
                     joint[h][a, o if o >= 0 else self.n_objects] = 0.0
+        if self.cfg.break_idle_deadlock:
+            self._break_idle_deadlock(joint)
         res = {h: QueryResult(h, None) for h, _ in hands}
         open_ = dict(hands)  # hand -> node, still to decide
         for _ in range(self.cfg.max_rejections):

@@ -300,3 +300,49 @@ def test_planner_device(library):
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="no CUDA"):
             _planner(library, PlannerConfig(device="cuda"))
+
+
+def test_no_two_hands_idle_at_once(library):
+    """While one hand idles, the other may not choose idle (a fixed point: nothing moves, the
+    history does not change, every later query returns idle again) unless idle is all it has;
+    of two idle hands deciding together, the one with the lower p(idle) must act. Off, the
+    pairs are left as the model gave them."""
+    idle, approach, none = ACTION_ID["idle"], ACTION_ID["approach"], 17
+    joint = np.zeros((len(ACTIONS), 18))
+    joint[idle, none], joint[approach, OBJECT_ID["cup"]] = 0.8, 0.1
+
+    def rule(cfg, executed, query):
+        p = _planner(library, cfg)
+        for hand, action in executed:
+            p.executed(hand, action, -1 if action == idle else OBJECT_ID["cup"])
+        pairs = {h: joint.copy() for h in query}
+        p._break_idle_deadlock(pairs)
+        return pairs
+
+    got = rule(PlannerConfig(), [(0, idle)], [1])[1]
+    assert got[idle].sum() == 0.0 and got[approach, OBJECT_ID["cup"]] == 0.1
+    assert rule(PlannerConfig(), [(0, approach)], [1])[1][idle, none] == 0.8  # other hand busy
+    both = rule(PlannerConfig(), [(0, idle), (1, idle)], [0, 1])
+    assert sorted(both[h][idle].sum() for h in (0, 1)) == [0.0, 0.8]  # exactly one must act
+    only_idle = np.zeros_like(joint)
+    only_idle[idle, none] = 0.5
+    p = _planner(library)
+    p.executed(0, idle, -1)
+    pairs = {1: only_idle.copy()}
+    p._break_idle_deadlock(pairs)
+    assert pairs[1][idle, none] == 0.5  # nothing else feasible: idle stays
+
+    class IdleScene(FakeScene):  # idle (object: none) is feasible too
+        def precondition_mask(self, hand):
+            m = super().precondition_mask(hand)
+            m[idle, none] = True
+            return m
+
+    scene, seg = IdleScene(), np.broadcast_to(joint, (2, *joint.shape))
+    off = PlannerConfig(break_idle_deadlock=False)
+    for cfg, want in ((PlannerConfig(), approach), (off, idle)):
+        q = _planner(library, cfg)
+        q.segment_probabilities = lambda state=None: seg.copy()
+        _run(q, scene)
+        q.executed(0, idle, -1)
+        assert q.query(scene, 1, 3).decision.action == want
