@@ -99,6 +99,10 @@ class DecoderConfig:
     #: silent: dropout on the pooled scene summary mean_H g_u where the stage-1/2 classifiers
     #: read it (0: off)
     stage_dropout: Rate = 0.0
+    #: silent: per training sample, the probability that the stage-1/2 classifiers see a zero
+    #: scene summary instead of mean_H g_u (drop-path / modality dropout): they must also
+    #: predict from the current pair alone, as decoder_only does (0: off)
+    scene_drop: Rate = 0.0
 
 
 @dataclass(frozen=True)

@@ -86,6 +86,9 @@ class MultiStageDecoder(nn.Module):
         as the queries see them (B, 2, A + O1)."""
         A, O1, B = self.A, self.O1, g_bar.shape[0]
         g_bar = self.stage_dropout(g_bar)
+        if self.training and self.cfg.scene_drop > 0:
+            keep = torch.rand(B, 1, device=g_bar.device) >= self.cfg.scene_drop  # (B, 1)
+            g_bar = g_bar * keep.to(g_bar.dtype)
         cur = torch.cat([one_hot(batch["action"], A), one_hot(batch["object"], O1)], -1)
         x1 = torch.cat([cur.flatten(1), g_bar], -1)  # (B, 2 (A + O1) + D)
         next_a = self.next_action(x1).view(B, 2, A)  # (B, 2 A) -> (B, 2, A)

@@ -207,6 +207,9 @@ def train_run(
             break
         model.train()
         rng = np.random.default_rng([cfg.seed, epoch])
+        # the model's own randomness (dropout, scene_drop) from a stream of (seed, epoch) too,
+        # so a resumed run draws what an uninterrupted one would
+        torch.manual_seed(int(np.random.SeedSequence([cfg.seed, epoch, 1]).generate_state(1)[0]))
         t0, total, n = time.perf_counter(), 0.0, 0
         fit_acc = MetricAccumulator(torch.as_tensor(train_ds.std))
         for step, batch in enumerate(train_ds.iter_batches(cfg.batch_size, generator=rng)):

@@ -82,6 +82,37 @@ def test_resume_equals_uninterrupted_and_seeds_reproduce(store, tmp_path):
     assert a.metrics["motion_rmse_m"] > 0
 
 
+def test_resume_with_dropout_and_scene_drop_equals_uninterrupted(store, tmp_path):
+    """The model's own randomness is drawn from a (seed, epoch) stream: a resumed run with
+    dropout and scene_drop gives the uninterrupted run's weights."""
+    tr, te, norm = _fold(store)
+    noisy = TINY | {"decoder": TINY["decoder"] | {"dropout": 0.2, "scene_drop": 0.5}}
+    train_run(store, tr, te, "mpnn", tmp_path / "a", QUICK, norm, noisy)
+    train_run(store, tr, te, "mpnn", tmp_path / "b", replace(QUICK, epochs=1), norm, noisy)
+    assert train_run(store, tr, te, "mpnn", tmp_path / "b", QUICK, norm, noisy).resumed_from == 1
+    wa = Bundle.from_pretrained(tmp_path / "a" / "last").model.state_dict()
+    wb = Bundle.from_pretrained(tmp_path / "b" / "last").model.state_dict()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_scene_drop_hides_the_scene_from_the_stage_classifiers(store):
+    """scene_drop = 1: in training, stages 1 and 2 see a zero scene summary (their logits do
+    not depend on the encoder); in evaluation they always see it."""
+    tr, _, norm = _fold(store)
+    b = GraphWindows(store, tr, norm).batch(np.arange(4))
+    model = build_model("mpnn", window=store.meta.window,
+                        **(TINY | {"decoder": TINY["decoder"] | {"scene_drop": 1.0}}))  # fmt: skip
+    dec = model.decoder
+    g1, g2 = torch.randn(4, 16), torch.randn(4, 16)
+    heads = ("next_action", "future_object")
+    dec.train()
+    a, c = dec.stages(g1, b)[0], dec.stages(g2, b)[0]
+    assert all(torch.equal(a[k], c[k]) for k in heads)
+    dec.eval()
+    a, c = dec.stages(g1, b)[0], dec.stages(g2, b)[0]
+    assert not torch.allclose(a["next_action"], c["next_action"])
+
+
 def test_bundle_refuses_mismatches(store, tmp_path):
     tr, te, norm = _fold(store)
     train_run(store, tr, te, "decoder_only", tmp_path / "r", QUICK, norm, TINY)
