@@ -537,6 +537,9 @@ def plan_eval_cmd(
     break_idle_deadlock: Annotated[
         bool, typer.Option(help="never both hands idle at once (the paper's planner: off)")
     ] = True,
+    motion_weight: Annotated[
+        float, typer.Option(help="score = p x motion score ** w (1: the paper's product)")
+    ] = 1.0,
     device: DeviceOpt = Device.cpu,
 ) -> None:
     """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE)."""
@@ -554,7 +557,8 @@ def plan_eval_cmd(
         bundle = Bundle.from_pretrained(checkpoint)
     cfg = PlannerConfig(k=k, decide_on=decide_on.value, rollout_sigma_m=rollout_sigma_m,
                         pair_rule=pair_rule.value, device=device.value,
-                        break_idle_deadlock=break_idle_deadlock)  # fmt: skip
+                        break_idle_deadlock=break_idle_deadlock,
+                        motion_weight=motion_weight)  # fmt: skip
     with _rich_progress() as prog:
         bar = prog.add_task(f"plan-eval {task}", total=trials)
         plan_eval(task, trials, lib, out, bundle, cfg=cfg, seed=seed, policy=policy,

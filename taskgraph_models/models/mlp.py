@@ -40,9 +40,8 @@ class ConcatLinear(nn.Module):
     def forward(self, *xs: Tensor) -> Tensor:
         if len(xs) != len(self.d_ins):
             raise ValueError(f"expected {len(self.d_ins)} inputs, got {len(xs)}")
-        out: Tensor | None = None
-        for x, w in zip(xs, self.weight.split(self.d_ins, dim=1)):
-            y = x @ w.T
-            out = y if out is None else out + y
-        assert out is not None
-        return out + self.bias
+        ws = self.weight.split(self.d_ins, dim=1)
+        out = nn.functional.linear(xs[0], ws[0], self.bias)  # the bias rides on the first product
+        for x, w in zip(xs[1:], ws[1:]):
+            out = out + x @ w.T
+        return out

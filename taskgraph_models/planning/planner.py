@@ -101,6 +101,8 @@ class PlannerConfig:
     #: change, and every later query sees the same input and returns the same idle. False: the
     #: paper's planner, which stalls there (results.md, Table II ablations)
     break_idle_deadlock: bool = True
+    #: score = probability x motion score ** motion_weight (1: the paper's product)
+    motion_weight: float = 1.0
     fps: float = 30.0
     #: where the model runs: cpu (tested), cuda, or auto (cuda where present)
     device: str = "cpu"
@@ -108,6 +110,8 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if self.decide_on not in ("segment", "step"):
             raise ValueError(f"decide_on must be 'segment' or 'step', not {self.decide_on!r}")
+        if not 0.0 <= self.motion_weight <= 10.0:
+            raise ValueError(f"motion_weight must lie in [0, 10], not {self.motion_weight}")
         if self.pair_rule not in ("object_given_action", "product"):
             raise ValueError(
                 f"pair_rule must be 'object_given_action' or 'product', not {self.pair_rule!r}"
@@ -347,7 +351,7 @@ class Planner:
                 c.motion_score = float(np.exp(-d * d / (2 * keep.sum())))
             jump = float(np.linalg.norm(roll[0] - state[:3]))
             c.motion_score *= float(np.exp(-max(0.0, jump - cfg.jump_tol_m) / cfg.jump_scale_m))
-            c.score = c.probability * c.motion_score
+            c.score = c.probability * c.motion_score**cfg.motion_weight
 
     def _candidates(self, scene: Scene, hand: int, joint: np.ndarray) -> list[Candidate]:
         flat = np.argsort(joint, axis=None)[::-1][: self.cfg.k]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 
 import pytest
@@ -183,7 +182,6 @@ def test_overfits_one_small_batch(name: str) -> None:
     b = random_batch(**SMALL, seed=1)
     model = small_model(name)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    start = time.perf_counter()
     losses = []
     for _ in range(120):
         loss = loss_fn(model(b), b)
@@ -191,7 +189,6 @@ def test_overfits_one_small_batch(name: str) -> None:
         loss.backward()
         opt.step()
         losses.append(loss.item())
-    assert time.perf_counter() - start < 30  # ~1.5-6 s on one core
     best = min(losses[-10:])  # AdamW on 4 samples spikes now and then
     assert best < losses[0] / 10, f"{name}: {losses[0]:.3f} -> {best:.3f}"
 

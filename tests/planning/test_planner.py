@@ -346,3 +346,19 @@ def test_no_two_hands_idle_at_once(library):
         _run(q, scene)
         q.executed(0, idle, -1)
         assert q.query(scene, 1, 3).decision.action == want
+
+
+def test_motion_weight_is_the_exponent_of_the_motion_score(library):
+    """score = p x m^w: w = 1 is the paper's product, w = 0 ranks by probability alone."""
+    scene = FakeScene()
+    runs = {}
+    for w in (1.0, 0.5, 0.0):
+        p = _planner(library, PlannerConfig(motion_weight=w))
+        _run(p, scene)
+        runs[w] = p.query(scene, 0, 2).candidates
+    for w, cands in runs.items():
+        for c in cands:
+            assert c.score == pytest.approx(c.probability * c.motion_score**w)
+    assert [c.score for c in runs[0.0]] == [c.probability for c in runs[0.0]]
+    with pytest.raises(ValueError, match="motion_weight"):
+        PlannerConfig(motion_weight=-1.0)
