@@ -18,10 +18,18 @@ from typing import Literal
 
 import h5py
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
-from bimacs_pipeline.errors import BimacsError
-from bimacs_pipeline.graphs.format import HDF5_FILE, PARQUET_DIR, ShardMeta
+from bimacs_pipeline.errors import BimacsError, FormatVersionError
+from bimacs_pipeline.graphs.format import (
+    HDF5_FILE,
+    HDF5_TAKE_GROUP,
+    PARQUET_DIR,
+    SHARD_FORMAT_VERSION,
+    ShardLayout,
+    ShardMeta,
+)
 from bimacs_pipeline.io import sha256_file
 
 
@@ -110,21 +118,40 @@ def _assemble(meta: ShardMeta, per_take: list[dict[str, np.ndarray]]) -> GraphSt
 
 
 def _read_hdf5(folder: Path, meta: ShardMeta) -> list[dict[str, np.ndarray]]:
+    layout = ShardLayout(folder)
     out = []
-    with h5py.File(folder / HDF5_FILE, "r") as f:
+    with h5py.File(layout.hdf5, "r") as f:
+        v = f.attrs.get("format_version")
+        if v != SHARD_FORMAT_VERSION:
+            raise FormatVersionError(
+                f"{layout.hdf5}: root attribute format_version {v}, shards.json and this toolkit "
+                f"say {SHARD_FORMAT_VERSION}; rebuild: `bimacs build-graphs DATASET_DIR --out "
+                f"{folder} --force`"
+            )
         for t in meta.takes:
-            g = f["takes"][t["take_id"]]
+            g = f[HDF5_TAKE_GROUP.format(take_id=t["take_id"])]
             out.append({k: g[k][()] for k in g if k != "instances"})
     return out
 
 
+def read_table(folder: Path, table: str) -> pa.Table:
+    """One table of the shard folder: its part files in order, as one Arrow table."""
+    layout = ShardLayout(folder)
+    parts = layout.parts(table)
+    if not parts:
+        raise BimacsError(
+            f"{layout.table_dir(table)}: no part files ({layout.rel(layout.part(table))}); "
+            "rebuild with `bimacs build-graphs --force`"
+        )
+    return pa.concat_tables([pq.read_table(p) for p in parts])
+
+
 def _read_parquet(folder: Path, meta: ShardMeta) -> list[dict[str, np.ndarray]]:
-    base = folder / PARQUET_DIR
-    takes = pq.read_table(base / "takes.parquet").to_pandas()
-    frames = pq.read_table(base / "frames.parquet")
-    nodes = pq.read_table(base / "nodes.parquet")
-    edges = pq.read_table(base / "edges.parquet")
-    segs = pq.read_table(base / "segments.parquet")
+    takes = read_table(folder, "takes").to_pandas()
+    frames = read_table(folder, "frames")
+    nodes = read_table(folder, "nodes")
+    edges = read_table(folder, "edges")
+    segs = read_table(folder, "segments")
 
     def split(table, key="take_idx"):  # rows are sorted by take_idx: cut by counts
         col = table.column(key).to_numpy()

@@ -1,8 +1,13 @@
 """Writing take graphs into a shard folder (Parquet and HDF5), atomically.
 
 Everything is written under temporary names and renamed into place when the whole build has
-succeeded; ``shards.json`` is written last. The temporary folder carries the builder's process id
-(``.building-<pid>``), so that the next build removes what a killed one left (``build.py``).
+succeeded; ``shards.json`` is written last. The paths are :class:`~bimacs_pipeline.graphs.format.
+ShardLayout`'s: each table its own dataset folder ``parquet/<table>/`` (one part file, one row
+group per take), ``graphs.h5`` with the arrays of ``format.HDF5_ARRAYS`` and a self-describing
+root (``format.hdf5_root_attrs``). A commit also removes what the folder held that the new
+build does not describe: a format-2 ``graphs.parquet/`` and the files of a format not built.
+The temporary folder carries the builder's process id (``.building-<pid>``), so that the next
+build removes what a killed one left (``build.py``).
 """
 
 from __future__ import annotations
@@ -16,7 +21,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from bimacs_pipeline.graphs.format import HDF5_FILE, PARQUET_DIR, TABLES
+from bimacs_pipeline.graphs.format import (
+    HDF5_ARRAYS,
+    HDF5_FILE,
+    HDF5_TAKE_GROUP,
+    LEGACY_PARQUET_DIR,
+    PARQUET_DIR,
+    TABLES,
+    ShardLayout,
+    hdf5_root_attrs,
+)
 from bimacs_pipeline.graphs.take_graph import TakeGraph
 from bimacs_pipeline.vocab import TASK_ID
 
@@ -69,17 +83,29 @@ def _tables(g: TakeGraph, k: int) -> dict[str, pa.Table]:
     }  # fmt: skip
 
 
+def _hdf5_arrays(g: TakeGraph) -> dict[str, np.ndarray]:
+    """The take's arrays under the names of ``format.HDF5_ARRAYS``."""
+    arrays = {"pos": g.pos, "valid": g.valid, "edges": g.edges, **dict(_label_arrays(g)),
+              "object_ids": g.object_ids, "seg_hand": g.seg_hand, "seg_start": g.seg_start,
+              "seg_end": g.seg_end, "seg_action": g.seg_action, "seg_object": g.seg_object,
+              "instances": np.array(g.instances, dtype=object)}  # fmt: skip
+    return {a.name: arrays[a.name] for a in HDF5_ARRAYS}
+
+
 class ShardWriter:
-    """Streams take graphs into ``<out>/graphs.parquet/*.parquet`` and ``<out>/graphs.h5``."""
+    """Streams take graphs into ``<out>/parquet/<table>/part-00000.parquet`` and
+    ``<out>/graphs.h5``."""
 
     def __init__(self, out: Path, formats: tuple[str, ...] = ("parquet", "hdf5")) -> None:
         self.out = out
         self.formats = formats
         self._tmp = out / f".building-{os.getpid()}"
         shutil.rmtree(self._tmp, ignore_errors=True)
-        (self._tmp / PARQUET_DIR).mkdir(parents=True)
+        self._tmp.mkdir(parents=True)
+        self._layout = ShardLayout(self._tmp)
         self._pq: dict[str, pq.ParquetWriter] = {}
-        self._h5 = h5py.File(self._tmp / HDF5_FILE, "w") if "hdf5" in formats else None
+        self._h5 = h5py.File(self._layout.hdf5, "w") if "hdf5" in formats else None
+        self._take_ids: list[str] = []
         self.n = 0
 
     def add(self, g: TakeGraph) -> int:
@@ -88,8 +114,10 @@ class ShardWriter:
         if "parquet" in self.formats:
             for name, table in _tables(g, k).items():
                 if name not in self._pq:
+                    path = self._layout.part(name, 0)
+                    path.parent.mkdir(parents=True)
                     self._pq[name] = pq.ParquetWriter(
-                        self._tmp / PARQUET_DIR / f"{name}.parquet",
+                        path,
                         TABLES[name],
                         compression="zstd",
                         use_dictionary=[
@@ -104,7 +132,7 @@ class ShardWriter:
                     )
                 self._pq[name].write_table(table)  # one row group per take
         if self._h5 is not None:
-            grp = self._h5.create_group(f"takes/{g.take_id}")
+            grp = self._h5.create_group(HDF5_TAKE_GROUP.format(take_id=g.take_id))
             grp.attrs.update(
                 take_idx=k,
                 source_take=g.source_take,
@@ -115,47 +143,53 @@ class ShardWriter:
                 fps=g.fps,
             )
             opts = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
-            for name, arr in (
-                ("pos", g.pos),
-                ("valid", g.valid),
-                ("edges", g.edges),
-                *_label_arrays(g),
-                ("object_ids", g.object_ids),
-                ("seg_hand", g.seg_hand),
-                ("seg_start", g.seg_start),
-                ("seg_end", g.seg_end),
-                ("seg_action", g.seg_action),
-                ("seg_object", g.seg_object),
-            ):
-                grp.create_dataset(name, data=arr, **(opts if arr.size > 1024 else {}))
-            grp.create_dataset(
-                "instances", data=np.array(g.instances, dtype=object), dtype=h5py.string_dtype()
-            )
+            for name, arr in _hdf5_arrays(g).items():
+                if arr.dtype == object:  # the instance names
+                    grp.create_dataset(name, data=arr, dtype=h5py.string_dtype())
+                else:
+                    grp.create_dataset(name, data=arr, **(opts if arr.size > 1024 else {}))
+        self._take_ids.append(g.take_id)
         self.n += 1
         return k
 
     def close(self, commit: bool = True) -> list[Path]:
-        """Finish the files; with ``commit`` move them into place (replacing older shards)."""
+        """Finish the files; with ``commit`` move them into place (replacing older shards) and
+        remove the outputs the new build does not describe."""
         for w in self._pq.values():
             w.close()
         if self._h5 is not None:
+            self._h5.attrs.update(hdf5_root_attrs(self._take_ids))
             self._h5.close()
         if not commit:
             shutil.rmtree(self._tmp, ignore_errors=True)
             return []
         written = []
-        for name in (PARQUET_DIR, HDF5_FILE):
-            src = self._tmp / name
-            if name == HDF5_FILE and self._h5 is None:
-                continue
-            dst = self.out / name
-            if dst.is_dir():
-                old = self.out / f".old-{os.getpid()}-{name}"
-                os.replace(dst, old)
-                os.replace(src, dst)
-                shutil.rmtree(old)
+        built = {PARQUET_DIR: "parquet" in self.formats, HDF5_FILE: self._h5 is not None}
+        for name, is_built in built.items():
+            src, dst = self._tmp / name, self.out / name
+            if is_built:
+                _replace(src, dst, self.out / f".old-{os.getpid()}-{name}")
+                written.append(dst)
             else:
-                os.replace(src, dst)
-            written.append(dst)
+                _remove(dst)
+        _remove(self.out / LEGACY_PARQUET_DIR)
         shutil.rmtree(self._tmp, ignore_errors=True)
         return written
+
+
+def _replace(src: Path, dst: Path, old: Path) -> None:
+    """Move ``src`` to ``dst``; a folder at ``dst`` is first renamed to ``old`` (a rename cannot
+    replace a non-empty folder) and removed after."""
+    if dst.is_dir():
+        os.replace(dst, old)
+        os.replace(src, dst)
+        shutil.rmtree(old)
+    else:
+        os.replace(src, dst)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir():
+        shutil.rmtree(path)
+    elif path.exists():
+        path.unlink()

@@ -1,19 +1,21 @@
-"""Validation of a shard folder (``shards.json``, ``graphs.parquet/``, ``graphs.h5``).
+"""Validation of a shard folder (``shards.json``, ``parquet/<table>/``, ``graphs.h5``).
 
 Checked:
 
 * ``shards.json``: readable, the shard format version, this toolkit's vocabulary;
-* each table of :data:`bimacs_pipeline.graphs.format.TABLES`: present, readable, the declared
-  schema; its sha256 where the build recorded one (``report.sha256``, written since this
-  check exists; older shard folders are checked without);
+* each table of :data:`bimacs_pipeline.graphs.format.TABLES`: its dataset folder
+  ``parquet/<table>/`` holds part files, each readable and of the declared schema; every file
+  the build recorded in ``report.sha256`` is present with that sha256;
 * the tables against each other and against ``shards.json``: ``takes`` lists the take graphs of
   ``shards.json`` in order with their frame and node counts; ``frames`` has each take's frames
   0..T-1 in order; ``nodes`` T x N rows per take with nodes below N; ``edges`` only ordered pairs
   of distinct nodes of the take, frames below T and non-zero masks; ``segments`` lie inside
   their take and the frames' segment indices point at a segment of the same hand; labels lie in
   the vocabulary;
-* ``graphs.h5`` where the build wrote it: a group per take whose positions, validity, relation
-  masks and actions equal the Parquet tables (the two formats hold the same content).
+* ``graphs.h5`` where the build wrote it: the root's attributes (``format.hdf5_root_attrs``),
+  a group per take with every array of ``format.HDF5_ARRAYS`` in its dtype, and positions,
+  validity, relation masks and actions equal to the Parquet tables (the two formats hold the
+  same content).
 """
 
 from __future__ import annotations
@@ -25,7 +27,18 @@ import numpy as np
 import pyarrow as pa
 
 from bimacs_pipeline.errors import FormatVersionError
-from bimacs_pipeline.graphs.format import HDF5_FILE, META_FILE, PARQUET_DIR, TABLES, ShardMeta
+from bimacs_pipeline.graphs.format import (
+    HDF5_ARRAYS,
+    HDF5_FILE,
+    HDF5_TAKE_GROUP,
+    META_FILE,
+    PARQUET_DIR,
+    PARQUET_TABLE_DIR,
+    TABLES,
+    ShardLayout,
+    ShardMeta,
+    hdf5_root_attrs,
+)
 from bimacs_pipeline.inspect.problems import (
     Validation,
     check_sha256,
@@ -36,6 +49,8 @@ from bimacs_pipeline.inspect.problems import (
 from bimacs_pipeline.vocab import ACTIONS, DEFAULT_VOCABULARY, OBJECTS
 
 _TAKE_KEYS = ("take_id", "n_frames", "n_nodes")
+#: each table's dataset folder, relative to the shard folder (how problems name it)
+_REL = {name: PARQUET_TABLE_DIR.format(table=name) for name in TABLES}
 
 
 def _cuts(t: pa.Table, K: int) -> tuple[np.ndarray, bool]:
@@ -77,29 +92,28 @@ def _per_take_counts(v: Validation, rel: str, t: pa.Table, want: np.ndarray) -> 
 
 def _consistency(v: Validation, meta: ShardMeta, t: dict[str, pa.Table]) -> dict | None:
     """Cross-table checks; returns the arrays the HDF5 comparison needs."""
-    base = PARQUET_DIR
     takes = t["takes"]
     K = len(meta.takes)
     if takes.num_rows != K:
-        v.add(f"{base}/takes.parquet", f"{takes.num_rows} rows, shards.json lists {K} takes")
+        v.add(_REL["takes"], f"{takes.num_rows} rows, shards.json lists {K} takes")
         return None
     if not np.array_equal(column(takes, "take_idx"), np.arange(K)):
-        v.add(f"{base}/takes.parquet", "take_idx is not 0..K-1 in order")
+        v.add(_REL["takes"], "take_idx is not 0..K-1 in order")
     rows = takes.to_pylist()
     for k, (row, want) in enumerate(zip(rows, meta.takes)):
         for key in _TAKE_KEYS:
             if row[key] != want[key]:
                 v.add(
-                    f"{base}/takes.parquet",
+                    _REL["takes"],
                     f"take_idx {k}: {key} {row[key]!r}, shards.json says {want[key]!r}",
                 )
         if len(row["instances"]) != row["n_nodes"] or len(row["object_ids"]) != row["n_nodes"]:
-            v.add(f"{base}/takes.parquet", f"take_idx {k}: instances/object_ids are not n_nodes")
+            v.add(_REL["takes"], f"take_idx {k}: instances/object_ids are not n_nodes")
     T = column(takes, "n_frames").astype(np.int64)
     N = column(takes, "n_nodes").astype(np.int64)
     out: dict = {"T": T, "N": N}
 
-    rel = f"{base}/frames.parquet"
+    rel = _REL["frames"]
     if (fcut := _per_take_counts(v, rel, t["frames"], T)) is not None:
         fr = t["frames"]
         local = np.arange(fr.num_rows) - np.repeat(fcut[:-1], T)
@@ -116,14 +130,14 @@ def _consistency(v: Validation, meta: ShardMeta, t: dict[str, pa.Table]) -> dict
                     v.add(rel, f"{c}_{hand}: {p}")
         out["fcut"] = fcut
 
-    rel = f"{base}/nodes.parquet"
+    rel = _REL["nodes"]
     if (ncut := _per_take_counts(v, rel, t["nodes"], T * N)) is not None:
         node = column(t["nodes"], "node")
         if np.any(node >= np.repeat(N, T * N)) or np.any(node < 0):
             v.add(rel, "node index beyond the take's n_nodes")
         out["ncut"] = ncut
 
-    rel = f"{base}/edges.parquet"
+    rel = _REL["edges"]
     ed = t["edges"]
     if (rows := _sorted_rows(v, rel, ed, K)) is not None:
         ecut, k = rows
@@ -138,7 +152,7 @@ def _consistency(v: Validation, meta: ShardMeta, t: dict[str, pa.Table]) -> dict
             v.add(rel, "edges with an empty relation mask (absent pairs are not stored)")
         out["ecut"] = ecut
 
-    rel = f"{base}/segments.parquet"
+    rel = _REL["segments"]
     sg = t["segments"]
     if (rows := _sorted_rows(v, rel, sg, K)) is not None:
         scut, k = rows
@@ -160,30 +174,55 @@ def _consistency(v: Validation, meta: ShardMeta, t: dict[str, pa.Table]) -> dict
                     ok &= hand[np.where(ok, seg + scut[:-1][kf], 0)] == h
                 if not np.all(ok):
                     v.add(
-                        f"{base}/frames.parquet",
+                        _REL["frames"],
                         f"segment_{name}: {int(np.sum(~ok))} frame(s) "
                         f"not pointing at a {name}-hand segment of their take",
                     )
     return out
 
 
+def _hdf5_root(v: Validation, f: h5py.File, meta: ShardMeta) -> None:
+    """The root attributes must be what the build writes for these takes."""
+    want = hdf5_root_attrs([t["take_id"] for t in meta.takes])
+    for key, val in want.items():
+        if key not in f.attrs:
+            v.add(HDF5_FILE, f"root attribute {key} missing")
+            continue
+        got = f.attrs[key]
+        got = [str(x) for x in got] if isinstance(val, list) else got
+        got = got.decode() if isinstance(got, bytes) else got
+        if got != val:
+            v.add(HDF5_FILE, f"root attribute {key} is {got!r}, expected {val!r}")
+
+
 def _hdf5(v: Validation, root: Path, meta: ShardMeta, t: dict[str, pa.Table], idx: dict) -> None:
-    """Compare every take group of graphs.h5 with the Parquet tables."""
+    """Compare graphs.h5's root attributes and every take group with the Parquet tables."""
     try:
         f = h5py.File(root / HDF5_FILE, "r")
     except OSError as e:
         v.add(HDF5_FILE, f"unreadable HDF5 ({e})")
         return
     with f:
+        _hdf5_root(v, f, meta)
         nodes, edges, frames = t["nodes"], t["edges"], t["frames"]
         x, y, z = (column(nodes, c) for c in "xyz")
         valid = column(nodes, "valid")
         act = np.stack([column(frames, "action_left"), column(frames, "action_right")], -1)
         for k, rec in enumerate(meta.takes):
-            where = f"{HDF5_FILE}:/takes/{rec['take_id']}"
-            g = f.get(f"takes/{rec['take_id']}")
+            group = HDF5_TAKE_GROUP.format(take_id=rec["take_id"])
+            where = f"{HDF5_FILE}:/{group}"
+            g = f.get(group)
             if g is None:
-                v.add(HDF5_FILE, f"no group /takes/{rec['take_id']}")
+                v.add(HDF5_FILE, f"no group /{group}")
+                continue
+            wrong = [
+                f"{a.name} ({'missing' if a.name not in g else g[a.name].dtype})"
+                for a in HDF5_ARRAYS
+                if a.name not in g or (a.dtype != "str" and g[a.name].dtype != np.dtype(a.dtype))
+            ]
+            if wrong:
+                v.add(where, f"arrays missing or of another dtype than format.HDF5_ARRAYS: "
+                             f"{', '.join(wrong)}")  # fmt: skip
                 continue
             Tk, Nk = int(idx["T"][k]), int(idx["N"][k])
             try:
@@ -222,6 +261,20 @@ def _hdf5(v: Validation, root: Path, meta: ShardMeta, t: dict[str, pa.Table], id
                 v.add(where, f"{', '.join(differs)} differ from {PARQUET_DIR}/")
 
 
+def _read_dataset(v: Validation, layout: ShardLayout, name: str, schema: pa.Schema
+                  ) -> pa.Table | None:  # fmt: skip
+    """A table's part files, each read and checked against its schema, as one table; None
+    (reported) when the folder has none or any part is unusable."""
+    parts = layout.parts(name)
+    if not parts:
+        v.add(_REL[name], f"table missing (no {PARQUET_DIR}/{name}/part-*.parquet)")
+        return None
+    read = [read_table(v, layout.root, layout.rel(p), schema) for p in parts]
+    if any(t is None for t in read):
+        return None
+    return pa.concat_tables(read)  # type: ignore[arg-type]
+
+
 def validate_shards(root: str | Path) -> Validation:
     """Every problem of a shard folder; see the module docstring."""
     root = Path(root)
@@ -238,15 +291,16 @@ def validate_shards(root: str | Path) -> Validation:
         v.add(META_FILE, "vocabulary differs from this toolkit's (bimacs_pipeline/vocab.py)")
     v.count("takes", len(meta.takes))
     sums: dict[str, str] = meta.report.get("sha256", {})
+    layout = ShardLayout(root)
     for rel, want in sums.items():
         if (root / rel).exists():
             check_sha256(v, root, rel, want, "shards.json's report.sha256")
-        elif rel == HDF5_FILE or not rel.startswith(PARQUET_DIR):
+        else:
             v.add(rel, "missing (shards.json records a checksum for it)")
     tables = {}
     if "parquet" in meta.formats:
         for name, schema in TABLES.items():
-            tables[name] = read_table(v, root, f"{PARQUET_DIR}/{name}.parquet", schema)
+            tables[name] = _read_dataset(v, layout, name, schema)
     idx = None
     if tables and all(x is not None for x in tables.values()):
         idx = _consistency(v, meta, tables)  # type: ignore[arg-type]

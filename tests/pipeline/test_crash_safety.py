@@ -49,16 +49,16 @@ def test_leftovers_of_dead_processes_are_removed(release, reference, tmp_path):
     live = take / f".labels.parquet.tmp-{os.getpid()}"  # a running writer's: kept
     for p in [*stale, live]:
         p.write_bytes(b"partial")
-    (sh / f".building-{dead}" / "graphs.parquet").mkdir(parents=True)
-    (sh / f".old-{dead}-graphs.parquet").mkdir()
+    (sh / f".building-{dead}" / "parquet").mkdir(parents=True)
+    (sh / f".old-{dead}-parquet").mkdir()
     res = ingest([release], ds, name="synth", jobs=1)
     assert len(res.warnings) == 2 and not any(p.exists() for p in stale) and live.exists()
     out = build_graphs(ds, sh, force=True)
     assert sorted(out.notes) == [
         f"removed .building-{dead}, left by a killed build",
-        f"removed .old-{dead}-graphs.parquet, left by a killed build",
+        f"removed .old-{dead}-parquet, left by a killed build",
     ]
-    assert sorted(p.name for p in sh.iterdir()) == ["graphs.h5", "graphs.parquet", "shards.json"]
+    assert sorted(p.name for p in sh.iterdir()) == ["graphs.h5", "parquet", "shards.json"]
 
 
 def test_strict_with_workers_reports_every_take_the_manifest_holds(tmp_path):
@@ -124,7 +124,7 @@ def test_kill_build_graphs_at_random_moments(reference, tmp_path):
             assert shard_problems(sh, ShardMeta.read(sh)) == []
         subprocess.run([*cmd, str(sh)], check=True, capture_output=True)
         assert json.loads((sh / "shards.json").read_bytes())["report"]["sha256"] == want
-    assert sorted(p.name for p in sh.iterdir()) == ["graphs.h5", "graphs.parquet", "shards.json"]
+    assert sorted(p.name for p in sh.iterdir()) == ["graphs.h5", "parquet", "shards.json"]
 
 
 def test_graph_config_of_the_reference_is_the_default(reference):

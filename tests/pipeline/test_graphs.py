@@ -20,6 +20,7 @@ from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.takearrays import load_take
 from bimacs_pipeline.preprocess import PreprocessConfig
 from taskgraph_models.data import GraphWindows, loso_takes
+from tests._doc_reads import CHECKS, run_read
 from tests.conftest import REPO
 
 STATIC_AND_DYNAMIC = sum(1 << r for r in (1, 2, 3, 4, 5, 6, 9, 10, 11, 12, 13, 14))
@@ -88,14 +89,14 @@ def test_rerun_is_skipped_and_version_mismatch_refused(real_dataset, shards, tmp
 
 
 def test_readers_pandas_polars_duckdb_h5py(shards):
-    base = shards / "graphs.parquet"
+    base = shards / "parquet"
     n_nodes = duckdb.sql(
-        f"SELECT count(*) FROM '{base}/nodes.parquet' WHERE take_idx = 0 AND frame = 0"
+        f"SELECT count(*) FROM '{base}/nodes/*.parquet' WHERE take_idx = 0 AND frame = 0"
     ).fetchall()[0][0]
-    takes = pl.read_parquet(base / "takes.parquet")
+    takes = pl.read_parquet(base / "takes" / "*.parquet")
     assert n_nodes == takes["n_nodes"][0]
-    rel = duckdb.sql(f"SELECT count(*) FROM '{base}/edges.parquet'").fetchall()[0][0]
-    assert rel == len(pd.read_parquet(base / "edges.parquet"))
+    rel = duckdb.sql(f"SELECT count(*) FROM '{base}/edges/*.parquet'").fetchall()[0][0]
+    assert rel == len(pd.read_parquet(base / "edges"))
     out = subprocess.run(
         [sys.executable, str(REPO / "docs/examples/read_shards.py"), str(shards)],
         capture_output=True,
@@ -103,6 +104,13 @@ def test_readers_pandas_polars_duckdb_h5py(shards):
         check=True,
     )
     assert "frame 0 node centres" in out.stdout and "h5 pos" in out.stdout
+
+
+def test_documented_reads_on_the_real_recordings(shards):
+    """Every block of docs/reading-shards.md, as written, on the real shards."""
+    st = read_store(shards)
+    for name, check in CHECKS.items():
+        check(run_read(name, shards), st)
 
 
 def test_mirrored_copies_and_loso_split(shards):

@@ -222,20 +222,21 @@ def test_consistency_problems_are_found_behind_matching_checksums(synth, tmp_pat
 def test_corrupted_shards_fail_naming_each_problem(synth, tmp_path):
     sh = tmp_path / "sh"
     shutil.copytree(synth[1], sh)
-    frames = sh / "graphs.parquet" / "frames.parquet"
+    frames = sh / "parquet" / "frames" / "part-00000.parquet"
     _rewrite(frames, "action_left", 0, 5)  # a flipped label
-    (sh / "graphs.parquet" / "segments.parquet").unlink()
+    (sh / "parquet" / "segments" / "part-00000.parquet").unlink()
     h5 = sh / "graphs.h5"
     h5.write_bytes(h5.read_bytes()[:4096])
     v = validate(sh)
     got = {(p.path, p.problem.split(" ")[0]) for p in v.problems}
     assert got == {
-        ("graphs.parquet/frames.parquet", "sha256"),
-        ("graphs.parquet/segments.parquet", "table"),
+        ("parquet/frames/part-00000.parquet", "sha256"),
+        ("parquet/segments/part-00000.parquet", "missing"),  # recorded in shards.json
+        ("parquet/segments", "table"),  # no part file left
         ("graphs.h5", "sha256"),
     }, [str(p) for p in v.problems]
     res = CliRunner().invoke(app, ["validate", str(sh)], env={"COLUMNS": "300"})
-    assert res.exit_code == 1 and "segments.parquet" in res.output
+    assert res.exit_code == 1 and "parquet/segments" in res.output
 
 
 def test_shards_whose_formats_disagree_are_found(synth, tmp_path):
@@ -246,10 +247,10 @@ def test_shards_whose_formats_disagree_are_found(synth, tmp_path):
     meta["report"].pop("sha256")  # as written before checksums were recorded
     (sh / "shards.json").write_bytes(orjson.dumps(meta))
     assert validate(sh).ok
-    nodes = sh / "graphs.parquet" / "nodes.parquet"
+    nodes = sh / "parquet" / "nodes" / "part-00000.parquet"
     _rewrite(nodes, "x", 3, 9.0)
     v = validate(sh)
-    assert [p.problem for p in v.problems] == ["pos differ from graphs.parquet/"], v.problems
+    assert [p.problem for p in v.problems] == ["pos differ from parquet/"], v.problems
     assert v.problems[0].path.startswith("graphs.h5:/takes/" + meta["takes"][0]["take_id"])
 
 

@@ -47,13 +47,13 @@ def test_build_graphs_refuses_a_changed_input_table(release, tmp_path):
     assert "labels.parquet: sha256 differs" in r.output and "Traceback" not in r.output
 
 
-@pytest.mark.parametrize("fmt,file", [("hdf5", "graphs.h5"), ("parquet", "nodes.parquet")])
+@pytest.mark.parametrize("fmt,file", [("hdf5", "graphs.h5"), ("parquet", "part-00000.parquet")])
 def test_shards_are_verified_on_read_and_rebuilt_when_changed(release, tmp_path, fmt, file):
     ds, sh = tmp_path / "ds", tmp_path / "sh"
     ingest([release], ds, name="synth", jobs=1)
     build_graphs(ds, sh, GraphConfig(mirror=False))
     good = read_store(sh, fmt)
-    path = sh / file if file.endswith(".h5") else sh / "graphs.parquet" / file
+    path = sh / file if file.endswith(".h5") else sh / "parquet" / "nodes" / file
     flip_byte(path, 0.7)
     with pytest.raises(BimacsError, match=f"{file}: sha256 differs.*rebuild"):
         read_store(sh, fmt)
