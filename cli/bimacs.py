@@ -22,11 +22,11 @@ from typing import Annotated, Any
 import click
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 from rich.text import Text
 
 from bimacs_pipeline.errors import BimacsError
+from bimacs_taskgraph_cli.progress import CommandProgress, QuietOpt
 
 app = typer.Typer(
     help="KIT Bimanual Actions dataset pipeline.",
@@ -104,20 +104,14 @@ def ingest(
         bool, typer.Option(help="ingest takes without ground truth")
     ] = False,
     jobs: Annotated[int, typer.Option("--jobs", "-j", help="worker processes (0: all cores)")] = 0,
+    quiet: QuietOpt = False,
 ) -> None:
     """Read recordings into canonical per-take Parquet tables and a manifest."""
     from bimacs_pipeline.ingest.run import ingest as run
     from bimacs_pipeline.ingest.take import TakeOptions
 
-    with Progress(
-        TextColumn("[bold]ingest"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        transient=False,
-    ) as progress:
-        task = progress.add_task("takes", total=None)
+    with CommandProgress(console, quiet) as progress:
+        task = progress.add_task("ingest: takes", total=None)
 
         def on_progress(kind: str, done: int, total: int) -> None:
             progress.update(task, total=total, completed=done)
@@ -218,6 +212,7 @@ def build_graphs_cmd(
     ] = None,
     formats: Annotated[str, typer.Option(help="parquet,hdf5")] = "parquet,hdf5",
     force: Annotated[bool, typer.Option(help="rebuild even when up to date")] = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Preprocess, augment and write the per-frame graphs as Parquet and HDF5 shards."""
     import orjson
@@ -242,18 +237,11 @@ def build_graphs_cmd(
         cfg = GraphConfig.from_dict(d)
     except (TypeError, ValueError) as e:
         raise typer.BadParameter(str(e)) from None
-    with Progress(
-        TextColumn("[bold]build-graphs"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.description}"),
-        TimeElapsedColumn(),
-        console=console,
-    ) as prog:
-        task = prog.add_task("", total=None)
+    with CommandProgress(console, quiet) as prog:
+        task = prog.add_task("build-graphs", total=None)
 
         def on_progress(done: int, total: int, take_id: str) -> None:
-            prog.update(task, total=total, completed=done, description=take_id)
+            prog.update(task, total=total, completed=done, description=f"build-graphs {take_id}")
 
         res = build_graphs(
             dataset,
@@ -365,11 +353,18 @@ def export_lerobot_cmd(
     fps: Annotated[
         float | None, typer.Option(help="frame rate (takes at other rates are resampled)")
     ] = None,
+    quiet: QuietOpt = False,
 ) -> None:
     """Write the dataset in the LeRobot v3.0 layout: one episode per take."""
     from bimacs_pipeline.export.lerobot import export_lerobot
 
-    res = export_lerobot(dataset, out, fps=fps)
+    with CommandProgress(console, quiet) as prog:
+        task = prog.add_task("export-lerobot", total=None)
+
+        def on_progress(done: int, total: int, take_id: str) -> None:
+            prog.update(task, total=total, completed=done, description=f"export {take_id}")
+
+        res = export_lerobot(dataset, out, fps=fps, on_progress=on_progress)
     feats = res.info["features"]
     _print_rows(
         f"export-lerobot -> {out} (LeRobot {res.info['codebase_version']})",

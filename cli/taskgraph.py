@@ -18,19 +18,13 @@ from typing import Annotated, Any, NoReturn
 import click
 import typer
 from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
+from rich.progress import TaskID
 from rich.table import Table
 from rich.text import Text
 from typer.core import TyperGroup
 
 from bimacs_pipeline.errors import BimacsError
+from bimacs_taskgraph_cli.progress import CommandProgress, QuietOpt
 from taskgraph_models.models import MODELS
 from taskgraph_models.training.trainer import TrainConfig
 
@@ -205,31 +199,30 @@ def models() -> None:
     Console(width=max(Console().width, 120)).print(table)
 
 
-def _rich_progress() -> Progress:
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=console,
-        disable=not console.is_terminal,  # a log gets the results, not a bar's last frame
-    )
-
-
-def _epoch_printer(prog: Progress, bar, label: str, count_epochs: bool = False):
-    """An ``on_step`` callback: the bar's description shows epoch, step and loss; with
+class _EpochNotes:
+    """An ``on_step`` callback: a note when an epoch begins (a line in the plain mode), and the
+    live description shows epoch, step and loss; ``label[0]`` names the current run. With
     ``count_epochs`` the bar advances by one for every epoch begun after the first (a new run
     starting at epoch 0 counts too), for a bar whose total is the epochs of all runs."""
-    last = [None]
 
-    def on_step(epoch: int, step: int, loss: float) -> None:
-        if count_epochs and last[0] is not None and epoch != last[0]:
-            prog.advance(bar)
-        last[0] = epoch
-        prog.update(bar, description=f"{label} [epoch {epoch} step {step} loss {loss:.3g}]")
+    def __init__(self, prog: CommandProgress, bar: TaskID, label: list[str], epochs: int,
+                 count_epochs: bool = False) -> None:  # fmt: skip
+        self.prog, self.bar, self.label, self.epochs = prog, bar, label, epochs
+        self.count_epochs = count_epochs
+        self.last: int | None = None
 
-    return on_step
+    def new_run(self) -> None:
+        """The next step belongs to another run: its first epoch gets a note."""
+        self.last = None
+
+    def __call__(self, epoch: int, step: int, loss: float) -> None:
+        where = f"{self.label[0]} [epoch {epoch + 1}/{self.epochs}"
+        if epoch != self.last:
+            if self.count_epochs and self.last is not None:
+                self.prog.advance(self.bar)
+            self.prog.note(self.bar, where + "]")
+        self.last = epoch
+        self.prog.update(self.bar, description=f"{where} step {step} loss {loss:.3g}]")
 
 
 @app.command()
@@ -253,6 +246,7 @@ def cv(
     patience: PatienceOpt = _DEFAULT.patience or 0,
     translate_m: TranslateOpt = _DEFAULT.translate_m,
     paper_settings: PaperOpt = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Leave-one-subject-out cross-validation over subjects and seeds, beside the trivial
     floors of every fold; tables and a plot."""
@@ -263,19 +257,18 @@ def cv(
     store = read_store(shards)
     cfg = _train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
                      paper_settings, translate_m)  # fmt: skip
-    with _rich_progress() as prog:
-        bar = prog.add_task("cv", total=n_runs(store, names, seeds, task, subject))
+    with CommandProgress(console, quiet) as prog:
+        bar = prog.add_task("cv: runs", total=n_runs(store, names, seeds, task, subject))
         label = ["cv"]
+        on_step = _EpochNotes(prog, bar, label, cfg.epochs)
 
         def on_run(m: str, s: str, seed: int, what: str) -> None:
+            label[0] = f"cv {m} | held out {s} | seed {seed}"
+            on_step.new_run()
             if what == "done":
-                prog.advance(bar)
-            label[0] = f"{m} | held out {s} | seed {seed}"
-            prog.update(bar, description=f"{label[0]}: {what}")
-
-        def on_step(epoch: int, step: int, loss: float) -> None:
-            prog.update(bar, description=f"{label[0]} [epoch {epoch} step {step} "
-                                         f"loss {loss:.3g}]")  # fmt: skip
+                prog.update(bar, advance=1, description=f"{label[0]}: done")
+            else:
+                prog.note(bar, f"{label[0]}: {what}")
 
         df = cross_validate(
             store,
@@ -335,6 +328,7 @@ def train(
     patience: PatienceOpt = _DEFAULT.patience or 0,
     translate_m: TranslateOpt = _DEFAULT.translate_m,
     paper_settings: PaperOpt = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Train one model (resumes from OUT/last when present); selects the best validation
     epoch and prints the test metrics beside the fold's trivial floors."""
@@ -352,15 +346,16 @@ def train(
     )
     cfg = _train_cfg(epochs, batch, lr, seed, max_steps, device, validation, patience,
                      paper_settings, translate_m)  # fmt: skip
-    with _rich_progress() as prog:
+    with CommandProgress(console, quiet) as prog:
         bar = prog.add_task(name, total=cfg.epochs)
-        step_cb = _epoch_printer(prog, bar, name)
+        step_cb = _EpochNotes(prog, bar, [name], cfg.epochs)
 
         def on_step(epoch: int, step: int, loss: float) -> None:
             prog.update(bar, completed=epoch)
             step_cb(epoch, step, loss)
 
         res = train_run(store, tr, te, name, out, cfg, norm, on_step=on_step)
+        prog.update(bar, completed=cfg.epochs, description=f"{name}: done")  # early stops too
     if res.resumed_from is not None:
         console.print(f"resumed from epoch {res.resumed_from}")
     console.print(
@@ -404,6 +399,7 @@ def finetune(
     device: DeviceOpt = Device.cpu,
     validation: ValidationOpt = Validation.auto,
     patience: PatienceOpt = _DEFAULT.patience or 0,
+    quiet: QuietOpt = False,
 ) -> None:
     """Decoder-only finetuning (encoder frozen) on a small target dataset; with --protocol the
     paper's Table I: target only / pretrained not finetuned / finetuned."""
@@ -413,16 +409,17 @@ def finetune(
 
     cfg = _train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience)
     store = read_store(shards)
-    with _rich_progress() as prog:
+    with CommandProgress(console, quiet) as prog:
         runs = 2 * seeds if protocol else 1  # Table I: target only and finetuned, per seed
         bar = prog.add_task("finetune", total=runs * cfg.epochs)  # epochs (early stops end sooner)
-        on_step = _epoch_printer(prog, bar, "finetune", count_epochs=True)
+        on_step = _EpochNotes(prog, bar, ["finetune"], cfg.epochs, count_epochs=True)
         if protocol:
             table_one(checkpoint, store, out, cfg, seeds=tuple(range(seeds)), on_step=on_step)
         else:
             tr, te, how = target_split(store)
             res = run_finetune(checkpoint, store, tr, te, out, replace(cfg, seed=0),
                                on_step=on_step)  # fmt: skip
+        prog.update(bar, completed=runs * cfg.epochs, description="finetune: done")
     if protocol:
         _print_summary(out / "summary.md")
     else:
@@ -453,11 +450,27 @@ def promps(
     ] = "cooking,clear_up",
     demos: Annotated[int, typer.Option(help="robot demonstrations per task")] = 15,
     seed: Annotated[int, typer.Option(help="seed")] = 0,
+    quiet: QuietOpt = False,
 ) -> None:
     """Learn the ProMP library (one per action) from scripted robot demos in the simulation."""
-    from taskgraph_models.planning.evaluate import build_library
+    import numpy as np
 
-    lib = build_library([t.strip() for t in task.split(",")], demos, seed)
+    from tabletop_sim import promp_demos, robot_demonstrations
+    from taskgraph_models.planning.library import ProMPLibrary
+
+    # planning.evaluate.build_library's steps, one demonstration at a time for the progress:
+    # robot_demonstrations draws each demonstration from the generator in turn, so n calls of
+    # one give the library of one call of n (a test compares the two)
+    tasks = [t.strip() for t in task.split(",")]
+    rng = np.random.default_rng(seed)
+    recs = []
+    with CommandProgress(console, quiet) as prog:
+        bar = prog.add_task("promps: robot demonstrations", total=len(tasks) * demos)
+        for t in tasks:
+            for _ in range(demos):
+                recs += robot_demonstrations(t, 1, rng)
+                prog.update(bar, advance=1, description=f"promps: {t} demonstrations")
+    lib = ProMPLibrary(n_dims=7, n_weights_per_dim=10).fit(promp_demos(recs))
     path = lib.save(out if out.suffix == ".json" else out / "promps.json")
     console.print(f"{len(lib)} ProMPs ({', '.join(lib.actions())}) -> {path}")
 
@@ -535,6 +548,7 @@ def plan_eval_cmd(
         PairRule, typer.Option(help="mask and p(a) p(o): product, or p(a) p(o | feasible for a)")
     ] = PairRule.product,
     device: DeviceOpt = Device.cpu,
+    quiet: QuietOpt = False,
 ) -> None:
     """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE)."""
     from taskgraph_models.bundle import Bundle
@@ -551,8 +565,8 @@ def plan_eval_cmd(
         bundle = Bundle.from_pretrained(checkpoint)
     cfg = PlannerConfig(k=k, decide_on=decide_on.value, rollout_sigma_m=rollout_sigma_m,
                         pair_rule=pair_rule.value, device=device.value)  # fmt: skip
-    with _rich_progress() as prog:
-        bar = prog.add_task(f"plan-eval {task}", total=trials)
+    with CommandProgress(console, quiet) as prog:
+        bar = prog.add_task(f"plan-eval {task}: trials", total=trials)
         plan_eval(task, trials, lib, out, bundle, cfg=cfg, seed=seed, policy=policy,
                   max_seconds=max_seconds, on_trial=lambda i, r: prog.advance(bar))  # fmt: skip
     _print_summary(out / "summary.md")
