@@ -17,6 +17,7 @@ prints nothing in the plain mode, so per-step updates (an epoch's loss) do not f
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass, field
 from types import TracebackType
@@ -35,6 +36,10 @@ from rich.progress import (
 )
 
 Mode = Literal["live", "plain", "quiet"]
+#: a line of the plain mode (what log readers and the tests can match)
+PLAIN_LINE = re.compile(
+    r"^(?P<what>.+): (?P<done>\d+)(?:/(?P<total>\d+))? \[\d+:\d\d:\d\d elapsed", re.M
+)
 #: the ``--quiet`` option of every command that shows progress
 QuietOpt = Annotated[
     bool, typer.Option("--quiet", "-q", help="no progress output (results and errors still print)")

@@ -140,7 +140,8 @@ HDF5_TAKE_ATTRS = ("take_idx", "source_take", "augmentation", "dataset", "subjec
 
 def hdf5_root_attrs(take_ids: list[str]) -> dict[str, object]:
     """The attributes of ``graphs.h5``'s root group: enough to read the file without this
-    toolkit or ``shards.json`` (``arrays``, ``dtypes`` and ``shapes`` are aligned lists)."""
+    toolkit or ``shards.json`` (``arrays``, ``dtypes``, ``shapes`` and ``docs`` are aligned
+    lists)."""
     return {
         "format_version": SHARD_FORMAT_VERSION,
         "groups": ["takes"],
@@ -151,11 +152,13 @@ def hdf5_root_attrs(take_ids: list[str]) -> dict[str, object]:
         "arrays": [a.name for a in HDF5_ARRAYS],
         "dtypes": [a.dtype for a in HDF5_ARRAYS],
         "shapes": [a.shape_text for a in HDF5_ARRAYS],
+        "docs": [a.doc for a in HDF5_ARRAYS],
         "dims": orjson.dumps(HDF5_DIMS).decode(),
     }
 
 
-def _rebuild_hint(folder: Path) -> str:
+def rebuild_hint(folder: Path) -> str:
+    """How to rebuild the shard folder ``folder`` (every refusal ends with it)."""
     return f"rebuild: `bimacs build-graphs DATASET_DIR --out {folder} --force`"
 
 
@@ -166,7 +169,7 @@ def refuse_legacy(folder: Path, found: object) -> FormatVersionError:
     return FormatVersionError(
         f"{folder / META_FILE}: graph shard format version {found}{was}, this toolkit reads "
         f"{SHARD_FORMAT_VERSION} (one dataset folder per table under {PARQUET_DIR}/); "
-        + _rebuild_hint(folder)
+        + rebuild_hint(folder)
     )
 
 
@@ -247,7 +250,7 @@ class ShardMeta:
                 f"{path}: no shard metadata; run `bimacs build-graphs`"
             ) from None
         except orjson.JSONDecodeError as e:
-            raise FormatVersionError(f"{path}: not valid JSON ({e}); {_rebuild_hint(folder)}"
+            raise FormatVersionError(f"{path}: not valid JSON ({e}); {rebuild_hint(folder)}"
                                      ) from None  # fmt: skip
         v = d.get("format_version") if isinstance(d, dict) else None
         if v != SHARD_FORMAT_VERSION:
@@ -257,7 +260,7 @@ class ShardMeta:
             meta.graph_config  # noqa: B018 (validated here, so that a bad window names the file)
         except (TypeError, ValueError, KeyError) as e:
             raise FormatVersionError(
-                f"{path}: not shard metadata ({e}); {_rebuild_hint(folder)}"
+                f"{path}: not shard metadata ({e}); {rebuild_hint(folder)}"
             ) from None
         return meta
 

@@ -29,6 +29,7 @@ from bimacs_pipeline.graphs.format import (
     SHARD_FORMAT_VERSION,
     ShardLayout,
     ShardMeta,
+    rebuild_hint,
 )
 from bimacs_pipeline.io import sha256_file
 
@@ -125,8 +126,7 @@ def _read_hdf5(folder: Path, meta: ShardMeta) -> list[dict[str, np.ndarray]]:
         if v != SHARD_FORMAT_VERSION:
             raise FormatVersionError(
                 f"{layout.hdf5}: root attribute format_version {v}, shards.json and this toolkit "
-                f"say {SHARD_FORMAT_VERSION}; rebuild: `bimacs build-graphs DATASET_DIR --out "
-                f"{folder} --force`"
+                f"say {SHARD_FORMAT_VERSION}; {rebuild_hint(folder)}"
             )
         for t in meta.takes:
             g = f[HDF5_TAKE_GROUP.format(take_id=t["take_id"])]
@@ -141,7 +141,7 @@ def read_table(folder: Path, table: str) -> pa.Table:
     if not parts:
         raise BimacsError(
             f"{layout.table_dir(table)}: no part files ({layout.rel(layout.part(table))}); "
-            "rebuild with `bimacs build-graphs --force`"
+            + rebuild_hint(folder)
         )
     return pa.concat_tables([pq.read_table(p) for p in parts])
 

@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from bimacs_pipeline.graphs import read_store
+from bimacs_taskgraph_cli.progress import PLAIN_LINE
 from bimacs_taskgraph_cli.taskgraph import app
 from taskgraph_models.bundle import BundleError
 from tests._tiny_bundle import tiny_run
@@ -136,7 +137,8 @@ CASES = list(_cases({k: Path(k) for k in ("shards", "run", "bad", "missing")}, P
 def test_a_bad_input_is_one_line_naming_the_file(inputs, tmp_path, case):
     args, named = _cases(inputs, tmp_path / "out")[case]
     r = CliRunner().invoke(app, args)
-    lines = [line for line in r.output.splitlines() if line.strip()]
+    # progress before the error is allowed: CliRunner's stderr is no terminal, so plain lines
+    lines = [x for x in r.output.splitlines() if x.strip() and not PLAIN_LINE.match(x)]
     assert r.exit_code == 2, r.output
     assert len(lines) == 1 and lines[0].startswith("error: "), r.output
     assert str(named) in lines[0], r.output
@@ -163,7 +165,8 @@ def test_training_divergence_exits_non_zero(inputs, tmp_path):
     r = CliRunner().invoke(app, ["train", "--shards", str(inputs["shards"]), "--out",
                                  str(tmp_path / "r"), "--model", "decoder_only", "--epochs", "1",
                                  "--max-steps", "3", "--lr", "1e30"])  # fmt: skip
-    lines = [line for line in r.output.splitlines() if line.strip()]
+    # progress before the error is allowed: CliRunner's stderr is no terminal, so plain lines
+    lines = [x for x in r.output.splitlines() if x.strip() and not PLAIN_LINE.match(x)]
     assert r.exit_code == 2, r.output
     assert "at epoch 0 step" in lines[-1] and "Traceback" not in r.output, r.output
     assert not (tmp_path / "r" / "final").exists()

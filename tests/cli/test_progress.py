@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import io
 import os
-import re
 import subprocess
 import sys
 
@@ -14,12 +13,10 @@ from rich.console import Console
 from typer.testing import CliRunner
 
 from bimacs_taskgraph_cli.bimacs import app as bimacs_app
+from bimacs_taskgraph_cli.progress import PLAIN_LINE as LINE
 from bimacs_taskgraph_cli.progress import CommandProgress
 from bimacs_taskgraph_cli.taskgraph import app as taskgraph_app
 from tests._tiny_bundle import tiny_run
-
-#: a plain progress line: "<description>: <done>/<total> [<elapsed> elapsed...]"
-LINE = re.compile(r"^(?P<what>.+): (?P<done>\d+)/(?P<total>\d+) \[\d+:\d\d:\d\d elapsed", re.M)
 
 
 def _console(terminal: bool) -> tuple[Console, io.StringIO]:
