@@ -53,7 +53,6 @@ NOT_RUN: dict[tuple[str, str], str] = {
     ("README.md", "bimacs ingest ../shared/data/real/*.tar.xz --out data/real"):
         "the real recordings take minutes here (tests/pipeline/test_ingest_real.py ingests "
         "them) and the KIT release zips are not on this machine",
-    # the docs below are being edited on another branch; their markers are added at the merge
     ("docs/planning.md", "taskgraph promps --task cooking,clear_up --demos 15 --out promps.json"
                          "   # robot ProMP library"):
         "needs a trained BUNDLE; README's second example runs these commands on demo_out",
@@ -69,9 +68,13 @@ NOT_RUN: dict[tuple[str, str], str] = {
     ("docs/results.md", "bimacs synth runs/synth/release && bimacs ingest runs/synth/release "
                         "--out runs/synth/dataset"):
         "the measured synthetic run of docs/results.md (default sizes, 8 epochs) takes hours",
+    ("docs/results.md", "for m in mpnn decoder_only transformer lagamtzis; do for task in "
+                        "clear_up cooking; do"):
+        "needs the Table II bundles of scripts/robot_table2.sh (hours on CPU); README's "
+        "second example runs plan-eval on demo_out",
 }  # fmt: skip
 #: docs whose blocks are listed in NOT_RUN without a marker yet (edited on another branch)
-MARKS_PENDING = {"docs/planning.md", "docs/results.md"}
+MARKS_PENDING: set[str] = set()
 
 _FENCE = re.compile(
     r"(?:^<!-- (?P<mark>synopsis|example(?:: not run: (?P<reason>.*?))?) -->\n)?"
