@@ -453,24 +453,13 @@ def promps(
     quiet: QuietOpt = False,
 ) -> None:
     """Learn the ProMP library (one per action) from scripted robot demos in the simulation."""
-    import numpy as np
+    from taskgraph_models.planning.evaluate import build_library
 
-    from tabletop_sim import promp_demos, robot_demonstrations
-    from taskgraph_models.planning.library import ProMPLibrary
-
-    # planning.evaluate.build_library's steps, one demonstration at a time for the progress:
-    # robot_demonstrations draws each demonstration from the generator in turn, so n calls of
-    # one give the library of one call of n (a test compares the two)
     tasks = [t.strip() for t in task.split(",")]
-    rng = np.random.default_rng(seed)
-    recs = []
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task("promps: robot demonstrations", total=len(tasks) * demos)
-        for t in tasks:
-            for _ in range(demos):
-                recs += robot_demonstrations(t, 1, rng)
-                prog.update(bar, advance=1, description=f"promps: {t} demonstrations")
-    lib = ProMPLibrary(n_dims=7, n_weights_per_dim=10).fit(promp_demos(recs))
+        lib = build_library(tasks, demos, seed, on_demo=lambda t: prog.update(
+            bar, advance=1, description=f"promps: {t} demonstrations"))  # fmt: skip
     path = lib.save(out if out.suffix == ".json" else out / "promps.json")
     console.print(f"{len(lib)} ProMPs ({', '.join(lib.actions())}) -> {path}")
 

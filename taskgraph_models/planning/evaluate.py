@@ -45,11 +45,19 @@ COLUMNS = ("success_rate", "infeasibility_rate", "motion_rmse_m")
 
 
 def build_library(tasks: Sequence[str], n_demos: int, seed: int = 0,
-                  n_weights_per_dim: int = 10) -> ProMPLibrary:  # fmt: skip
-    """One ProMP per action from scripted robot demonstrations of ``tasks`` in the simulation."""
+                  n_weights_per_dim: int = 10,
+                  on_demo: Callable[[str], None] | None = None) -> ProMPLibrary:  # fmt: skip
+    """One ProMP per action from scripted robot demonstrations of ``tasks`` in the simulation;
+    ``on_demo(task)`` is called after each demonstration (progress). The demonstrations are
+    drawn one at a time from one generator, which gives what one draw of n would."""
 
     rng = np.random.default_rng(seed)
-    recs = [r for t in tasks for r in robot_demonstrations(t, n_demos, rng)]
+    recs = []
+    for t in tasks:
+        for _ in range(n_demos):
+            recs += robot_demonstrations(t, 1, rng)
+            if on_demo is not None:
+                on_demo(t)
     return ProMPLibrary(n_dims=7, n_weights_per_dim=n_weights_per_dim).fit(promp_demos(recs))
 
 

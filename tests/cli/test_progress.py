@@ -126,14 +126,19 @@ def test_a_piped_stderr_gets_plain_lines(tmp_path):
     assert not LINE.search(r.stderr) and "ProMPs" in r.stderr  # the result still prints
 
 
-def test_promps_one_demonstration_at_a_time_is_the_library_of_build_library(tmp_path):
-    """`taskgraph promps` draws the demonstrations one by one (for its progress); the library is
-    the one planning.evaluate.build_library fits from all at once."""
-    from taskgraph_models.planning.evaluate import build_library
+def test_promps_one_demonstration_at_a_time_is_the_library_of_one_draw(tmp_path):
+    """`taskgraph promps` (build_library) draws the demonstrations one by one for its progress;
+    the library equals the one fitted from one draw of n demonstrations per task."""
+    import numpy as np
+
+    from tabletop_sim import promp_demos, robot_demonstrations
+    from taskgraph_models.planning.library import ProMPLibrary
 
     out = tmp_path / "cli.json"
     args = ["promps", "--task", "cooking,clear_up", "--demos", "2", "--seed", "1",
             "--out", str(out)]
     assert CliRunner().invoke(taskgraph_app, [*args, "-q"]).exit_code == 0
-    ref = build_library(["cooking", "clear_up"], 2, 1).save(tmp_path / "ref.json")
-    assert out.read_bytes() == ref.read_bytes()
+    rng = np.random.default_rng(1)
+    recs = [r for t in ("cooking", "clear_up") for r in robot_demonstrations(t, 2, rng)]
+    ref = ProMPLibrary(n_dims=7, n_weights_per_dim=10).fit(promp_demos(recs))
+    assert out.read_bytes() == ref.save(tmp_path / "ref.json").read_bytes()
