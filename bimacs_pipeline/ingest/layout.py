@@ -78,10 +78,44 @@ def _task_problem(task: str) -> str | None:
     return f"task folder {task[:80]!r} is not a task of the vocabulary (vocab.TASKS)"
 
 
+@dataclass(frozen=True)
+class _Folder:
+    """What a member's folder says about it (see :func:`_folder`): the take it lies in and the
+    path from the take folder to the member's own folder."""
+
+    subject: str
+    task: str
+    take: str
+    prefix: str  # name[: end of the take folder]
+    rest: str  # the folders between the take folder and the member, each followed by "/"
+
+
+def _folder(folder: str) -> _Folder | None:
+    """The take a member in ``folder`` belongs to, whatever the member's file name, or None
+    when the file name decides (a ground-truth ``<take>.json``) or no take is named.
+
+    ``_MEMBER`` reads ``subject/task/take`` followed by ``/`` and anything: with a
+    placeholder file name the match, if any, is the one of every file in the folder (its
+    leftmost start lies inside the folder, before any match that could use the file name; a
+    file name with a newline is read whole instead, as ``.`` and ``$`` treat it apart)."""
+    m = _MEMBER.search(f"{folder}/\x00")
+    if m is None:
+        return None
+    return _Folder(m["subject"], m["task"], m["take"], m.string[: m.end("take")], m["rest"][:-1])
+
+
+def _key(where: _Folder, profile: SourceProfile, dataset: str) -> str:
+    subject, take = profile.folder_name(where.subject), profile.folder_name(where.take)
+    return f"{dataset}/{subject}/{where.task}/{take}"
+
+
 def discover(
     names_per_source: list[list[str]], profiles: list[SourceProfile], datasets: list[str]
 ) -> Layout:
-    """Group the members of all sources into takes keyed by ``dataset/subject/task/take``."""
+    """Group the members of all sources into takes keyed by ``dataset/subject/task/take``.
+
+    A folder is read once (:func:`_folder`), not once per member: the KIT release has hundreds
+    of thousands of frame files in a few thousand folders."""
     takes: dict[str, TakeFiles] = {}
     cam_norm: list[Member] = []
     ignored = 0
@@ -90,31 +124,53 @@ def discover(
     for si, names in enumerate(names_per_source):
         prof = profiles[si]
         twice = {n for n, c in Counter(names).items() if c > 1}
+        seen: dict[str, tuple[_Folder, str] | None] = {}  # folder -> (its take, take key)
+        frame_folders: dict[str, tuple[TakeFiles, dict[int, Member]]] = {}
         for name in dict.fromkeys(names):  # each distinct name once, in order
-            m = _MEMBER.search(name)
-            if m is None:
-                if _CAM_NORM.search(name):
-                    cam_norm.append((si, name))
-                else:
-                    ignored += 1
+            folder, _, file = name.rpartition("/")
+            hot = frame_folders.get(folder)
+            if hot is not None and (f := _FRAME_FILE.match(file)) and "\n" not in file:
+                # the common case, a frame file in a frame folder seen before: as below
+                if name in twice:
+                    hot[0].problems.append(f"{name}: the member name occurs twice in its source")
+                hot[1][int(f["frame"])] = (si, name)
                 continue
-            rest = m["rest"] or ""
-            fk, meta = _FRAME_KIND.match(rest), _META.match(rest)
-            if not (m["gt"] or fk or meta):
+            if "\n" in file:  # ``$`` and ``.`` treat a newline apart: the whole name decides
+                hit = None
+            elif folder in seen:
+                hit = seen[folder]
+            else:
+                w = _folder(folder)
+                hit = seen[folder] = None if w is None else (w, _key(w, prof, datasets[si]))
+            if hit is not None:
+                where, key = hit
+                gt, rest = False, where.rest + file
+            else:  # a ground-truth file names its take itself, or nothing does
+                m = _MEMBER.search(name)
+                if m is None:
+                    if _CAM_NORM.search(name):
+                        cam_norm.append((si, name))
+                    else:
+                        ignored += 1
+                    continue
+                gt, rest = m["gt"] is not None, m["rest"] or ""
+                where = _Folder(m["subject"], m["task"], m["take"], name[: m.end("take")], rest)
+                key = _key(where, prof, datasets[si])
+            fk = None if gt else _FRAME_KIND.match(rest)
+            if not (gt or fk or _META.match(rest)):
                 ignored += 1  # another file inside the take folder
                 continue
-            subject, take = prof.folder_name(m["subject"]), prof.folder_name(m["take"])
-            key = f"{datasets[si]}/{subject}/{m['task']}/{take}"
             tf = takes.get(key)
             if tf is None:
-                tf = takes[key] = TakeFiles(datasets[si], prof, subject, m["task"], take)
-                if (problem := _task_problem(m["task"])) is not None:
+                subject, take = prof.folder_name(where.subject), prof.folder_name(where.take)
+                tf = takes[key] = TakeFiles(datasets[si], prof, subject, where.task, take)
+                if (problem := _task_problem(where.task)) is not None:
                     tf.problems.append(problem)
             if name in twice:
                 tf.problems.append(f"{name}: the member name occurs twice in its source")
-            kind = "gt" if m["gt"] else fk["kind"] if fk else "metadata"
+            kind = "gt" if gt else fk["kind"] if fk else "metadata"
             if kind != "gt":
-                folders.setdefault((key, kind), set()).add((si, name[: m.end("take")]))
+                folders.setdefault((key, kind), set()).add((si, where.prefix))
             if fk:
                 f = _FRAME_FILE.match(fk["file"])
                 if f is None:
@@ -123,19 +179,19 @@ def discover(
                         "n without leading zeros)"
                     )
                     continue
-                (tf.objects if fk["kind"] == "3d_objects" else tf.relations)[int(f["frame"])] = (
-                    si,
-                    name,
-                )
-            elif m["gt"]:
+                frames = tf.objects if fk["kind"] == "3d_objects" else tf.relations
+                frames[int(f["frame"])] = (si, name)
+                if hit is not None:
+                    frame_folders[folder] = (tf, frames)
+            elif gt:
                 tf.ground_truth.append((si, name))
             else:
                 if tf.metadata is not None:
                     tf.problems.append(f"two metadata.csv: {tf.metadata[1]} and {name}")
                 tf.metadata = (si, name)
-    for (key, kind), where in folders.items():
-        if len(where) > 1:
-            a, b = sorted(where)[:2]
+    for (key, kind), where_ in folders.items():
+        if len(where_) > 1:
+            a, b = sorted(where_)[:2]
             takes[key].problems.append(
                 f"{kind} files of one take from two folders: {a[1]} (source {a[0]}) and "
                 f"{b[1]} (source {b[0]}); two recordings would be merged"

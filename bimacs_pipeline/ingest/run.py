@@ -185,8 +185,8 @@ def _take_results(
 
 def _fingerprint(tf: TakeFiles, sources: list[Source], options: TakeOptions) -> str:
     h = hashlib.sha256(f"{options.key()};{tf.profile.name}".encode())
-    for si, name in tf.members():
-        h.update(f"{name}\0{sources[si].digest_hint(name)}\n".encode())
+    # one update of the joined lines: the same bytes, so the same digest, as one per member
+    h.update("".join(f"{n}\0{sources[si].digest_hint(n)}\n" for si, n in tf.members()).encode())
     return h.hexdigest()
 
 

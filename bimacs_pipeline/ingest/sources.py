@@ -25,17 +25,36 @@ from __future__ import annotations
 
 import copy
 import gc
+import mmap
 import os
+import struct
 import tarfile
 import zipfile
+import zlib
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import NamedTuple
 
 from bimacs_pipeline import input_rules as rules
 from bimacs_pipeline.errors import IngestError
 
 _WANTED_SUFFIXES = (".json", ".csv")
 TAR_SUFFIXES = (".tar", ".tar.xz", ".txz", ".tar.gz", ".tgz", ".tar.bz2", ".tbz2")
+
+
+@contextmanager
+def gc_paused() -> Iterator[None]:
+    """The cyclic GC off while many small, acyclic objects are made (each pass would walk
+    them all)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 class Source(ABC):
@@ -148,15 +167,113 @@ class FileSource(Source):
         return str(self.path)
 
 
+class _ZipEntry(NamedTuple):
+    """One central-directory record: what reading the member needs."""
+
+    offset: int  # of the local header
+    csize: int
+    size: int
+    crc: int
+    method: int
+    flags: int
+    raw_name: bytes  # as stored, to check against the local header
+
+
+_CENTRAL = struct.Struct("<4s4xHH4xLLLHHH8xL")  # 46 bytes; see read_zip_directory
+_LOCAL = struct.Struct("<4s22xHH")  # 30 bytes: signature ... name length, extra length
+_ZIP64 = 0xFFFFFFFF
+
+
+def _zip64(extra: bytes, csize: int, size: int, offset: int) -> tuple[int, int, int]:
+    """Sizes and offset from the Zip64 extra field (id 1) where the record holds 0xFFFFFFFF."""
+    i = 0
+    while i + 4 <= len(extra):
+        tag, n = struct.unpack_from("<HH", extra, i)
+        if tag == 1:
+            vals = iter(struct.unpack_from(f"<{n // 8}Q", extra, i + 4))
+            size = next(vals) if size == _ZIP64 else size
+            csize = next(vals) if csize == _ZIP64 else csize
+            offset = next(vals) if offset == _ZIP64 else offset
+            return csize, size, offset
+        i += 4 + n
+    raise zipfile.BadZipFile("corrupt Zip64 extra field")
+
+
+def read_zip_directory(path: Path) -> tuple[list[str], dict[str, _ZipEntry]]:
+    """The central directory of a zip in one read: every name in archive order (duplicates
+    kept) and, per name, its last record (the one ``zipfile.ZipFile.getinfo`` returns).
+
+    Names are decoded as :mod:`zipfile` does (UTF-8 when flag bit 11 is set, else cp437; cut at
+    the first NUL), so both readers see the same members. A record is a tuple, not a
+    ``ZipInfo``: the directory of the KIT release holds hundreds of thousands of members.
+    """
+    with open(path, "rb") as f:
+        end = zipfile._EndRecData(f)  # the standard library's end-record reader (zip64 too)
+        if not end:
+            raise zipfile.BadZipFile("File is not a zip file")
+        size_cd, offset_cd = end[zipfile._ECD_SIZE], end[zipfile._ECD_OFFSET]
+        concat = end[zipfile._ECD_LOCATION] - size_cd - offset_cd
+        if end[zipfile._ECD_SIGNATURE] == zipfile.stringEndArchive64:
+            concat -= zipfile.sizeEndCentDir64 + zipfile.sizeEndCentDir64Locator
+        if offset_cd + concat < 0:
+            raise zipfile.BadZipFile("Bad offset for central directory")
+        f.seek(offset_cd + concat)
+        cd = f.read(size_cd)
+    if len(cd) != size_cd:
+        raise zipfile.BadZipFile("Truncated central directory")
+    names: list[str] = []
+    entries: dict[str, _ZipEntry] = {}
+    unpack, pos = _CENTRAL.unpack_from, 0
+    with gc_paused():  # hundreds of thousands of tuples, none cyclic
+        while pos < size_cd:
+            if pos + 46 > size_cd:
+                raise zipfile.BadZipFile("Truncated central directory")
+            sig, flags, method, crc, csize, size, n, m, k, offset = unpack(cd, pos)
+            if sig != zipfile.stringCentralDir:
+                raise zipfile.BadZipFile("Bad magic number for central directory")
+            raw = cd[pos + 46 : pos + 46 + n]
+            name = raw.decode("utf-8" if flags & 0x800 else "cp437")
+            if "\0" in name:
+                name = name[: name.index("\0")]
+            if _ZIP64 in (csize, size, offset):
+                extra = cd[pos + 46 + n : pos + 46 + n + m]
+                csize, size, offset = _zip64(extra, csize, size, offset)
+            pos += 46 + n + m + k
+            names.append(name)
+            entries[name] = (offset + concat, csize, size, crc, method, flags, raw)  # a _ZipEntry
+    return names, entries  # type: ignore[return-value]
+
+
 class ZipSource(Source):
-    """A zip archive, read in place; the handle is opened on first use in each process."""
+    """A zip archive, read in place. The parent reads the central directory once
+    (:func:`read_zip_directory`) and the workers get it with their copy; each process maps the
+    archive on first use and inflates members straight from the mapping (stored and deflated
+    members; any other method, or an encrypted member, goes through :mod:`zipfile`). The CRC-32
+    of every member is checked, as :mod:`zipfile` does."""
 
     def __init__(self, path: Path) -> None:
         super().__init__(path)
+        self._dir: tuple[list[str], dict[str, _ZipEntry]] | None = None
+        self._map: mmap.mmap | None = None
         self._zip: zipfile.ZipFile | None = None
 
     def __getstate__(self) -> dict:
-        return {**super().__getstate__(), "_zip": None}  # never share a handle and its offset
+        # never share a handle or a mapping; the directory travels (read once, by the parent)
+        return {**super().__getstate__(), "_map": None, "_zip": None}
+
+    def _directory(self) -> tuple[list[str], dict[str, _ZipEntry]]:
+        if self._dir is None:
+            try:
+                self._dir = read_zip_directory(self.path)
+            except (zipfile.BadZipFile, OSError, UnicodeDecodeError, struct.error) as e:
+                raise IngestError(self.path, f"not a readable zip archive ({e})") from e
+        return self._dir
+
+    def _mapping(self) -> mmap.mmap:
+        if self._map is None:
+            with open(self.path, "rb") as f:
+                self._map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        return self._map
 
     def _zipfile(self) -> zipfile.ZipFile:
         if self._zip is None:
@@ -167,27 +284,49 @@ class ZipSource(Source):
         return self._zip
 
     def _list(self) -> list[str]:
-        return [n for n in self._zipfile().namelist() if n.endswith(_WANTED_SUFFIXES)]
+        return [n for n in self._directory()[0] if n.endswith(_WANTED_SUFFIXES)]
 
     def _read(self, name: str) -> bytes:
-        info = self._zipfile().getinfo(name)
-        if info.file_size > rules.MAX_MEMBER_BYTES:
-            self._too_big(name, info.file_size)
-        if (
-            info.file_size > rules.EXPANSION_MIN_BYTES
-            and info.file_size > rules.MAX_EXPANSION * max(info.compress_size, 1)
-        ):
+        e = _ZipEntry._make(self._directory()[1][name])
+        if e.size > rules.MAX_MEMBER_BYTES:
+            self._too_big(name, e.size)
+        if e.size > rules.EXPANSION_MIN_BYTES and e.size > rules.MAX_EXPANSION * max(e.csize, 1):
             raise IngestError(
                 self.describe(name),
-                f"member expands {info.file_size / max(info.compress_size, 1):.0f} times "
+                f"member expands {e.size / max(e.csize, 1):.0f} times "
                 f"(limit {rules.MAX_EXPANSION})",
             )
-        with self._zipfile().open(info) as f:
-            return f.read(rules.MAX_MEMBER_BYTES + 1)
+        if e.method not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or e.flags & 0x1:
+            with self._zipfile().open(name) as f:  # bzip2, lzma, encrypted: the slow reader
+                return f.read(rules.MAX_MEMBER_BYTES + 1)
+        m = self._mapping()
+        sig, n, k = _LOCAL.unpack_from(m, e.offset)
+        if sig != zipfile.stringFileHeader:
+            raise zipfile.BadZipFile("Bad magic number for file header")
+        if m[e.offset + 30 : e.offset + 30 + n] != e.raw_name:
+            raise zipfile.BadZipFile(f"File name in directory {name!r} and header differ.")
+        start = e.offset + 30 + n + k
+        if start + e.csize > len(m):
+            raise EOFError("the archive ends inside the member")
+        view = memoryview(m)[start : start + e.csize]
+        try:
+            if e.method == zipfile.ZIP_DEFLATED:
+                # at most the size the directory gives, as zipfile reads: a lying header
+                # cannot make this inflate more
+                data = zlib.decompressobj(-15).decompress(view, e.size)
+            else:
+                data = bytes(view[: e.size])
+        except zlib.error as err:
+            raise zipfile.BadZipFile(f"corrupt deflate data ({err})") from None
+        finally:
+            view.release()
+        if zlib.crc32(data) != e.crc:
+            raise zipfile.BadZipFile(f"Bad CRC-32 for file {name!r}")
+        return data
 
     def digest_hint(self, name: str) -> str:
-        info = self._zipfile().getinfo(name)
-        return f"crc32:{info.CRC:08x}:{info.file_size}"
+        _, _, size, crc, *_ = self._directory()[1][name]
+        return f"crc32:{crc:08x}:{size}"
 
 
 class TarSource(Source):
