@@ -1,26 +1,45 @@
-"""Ingest throughput on the real recordings, next to the raw read-and-parse rate.
+"""Ingest throughput next to the raw rate of merely reading and decoding the same files.
 
-    python benchmarks/ingest.py [--repeat 3]
+    python benchmarks/ingest.py [--repeat 3] [--kit DIR] [--only zed-folder,kit-zips,...]
 
-For each form of the input (the .tar.xz archives as shipped, and the same files unpacked into a
-folder) it measures, in the same run:
+Inputs (each one row group of the table):
 
-* reference: read every JSON member and decode it with the parser ingest uses (orjson), nothing
-  else (for the archives this includes the xz decompression, which ingest pays too);
-* ``bimacs ingest`` on one core (``jobs=1``) and on all cores, into a fresh folder each time.
+* ``kit-zips``: a KIT-scale synthetic release (``bimacs synth DIR --subjects 6 --takes 30``:
+  360 takes, about 195,000 frames, the three KIT zips); written once into ``--kit`` (default
+  ``$TMPDIR/bimacs-bench-kit``) and reused;
+* ``zed-tar``, ``optitrack-tar``: the real recordings as shipped (``../shared/data/real``);
+* ``zed-folder``, ``optitrack-folder``: the same unpacked into a temporary folder.
 
-It prints frames/s and the ratio to the reference (target: >= 0.70 on one core, faster with two).
+For each input, in the same run and interleaved (repeat r runs every variant once before
+repeat r + 1), best of ``--repeat``:
+
+* ``raw``: one core reads every JSON member and decodes it with orjson (the standard library
+  decoder where orjson refuses a member: those holding NaN), nothing else. Zips are read with
+  :mod:`zipfile`, tar archives with :mod:`tarfile` (including the xz decompression, which
+  ingest pays too), folders with ``open().read()``;
+* ``raw, mmap+zlib`` (zips only): the same with the reader ingest uses (one central-directory
+  pass, members inflated from a mapping, CRC-32 checked), to show what the zip reader gains;
+* ``bimacs ingest -j 1`` and ``-j 2``: the whole command as a fresh process (interpreter start,
+  imports, listing, parsing, writing, manifest) into a fresh folder.
+
+The ratio is raw seconds / ingest seconds (higher is faster; 1.0 = ingest takes as long as
+merely reading and decoding). The issue's targets: KIT zips >= 1.6 with 2 cores and >= 0.7 with
+one; the unpacked ZED folder's whole process within 2x of its raw time (ratio >= 0.5).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
+import subprocess
 import sys
 import tarfile
 import tempfile
 import time
+import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import orjson
@@ -30,17 +49,48 @@ from rich.table import Table
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 REAL = REPO.parent / "shared" / "data" / "real"
-TARS = [REAL / "ours_zed_cooking.tar.xz", REAL / "optitrack_cooking.tar.xz"]
+TARS = {"zed": REAL / "ours_zed_cooking.tar.xz", "optitrack": REAL / "optitrack_cooking.tar.xz"}
+BIMACS = Path(sys.executable).with_name("bimacs")
 
 
-def raw_tar() -> int:
+def _decode(data: bytes) -> object:
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)  # NaN / Infinity literals
+
+
+def raw_zips(paths: list[Path]) -> int:
     frames = 0
-    for p in TARS:
-        with tarfile.open(p, "r:*") as tar:
-            for m in tar:
-                if m.isfile() and m.name.endswith(".json"):
-                    orjson.loads(tar.extractfile(m).read())  # type: ignore[union-attr]
-                    frames += "/3d_objects/" in m.name
+    for p in paths:
+        with zipfile.ZipFile(p) as z:
+            for name in z.namelist():
+                if name.endswith(".json"):
+                    _decode(z.read(name))
+                    frames += "/3d_objects/" in name
+    return frames
+
+
+def raw_zips_mmap(paths: list[Path]) -> int:
+    from bimacs_pipeline.ingest.sources import ZipSource
+
+    frames = 0
+    for p in paths:
+        src = ZipSource(p)
+        for name in src.names():
+            if name.endswith(".json"):
+                _decode(src.read(name))
+                frames += "/3d_objects/" in name
+    return frames
+
+
+def raw_tar(path: Path) -> int:
+    frames = 0
+    with tarfile.open(path, "r:*") as tar:
+        for m in tar:
+            if m.isfile() and m.name.endswith(".json"):
+                _decode(tar.extractfile(m).read())  # type: ignore[union-attr]
+                frames += "/3d_objects/" in m.name
     return frames
 
 
@@ -50,69 +100,92 @@ def raw_dir(root: Path) -> int:
         for f in files:
             if f.endswith(".json"):
                 with open(os.path.join(dirpath, f), "rb") as fh:
-                    orjson.loads(fh.read())
+                    _decode(fh.read())
                 frames += dirpath.endswith("3d_objects")
     return frames
 
 
-def run_ingest(paths: list[Path], jobs: int) -> int:
-    from bimacs_pipeline.ingest.run import ingest
-
+def ingest_process(paths: list[Path], jobs: int) -> int:
+    """``bimacs ingest`` as its own process into a fresh folder; the frames it ingested."""
     out = Path(tempfile.mkdtemp(prefix="bench_ingest_"))
     try:
-        res = ingest(paths, out, jobs=jobs)
-        assert not res.failed, [r.error for r in res.failed]
-        return sum(r.n_frames for r in res.results)
+        cmd = [str(BIMACS), "ingest", *map(str, paths), "--out", str(out / "d"), "-j", str(jobs)]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        manifest = orjson.loads((out / "d" / "manifest.json").read_bytes())
+        assert not manifest["failed"], manifest["failed"]
+        return manifest["n_frames"]
     finally:
         shutil.rmtree(out)
 
 
-def best(fn, repeat: int) -> tuple[float, int]:
-    times, n = [], 0
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        n = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), n
+def kit_release(folder: Path) -> list[Path]:
+    if not (folder / "bimacs_derived_data_3d_objects.zip").exists():
+        print(f"writing the KIT-scale synthetic release into {folder} (once, about a minute)")
+        subprocess.run(
+            [str(BIMACS), "synth", str(folder), "--subjects", "6", "--takes", "30"],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
+    return sorted(folder.glob("*.zip"))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--kit", type=Path, default=Path(tempfile.gettempdir()) / "bimacs-bench-kit")
+    ap.add_argument("--only", default="", help="comma-separated inputs (default: all)")
     args = ap.parse_args()
-    if not all(p.exists() for p in TARS):
+    if not all(p.exists() for p in TARS.values()):
         sys.exit(f"real recordings not found in {REAL}")
     unpacked = Path(tempfile.mkdtemp(prefix="bench_unpacked_"))
-    for p in TARS:
-        with tarfile.open(p) as tar:
-            tar.extractall(unpacked / p.name.split(".")[0], filter="data")
-    dirs = sorted(unpacked.iterdir())
-    cores = os.cpu_count() or 1
-    table = Table(title=f"ingest throughput, real recordings ({cores} cores)")
+    inputs: dict[str, tuple[list[Path], dict[str, Callable[[], int]]]] = {}
+    for name, tar in TARS.items():
+        inputs[f"{name}-tar"] = ([tar], {"raw": lambda t=tar: raw_tar(t)})
+        folder = unpacked / name
+        inputs[f"{name}-folder"] = ([folder], {"raw": lambda f=folder: raw_dir(f)})
+    only = [s for s in args.only.split(",") if s]
+    wanted = [k for k in ["kit-zips", *inputs] if not only or k in only]
+    if "kit-zips" in wanted:
+        zips = kit_release(args.kit)
+        inputs["kit-zips"] = (
+            zips,
+            {"raw": lambda: raw_zips(zips), "raw, mmap+zlib": lambda: raw_zips_mmap(zips)},
+        )
+    for name, tar in TARS.items():
+        if f"{name}-folder" in wanted:
+            with tarfile.open(tar) as t:
+                t.extractall(unpacked / name, filter="data")
+    load = os.getloadavg()
+    table = Table(title=f"ingest vs raw read + decode ({os.cpu_count()} cores)")
     for col in ("input", "what", "seconds", "frames/s", "ratio to raw"):
-        table.add_column(col, justify="right" if col != "what" else "left")
+        table.add_column(col, justify="left" if col in ("input", "what") else "right")
     try:
-        for label, raw_fn, paths in (
-            ("tar.xz", raw_tar, TARS),
-            ("folder", lambda: sum(raw_dir(d) for d in dirs), dirs),
-        ):
-            t_raw, n = best(raw_fn, args.repeat)
-            table.add_row(
-                label, "raw read + orjson decode", f"{t_raw:.2f}", f"{n / t_raw:,.0f}", "1.00"
-            )
-            for jobs in sorted({1, cores}):
-                t, n2 = best(lambda j=jobs, p=paths: run_ingest(p, j), args.repeat)
-                assert n2 == n, (n2, n)
-                table.add_row(
-                    label,
-                    f"bimacs ingest, {jobs} core(s)",
-                    f"{t:.2f}",
-                    f"{n / t:,.0f}",
-                    f"{t_raw / t:.2f}",
+        for key in wanted:
+            paths, raws = inputs[key]
+            variants: dict[str, Callable[[], int]] = dict(raws)
+            for jobs in (1, 2):
+                variants[f"bimacs ingest -j {jobs} (whole process)"] = (
+                    lambda j=jobs, p=paths: ingest_process(p, j)
                 )
+            best = dict.fromkeys(variants, float("inf"))
+            frames: dict[str, int] = {}
+            for _ in range(args.repeat):
+                for what, fn in variants.items():
+                    t0 = time.perf_counter()
+                    frames[what] = fn()
+                    best[what] = min(best[what], time.perf_counter() - t0)
+            n = frames["raw"]
+            assert all(v == n for v in frames.values()), frames
+            for what, t in best.items():
+                table.add_row(key, what, f"{t:.2f}", f"{n / t:,.0f}", f"{best['raw'] / t:.2f}")
+            table.add_section()
     finally:
         shutil.rmtree(unpacked)
     Console().print(table)
+    print(
+        f"load average before the run {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}; "
+        f"after {' '.join(f'{x:.1f}' for x in os.getloadavg())}"
+    )
 
 
 if __name__ == "__main__":

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 
 from bimacs_pipeline.errors import IngestError
+from bimacs_pipeline.ingest import arrow
 from bimacs_pipeline.ingest.parse import RawDetections, RawRelations
 from bimacs_pipeline.ingest.profiles import SourceProfile
 from bimacs_pipeline.runs import runs
@@ -53,8 +53,30 @@ def instance_of(raw: str, profile: SourceProfile) -> str | None:
     return None if cls is None else f"{cls}_{int(m['n'])}"
 
 
+def _factorize(values: list[str]) -> tuple[np.ndarray, list[str]]:
+    """Codes and distinct values in order of first appearance (as ``pandas.factorize``,
+    without importing pandas)."""
+    uniques = list(dict.fromkeys(values))
+    index = {u: i for i, u in enumerate(uniques)}
+    return np.fromiter(map(index.__getitem__, values), np.intp, count=len(values)), uniques
+
+
 def _dict_array(codes: np.ndarray, names: list[str]) -> pa.DictionaryArray:
-    return pa.DictionaryArray.from_arrays(pa.array(codes, pa.int32()), pa.array(names, pa.string()))
+    return arrow.dictionary(codes, names)
+
+
+_BOX_NAMES = ("x0", "x1", "y0", "y1", "z0", "z1")
+
+
+def _table(cols: dict[str, np.ndarray | pa.Array], schema: pa.Schema) -> pa.Table:
+    """numpy columns (cast to the schema's types) and ready Arrow columns -> a table."""
+    return arrow.table(
+        {
+            f.name: c if isinstance(c := cols[f.name], pa.Array) else arrow.array(c, f.type)
+            for f in schema
+        },
+        schema,
+    )
 
 
 @dataclass
@@ -76,17 +98,17 @@ def canonicalise(
     """Build the ``objects`` (dense, canonical) and ``detections`` (raw) tables of one take."""
     T, E = raw.n_frames, len(raw.frame)
     # classes and instances, resolved per distinct raw spelling (few), not per entry
-    cls_codes, cls_names = pd.factorize(np.array(raw.class_name, dtype=object))
+    cls_codes, cls_names = _factorize(raw.class_name)
     cls_canon = [class_of(c, profile) for c in cls_names]
     for c, canon in zip(cls_names, cls_canon):
         if canon is None:
-            frame = int(raw.frame[np.flatnonzero(cls_codes == list(cls_names).index(c))[0]])
+            frame = int(raw.frame[np.flatnonzero(cls_codes == cls_names.index(c))[0]])
             raise IngestError(where.format(frame=frame), f"unknown class name {c!r}")
-    inst_codes, raw_inst = pd.factorize(np.array(raw.instance, dtype=object))
+    inst_codes, raw_inst = _factorize(raw.instance)
     inst_canon = [instance_of(r, profile) for r in raw_inst]
     for r, canon in zip(raw_inst, inst_canon):
         if canon is None:
-            frame = int(raw.frame[np.flatnonzero(inst_codes == list(raw_inst).index(r))[0]])
+            frame = int(raw.frame[np.flatnonzero(inst_codes == raw_inst.index(r))[0]])
             raise IngestError(
                 where.format(frame=frame), f"instance name {r!r} is not <known class>_<number>"
             )
@@ -131,45 +153,36 @@ def canonicalise(
     frames = np.repeat(np.arange(T, dtype=np.int32), N)
     inst_col = np.tile(np.arange(N), T)
     cols = {
-        "frame": pa.array(frames),
+        "frame": frames,
         "instance": _dict_array(inst_col, instances),
-        "object_id": pa.array(obj),
-        "certainty": pa.array(cert),
-        **{n: pa.array(box[:, i]) for i, n in enumerate(("x0", "x1", "y0", "y1", "z0", "z1"))},
-        **{
-            f"past_{n}": pa.array(past[:, i])
-            for i, n in enumerate(("x0", "x1", "y0", "y1", "z0", "z1"))
-        },
-        "missing": pa.array(reason != MISSING_NONE),
-        "missing_reason": pa.array(reason),
-        "past_missing": pa.array(~np.isfinite(past).all(axis=1)),
-        "entries": pa.array(np.minimum(entries, 127).astype(np.int8)),
-        "pos": pa.array(pos),
+        "object_id": obj,
+        "certainty": cert,
+        **{n: box[:, i] for i, n in enumerate(_BOX_NAMES)},
+        **{f"past_{n}": past[:, i] for i, n in enumerate(_BOX_NAMES)},
+        "missing": reason != MISSING_NONE,
+        "missing_reason": reason,
+        "past_missing": ~np.isfinite(past).all(axis=1),
+        "entries": np.minimum(entries, 127).astype(np.int8),
+        "pos": pos,
     }
-    objects = pa.table(cols, schema=OBJECTS)
+    objects = _table(cols, OBJECTS)
 
     det = {
-        "frame": pa.array(raw.frame),
-        "pos": pa.array(raw.pos),
+        "frame": raw.frame,
+        "pos": raw.pos,
         "instance_name": _dict_array(inst_codes, [str(x) for x in raw_inst]),
         "class_name": _dict_array(cls_codes, [str(x) for x in cls_names]),
         "instance": _dict_array(det_inst, instances),
-        "object_id": pa.array(det_obj),
-        "class_index": pa.array(raw.class_index),
-        "certainty": pa.array(raw.certainty),
-        "colour_r": pa.array(raw.colour[:, 0]),
-        "colour_g": pa.array(raw.colour[:, 1]),
-        "colour_b": pa.array(raw.colour[:, 2]),
-        **{
-            f"raw_{n}": pa.array(raw.box[:, i])
-            for i, n in enumerate(("x0", "x1", "y0", "y1", "z0", "z1"))
-        },
-        **{
-            f"raw_past_{n}": pa.array(raw.past[:, i])
-            for i, n in enumerate(("x0", "x1", "y0", "y1", "z0", "z1"))
-        },
+        "object_id": det_obj,
+        "class_index": raw.class_index,
+        "certainty": raw.certainty,
+        "colour_r": raw.colour[:, 0],
+        "colour_g": raw.colour[:, 1],
+        "colour_b": raw.colour[:, 2],
+        **{f"raw_{n}": raw.box[:, i] for i, n in enumerate(_BOX_NAMES)},
+        **{f"raw_past_{n}": raw.past[:, i] for i, n in enumerate(_BOX_NAMES)},
     }
-    detections = pa.table(det, schema=DETECTIONS)
+    detections = _table(det, DETECTIONS)
 
     # quirk statistics (reported, never hidden)
     grid_entries = entries.reshape(T, N)
@@ -223,17 +236,17 @@ def relations_table(
     s_inst = det_inst[starts[rel.frame] + rel.subject_pos]
     o_inst = det_inst[starts[rel.frame] + rel.object_pos]
     canon = profile.relation_map()[rel.relation].astype(np.int8)
-    table = pa.table(
+    table = _table(
         {
-            "frame": pa.array(rel.frame),
+            "frame": rel.frame,
             "subject": _dict_array(s_inst, instances),
             "object": _dict_array(o_inst, instances),
-            "relation": pa.array(canon),
-            "relation_file": pa.array(rel.relation),
-            "subject_pos": pa.array(rel.subject_pos),
-            "object_pos": pa.array(rel.object_pos),
+            "relation": canon,
+            "relation_file": rel.relation,
+            "subject_pos": rel.subject_pos,
+            "object_pos": rel.object_pos,
         },
-        schema=RELATIONS,
+        RELATIONS,
     )
     return table, {
         "relations": len(rel.frame),

@@ -1,15 +1,22 @@
 """Parsing one take's raw files into flat numpy arrays (no canonicalisation yet).
 
 The fast path decodes with orjson and pulls fields with ``itemgetter``; only when it fails does a
-slow validator walk the frames again to name the file and the exact problem. JSON with ``NaN`` or
-``Infinity`` literals (which Python's json writes for non-finite boxes) falls back to the standard
-library decoder, which accepts them.
+slow validator walk the frames again to name the file and the exact problem.
+
+Files with ``NaN`` or ``Infinity`` literals (which Python's json writes for non-finite boxes) are
+decoded once (:func:`_loads_nonfinite`): the literals become ``null`` / ``true`` / ``false``
+bytes, which orjson reads, and are put back as floats. That is exactly what the standard
+library decoder gives when the file held none of those three literals before, every
+replacement is found again as a value (none fell inside a string) and no number has 19 digits
+or more (where orjson reads floats and the standard library integers); otherwise the file goes
+the old way, orjson then the standard library decoder, which accepts the literals.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from itertools import chain
@@ -26,13 +33,69 @@ _BOX = itemgetter("x0", "x1", "y0", "y1", "z0", "z1")
 _BOX_KEYS = ("x0", "x1", "y0", "y1", "z0", "z1")
 
 
-def loads(data: bytes, where: str | Callable[[], str]) -> object:
-    """Decode JSON; name the file on failure (truncated, empty, not JSON). ``where`` may be a
-    callable, evaluated only on failure."""
+_NONFINITE = ((b"-Infinity", b"false"), (b"Infinity", b"true"), (b"NaN", b"null"))
+_STAND_INS = (b"null", b"true", b"false")
+_FLOAT_OF = {None: math.nan, True: math.inf, False: -math.inf}
+_NO_DOC = object()
+_LONG_DIGITS = re.compile(rb"[0-9]{19}")
+
+
+def _put_back(doc: object, expected: int) -> bool:
+    """Replace every ``None`` / ``True`` / ``False`` in ``doc`` by NaN / inf / -inf, in place;
+    whether exactly ``expected`` were found."""
+    found = 0
+    stack = [doc]
+    while stack:
+        node = stack.pop()
+        items = node.items() if type(node) is dict else enumerate(node)  # type: ignore[arg-type]
+        for k, v in items:
+            tv = type(v)
+            if tv is dict or tv is list:
+                stack.append(v)
+            elif v is None or tv is bool:
+                node[k] = _FLOAT_OF[v]  # type: ignore[index]
+                found += 1
+    return found == expected
+
+
+def _loads_nonfinite(data: bytes) -> object:
+    """One orjson pass over a file with ``NaN`` / ``Infinity`` literals (module docstring), or
+    ``_NO_DOC`` when that cannot be proven equal to the standard library's reading."""
+    if any(lit in data for lit in _STAND_INS):
+        return _NO_DOC  # a null, true or false of its own: the stand-ins would be ambiguous
+    if _LONG_DIGITS.search(data):
+        return _NO_DOC  # integers past 64 bits: orjson reads floats, the standard library ints
+    n = 0
+    for lit, stand_in in _NONFINITE:
+        c = data.count(lit)
+        if c:
+            data, n = data.replace(lit, stand_in), n + c
     try:
-        return orjson.loads(data)
+        doc = orjson.loads(data)
     except orjson.JSONDecodeError:
-        pass
+        return _NO_DOC
+    if type(doc) is dict or type(doc) is list:
+        return doc if _put_back(doc, n) else _NO_DOC
+    return _FLOAT_OF[doc] if n == 1 and (doc is None or type(doc) is bool) else _NO_DOC
+
+
+def _has_nonfinite(data: bytes) -> bool:
+    # a one-byte search (memchr) first: the two capitals are rare in these files
+    return (b"N" in data and b"NaN" in data) or (b"I" in data and b"Infinity" in data)
+
+
+def loads(data: bytes, where: str | Callable[[], str], orjson_failed: bool = False) -> object:
+    """Decode JSON; name the file on failure (truncated, empty, not JSON). ``where`` may be a
+    callable, evaluated only on failure; ``orjson_failed``: orjson already refused ``data``."""
+    if _has_nonfinite(data):
+        doc = _loads_nonfinite(data)
+        if doc is not _NO_DOC:
+            return doc
+    if not orjson_failed:
+        try:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError:
+            pass
     try:
         return json.loads(data)  # accepts NaN / Infinity literals
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -60,11 +123,18 @@ class RawDetections:
         return len(self.counts)
 
 
-def _loads_frame(data: bytes, where: Callable[[int], str], t: int) -> object:
+def _loads_objects(data: bytes, where: Callable[[int], str], t: int) -> object:
+    """A 3d_objects file: the non-finite literals are looked for first (one parse)."""
+    return loads(data, lambda: where(t))
+
+
+def _loads_relations(data: bytes, where: Callable[[int], str], t: int) -> object:
+    """A spatial_relations file (integers and names: a literal there is an error, found by
+    the fallback)."""
     try:
         return orjson.loads(data)
     except orjson.JSONDecodeError:
-        return loads(data, lambda: where(t))
+        return loads(data, lambda: where(t), orjson_failed=True)
 
 
 def _entry(o: dict) -> tuple:
@@ -229,7 +299,7 @@ def parse_objects(
     Every entry is checked against :mod:`bimacs_pipeline.input_rules` (``scale_to_m``: the file
     unit, for the coordinate bound)."""
     box = rules.box_rule(scale_to_m)
-    docs = [_loads_frame(b, where, t) for t, b in enumerate(blobs)]
+    docs = [_loads_objects(b, where, t) for t, b in enumerate(blobs)]
     if any(type(d) is not list or len(d) > rules.MAX_ENTRIES_PER_FRAME for d in docs):
         for t, doc in enumerate(docs):
             _validate_objects(doc, where(t), box)
@@ -273,7 +343,7 @@ def parse_relations(
 ) -> RawRelations:
     """Parse spatial_relations files (``blobs[frame]``), checking names and index ranges."""
     frames = sorted(blobs)
-    docs = [_loads_frame(blobs[t], where, t) for t in frames]
+    docs = [_loads_relations(blobs[t], where, t) for t in frames]
     try:
         if any(type(d) is not list or len(d) > rules.MAX_RELATIONS_PER_FRAME for d in docs):
             raise TypeError("not a list, or too long")

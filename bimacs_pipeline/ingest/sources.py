@@ -32,7 +32,7 @@ import tarfile
 import zipfile
 import zlib
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
@@ -120,6 +120,26 @@ class Source(ABC):
     def _read(self, name: str) -> bytes: ...
 
 
+def _read_file(path: str | Path, too_big: Callable[[int], None]) -> bytes:
+    """A file's bytes in one read of its size (plus one byte: a file that grew meanwhile is
+    read on, at most one byte past the limit). Not ``read(limit + 1)``, which allocates the
+    64 MiB limit for every few-kB frame file."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        size = os.fstat(fd).st_size
+        if size > rules.MAX_MEMBER_BYTES:
+            too_big(size)
+        data = os.read(fd, size + 1)
+        while len(data) > size and len(data) <= rules.MAX_MEMBER_BYTES:
+            more = os.read(fd, rules.MAX_MEMBER_BYTES + 1 - len(data))
+            if not more:
+                break
+            data += more
+        return data
+    finally:
+        os.close(fd)
+
+
 def _stat_hint(path: str | Path) -> str:
     st = os.stat(path)
     return f"stat:{st.st_size}:{st.st_mtime_ns}"
@@ -138,10 +158,7 @@ class FolderSource(Source):
         return out
 
     def _read(self, name: str) -> bytes:
-        with open(f"{self.path}/{name}", "rb") as f:
-            if os.fstat(f.fileno()).st_size > rules.MAX_MEMBER_BYTES:
-                self._too_big(name, os.fstat(f.fileno()).st_size)
-            return f.read(rules.MAX_MEMBER_BYTES + 1)
+        return _read_file(f"{self.path}/{name}", lambda size: self._too_big(name, size))
 
     def digest_hint(self, name: str) -> str:
         return _stat_hint(f"{self.path}/{name}")
@@ -157,8 +174,7 @@ class FileSource(Source):
         return [self.path.name]
 
     def _read(self, name: str) -> bytes:
-        with open(self.path, "rb") as f:
-            return f.read(rules.MAX_MEMBER_BYTES + 1)
+        return _read_file(self.path, lambda size: self._too_big(name, size))
 
     def digest_hint(self, name: str) -> str:
         return _stat_hint(self.path)

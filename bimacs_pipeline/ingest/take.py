@@ -18,6 +18,7 @@ import pyarrow as pa
 
 from bimacs_pipeline import input_rules as rules
 from bimacs_pipeline.errors import IngestError
+from bimacs_pipeline.ingest import arrow
 from bimacs_pipeline.ingest.canonical import (
     DuplicatePolicy,
     canonicalise,
@@ -254,24 +255,21 @@ def _ingest_take(
         sel = (hand_col, np.repeat(np.arange(T), 2))
         tcode = fl.target[sel]
         names = fl.target_names
-        target = pa.DictionaryArray.from_arrays(
-            pa.array(np.where(tcode < 0, 0, tcode), pa.int32(), mask=tcode < 0),
-            pa.array(names if names else [""], pa.string()),
+        target = arrow.dictionary(
+            np.where(tcode < 0, 0, tcode), names if names else [""], mask=tcode < 0
         )
-        labels = pa.table(
+        labels = arrow.table(
             {
-                "frame": pa.array(np.repeat(np.arange(T, dtype=np.int32), 2)),
-                "hand": pa.DictionaryArray.from_arrays(
-                    pa.array(hand_col, pa.int32()), pa.array(list(HANDS))
-                ),
-                "action": pa.array(fl.action[sel].astype(np.int8)),
-                "object_id": pa.array(fl.object_id[sel].astype(np.int8)),
+                "frame": arrow.array(np.repeat(np.arange(T), 2), pa.int32()),
+                "hand": arrow.dictionary(hand_col, list(HANDS)),
+                "action": arrow.array(fl.action[sel], pa.int8()),
+                "object_id": arrow.array(fl.object_id[sel], pa.int8()),
                 "target": target,
-                "segment": pa.array(fl.segment[sel].astype(np.int16)),
-                "segment_start": pa.array(fl.segment_start[sel].astype(np.int32)),
-                "segment_end": pa.array(fl.segment_end[sel].astype(np.int32)),
+                "segment": arrow.array(fl.segment[sel], pa.int16()),
+                "segment_start": arrow.array(fl.segment_start[sel], pa.int32()),
+                "segment_end": arrow.array(fl.segment_end[sel], pa.int32()),
             },
-            schema=LABELS,
+            LABELS,
         )
         labels_info["labelled_frames"] = {
             h: int(np.sum(fl.action[i] != NO_LABEL)) for i, h in enumerate(HANDS)
