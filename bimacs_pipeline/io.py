@@ -90,24 +90,25 @@ def atomic_write_json(path: Path, obj: object) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
 
 
-def atomic_write_parquet(path: Path, table: pa.Table, **kwargs: object) -> None:
+def atomic_write_parquet(path: Path, table: pa.Table, **kwargs: object) -> tuple[int, str]:
+    """Write ``table`` to ``path`` atomically; returns the file's size and sha256, taken from
+    the bytes written (the table is encoded in memory, then written in one go)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    try:
-        # dictionary pages only for dictionary (string) columns: plain float pages are both
-        # smaller and faster to write here; statistics on the frame column for range pruning
-        dict_cols = [f.name for f in table.schema if pa.types.is_dictionary(f.type)]
-        stats = [c for c in ("frame",) if c in table.column_names]
-        opts: dict = {
-            "compression": "zstd",
-            "use_dictionary": dict_cols or False,
-            "write_statistics": stats or False,
-        }
-        opts.update(kwargs)
-        pq.write_table(table, tmp, **opts)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    # dictionary pages only for dictionary (string) columns: plain float pages are both
+    # smaller and faster to write here; statistics on the frame column for range pruning
+    dict_cols = [f.name for f in table.schema if pa.types.is_dictionary(f.type)]
+    stats = [c for c in ("frame",) if c in table.column_names]
+    opts: dict = {
+        "compression": "zstd",
+        "use_dictionary": dict_cols or False,
+        "write_statistics": stats or False,
+    }
+    opts.update(kwargs)
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, **opts)
+    data = sink.getvalue()
+    atomic_write_bytes(path, data)  # type: ignore[arg-type]
+    return data.size, hashlib.sha256(data).hexdigest()
 
 
 def atomic_save_figure(fig: object, path: Path, dpi: int = 120) -> Path:

@@ -155,6 +155,9 @@ def _take_results(
             if stop():
                 return
         return
+    # the longest takes first (by frame files): the last take to finish is a short one, so
+    # the workers end together (longest-processing-time-first scheduling)
+    todo = sorted(todo, key=lambda item: -len(item[0].objects))
     tasks, done = ctx.Queue(), ctx.Queue()
     own = [s.for_worker() for s in sources]
     args = (own, out, options, tasks, done, os.getpid())

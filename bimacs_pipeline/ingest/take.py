@@ -28,7 +28,7 @@ from bimacs_pipeline.ingest.canonical import (
 from bimacs_pipeline.ingest.labels import NO_LABEL, GroundTruth, frame_labels, parse_ground_truth
 from bimacs_pipeline.ingest.layout import Member, TakeFiles
 from bimacs_pipeline.ingest.parse import loads, parse_objects, parse_relations
-from bimacs_pipeline.io import atomic_write_json, atomic_write_parquet, inside, sha256_file
+from bimacs_pipeline.io import atomic_write_json, atomic_write_parquet, inside
 from bimacs_pipeline.schema import INGEST_FORMAT_VERSION, LABELS
 from bimacs_pipeline.vocab import HANDS, OBJECTS, RELATION_ID
 
@@ -290,13 +290,9 @@ def _ingest_take(
         ("labels", labels),
     ):
         path = folder / f"{name}.parquet"
-        atomic_write_parquet(path, table)
-        files[name] = {
-            "path": f"{name}.parquet",
-            "rows": table.num_rows,
-            "bytes": path.stat().st_size,
-            "sha256": sha256_file(path),
-        }
+        size, sha256 = atomic_write_parquet(path, table)
+        files[name] = {"path": f"{name}.parquet", "rows": table.num_rows, "bytes": size,
+                       "sha256": sha256}  # fmt: skip
     record = {
         "format_version": INGEST_FORMAT_VERSION,
         "take_id": tf.take_id,
