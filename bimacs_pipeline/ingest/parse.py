@@ -291,14 +291,49 @@ def _check_values(cols: tuple, frame: np.ndarray, pos: np.ndarray, where: Callab
             )
 
 
-def parse_objects(
-    blobs: Sequence[bytes], where: Callable[[int], str], scale_to_m: float = 1.0
-) -> RawDetections:
-    """Parse the 3d_objects files of frames 0..T-1 (``blobs[t]``); ``where(t)`` names file t.
+#: frame files decoded, pulled apart and dropped together, so that their objects are still in
+#: the cache when read again; a whole take decoded first is walked cold, then freed cold
+_CHUNK = 16
 
-    Every entry is checked against :mod:`bimacs_pipeline.input_rules` (``scale_to_m``: the file
-    unit, for the coordinate bound)."""
-    box = rules.box_rule(scale_to_m)
+
+class _IrregularError(Exception):
+    """The streamed fast path met what only the whole-take path handles: a file to name in an
+    error, or entries without an optional field."""
+
+
+def _objects_streamed(blobs: Sequence[bytes]) -> tuple[tuple, np.ndarray]:
+    """Columns and per-frame counts, ``_CHUNK`` files at a time; equal to
+    :func:`_objects_whole` wherever it returns (it raises :class:`_IrregularError` instead of
+    anything else: every file decodes to a list, every entry has every field, well-typed)."""
+    parts = []
+    counts = np.empty(len(blobs), dtype=np.int64)
+    for start in range(0, len(blobs), _CHUNK):
+        try:
+            docs = [loads(b, "") for b in blobs[start : start + _CHUNK]]
+        except IngestError:
+            raise _IrregularError from None
+        if any(type(d) is not list or len(d) > rules.MAX_ENTRIES_PER_FRAME for d in docs):
+            raise _IrregularError
+        counts[start : start + len(docs)] = [len(d) for d in docs]  # type: ignore[arg-type]
+        flat = list(chain.from_iterable(docs))  # type: ignore[arg-type]
+        if flat:  # (an empty chunk adds nothing; _columns_fast refuses an empty list)
+            try:
+                parts.append(_columns_fast(flat))
+            except (KeyError, TypeError, AttributeError, ValueError, OverflowError):
+                raise _IrregularError from None
+        del docs, flat
+    if not parts:
+        raise _IrregularError
+    instance = list(chain.from_iterable(p[0] for p in parts))
+    class_name = list(chain.from_iterable(p[1] for p in parts))
+    arrays = [np.concatenate([p[i] for p in parts]) for i in range(2, 7)]
+    return (instance, class_name, *arrays), counts
+
+
+def _objects_whole(
+    blobs: Sequence[bytes], where: Callable[[int], str], box: NumberRule
+) -> tuple[tuple, np.ndarray]:
+    """Columns and per-frame counts from every file at once; names the first bad file."""
     docs = [_loads_objects(b, where, t) for t, b in enumerate(blobs)]
     if any(type(d) is not list or len(d) > rules.MAX_ENTRIES_PER_FRAME for d in docs):
         for t, doc in enumerate(docs):
@@ -311,7 +346,22 @@ def parse_objects(
             _validate_objects(doc, where(t), box)
         cols = _columns_general(flat)  # valid, with optional fields absent
     counts = np.fromiter(map(len, docs), dtype=np.int64, count=len(docs))  # type: ignore[arg-type]
-    frame = np.repeat(np.arange(len(docs), dtype=np.int32), counts)
+    return cols, counts
+
+
+def parse_objects(
+    blobs: Sequence[bytes], where: Callable[[int], str], scale_to_m: float = 1.0
+) -> RawDetections:
+    """Parse the 3d_objects files of frames 0..T-1 (``blobs[t]``); ``where(t)`` names file t.
+
+    Every entry is checked against :mod:`bimacs_pipeline.input_rules` (``scale_to_m``: the file
+    unit, for the coordinate bound)."""
+    box = rules.box_rule(scale_to_m)
+    try:
+        cols, counts = _objects_streamed(blobs)
+    except _IrregularError:
+        cols, counts = _objects_whole(blobs, where, box)
+    frame = np.repeat(np.arange(len(counts), dtype=np.int32), counts)
     starts = np.repeat(np.cumsum(counts) - counts, counts)
     pos = (np.arange(len(frame)) - starts).astype(np.int16)
     _check_values(cols, frame, pos, where, box)
@@ -335,6 +385,35 @@ _OBJ = itemgetter("object_index")
 _NAME = itemgetter("relation_name")
 
 
+def _relations_streamed(
+    blobs: dict[int, bytes], frames: list[int], relation_ids: dict[str, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(subject_pos, object_pos, relation id, relations per file), ``_CHUNK`` files at a time;
+    equal to the whole-take path wherever it returns (else :class:`_IrregularError`)."""
+    sps, ops, rels, lens = [], [], [], []
+    for start in range(0, len(frames), _CHUNK):
+        try:
+            docs = [orjson.loads(blobs[t]) for t in frames[start : start + _CHUNK]]
+        except orjson.JSONDecodeError:
+            raise _IrregularError from None
+        if any(type(d) is not list or len(d) > rules.MAX_RELATIONS_PER_FRAME for d in docs):
+            raise _IrregularError
+        lens.append(np.fromiter(map(len, docs), dtype=np.int64, count=len(docs)))
+        flat = list(chain.from_iterable(docs))
+        R = len(flat)
+        try:
+            sps.append(np.array(_numbers(list(map(_SUBJ, flat)), {int}), np.int64).reshape(R))
+            ops.append(np.array(_numbers(list(map(_OBJ, flat)), {int}), np.int64).reshape(R))
+            names = list(map(_NAME, flat))
+            rels.append(np.fromiter(map(relation_ids.__getitem__, names), np.int8, count=R))
+        except (KeyError, TypeError, ValueError, OverflowError):
+            raise _IrregularError from None
+        del docs, flat, names
+    if not frames:
+        raise _IrregularError
+    return tuple(np.concatenate(x) for x in (sps, ops, rels, lens))  # type: ignore[return-value]
+
+
 def parse_relations(
     blobs: dict[int, bytes],
     counts: np.ndarray,
@@ -343,6 +422,30 @@ def parse_relations(
 ) -> RawRelations:
     """Parse spatial_relations files (``blobs[frame]``), checking names and index ranges."""
     frames = sorted(blobs)
+    try:
+        sp, op, rel, lens = _relations_streamed(blobs, frames, relation_ids)
+    except _IrregularError:
+        sp, op, rel, lens = _relations_whole(blobs, frames, relation_ids, where)
+    frame = np.repeat(np.array(frames, dtype=np.int32), lens)
+    n = counts[frame] if len(frame) else np.zeros(0, dtype=np.int64)
+    bad = np.flatnonzero((sp < 0) | (sp >= n) | (op < 0) | (op >= n))
+    if len(bad):
+        j = bad[0]
+        raise IngestError(
+            where(int(frame[j])),
+            f"relation index out of range: subject_index {sp[j]}, object_index {op[j]} but the "
+            f"frame's 3d_objects list has {n[j]} entries ({len(bad)} such relations in the take)",
+        )
+    return RawRelations(frame, sp.astype(np.int16), op.astype(np.int16), rel)
+
+
+def _relations_whole(
+    blobs: dict[int, bytes],
+    frames: list[int],
+    relation_ids: dict[str, int],
+    where: Callable[[int], str],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every file at once; names the first bad file, field or relation name."""
     docs = [_loads_relations(blobs[t], where, t) for t in frames]
     try:
         if any(type(d) is not list or len(d) > rules.MAX_RELATIONS_PER_FRAME for d in docs):
@@ -375,16 +478,7 @@ def parse_relations(
     except (KeyError, TypeError):
         j = next(i for i, n in enumerate(names) if type(n) is not str or n not in relation_ids)
         raise IngestError(where(int(frame[j])), f"unknown relation name {names[j]!r}") from None
-    n = counts[frame] if len(frame) else np.zeros(0, dtype=np.int64)
-    bad = np.flatnonzero((sp < 0) | (sp >= n) | (op < 0) | (op >= n))
-    if len(bad):
-        j = bad[0]
-        raise IngestError(
-            where(int(frame[j])),
-            f"relation index out of range: subject_index {sp[j]}, object_index {op[j]} but the "
-            f"frame's 3d_objects list has {n[j]} entries ({len(bad)} such relations in the take)",
-        )
-    return RawRelations(frame, sp.astype(np.int16), op.astype(np.int16), rel)
+    return sp, op, rel, lens
 
 
 _REL_KEYS = ("subject_index", "object_index", "relation_name")
