@@ -172,38 +172,56 @@ def main() -> None:
     frames = {t.name: _frames(t, args.stride) for t in takes}
     pairs = sum(listed_pairs(t) for t in takes)
     ref_pairs = sum(listed_pairs(t, range(0, t.valid.shape[0], args.stride)) for t in takes)
-    vec_s = ref_s = float("inf")
-    masks: dict[str, np.ndarray] = {}
-    for _ in range(args.repeats):  # interleaved: both sides see the same load
+    from bimacs_pipeline.relations import _numba_kernel
+
+    engines = ["numpy", *(["numba"] if _numba_kernel() is not None else [])]
+    if "numba" in engines:  # compiled (or loaded from its cache) before the clock starts
+        compute_relations(takes[0].boxes, takes[0].past_boxes, takes[0].valid, engine="numba")
+    best = dict.fromkeys([*engines, "reference"], float("inf"))
+    masks: dict[str, dict[str, np.ndarray]] = {e: {} for e in engines}
+    for _ in range(args.repeats):  # interleaved: every side sees the same load
+        for e in engines:
+            start = time.perf_counter()
+            for take in takes:
+                masks[e][take.name] = compute_relations(
+                    take.boxes, take.past_boxes, take.valid, config, engine=e
+                )
+            best[e] = min(best[e], time.perf_counter() - start)
         start = time.perf_counter()
-        for take in takes:
-            masks[take.name] = compute_relations(take.boxes, take.past_boxes, take.valid, config)
-        vec_s = min(vec_s, time.perf_counter() - start)
-        start = time.perf_counter()
-        ref = {k: [(t, reference_masks(objs, config.zeta)) for t, objs in v] for k, v in frames.items()}
-        ref_s = min(ref_s, time.perf_counter() - start)
+        ref = {
+            k: [(t, reference_masks(objs, config.zeta)) for t, objs in v]
+            for k, v in frames.items()
+        }
+        best["reference"] = min(best["reference"], time.perf_counter() - start)
+    for e in engines[1:]:
+        if any(not np.array_equal(masks[e][k], masks["numpy"][k]) for k in masks[e]):
+            raise SystemExit(f"the {e} engine's masks differ from the numpy engine's")
     for name, per_frame in ref.items():
         for t, m in per_frame:
             n = len(m)
-            if not np.array_equal(masks[name][t, :n, :n], m) or masks[name][t, n:].any():
+            got = masks["numpy"][name]
+            if not np.array_equal(got[t, :n, :n], m) or got[t, n:].any() or got[t, :, n:].any():
                 raise SystemExit(f"masks differ: {name} frame {t}")
-    vec_rate, ref_rate = pairs / vec_s, ref_pairs / ref_s
+    ref_rate = ref_pairs / best["reference"]
     n_frames = sum(t.valid.shape[0] for t in takes)
     table = Table(title=f"relations on {len(takes)} real takes ({n_frames:,} frames)")
     for col in ("implementation", "listed pairs", "seconds", "pairs/s", "speed-up"):
         table.add_column(col, justify="left" if col == "implementation" else "right")
-    table.add_row(
-        f"compute_relations (numpy), best of {args.repeats}", f"{pairs:,}", f"{vec_s:.3f}",
-        f"{vec_rate:,.0f}", f"{vec_rate / ref_rate:,.1f}x",
-    )  # fmt: skip
+    for e in engines:
+        rate = pairs / best[e]
+        table.add_row(
+            f"compute_relations, {e} engine, best of {args.repeats}", f"{pairs:,}",
+            f"{best[e]:.3f}", f"{rate:,.0f}", f"{rate / ref_rate:,.1f}x",
+        )  # fmt: skip
     stride = "every frame" if args.stride == 1 else f"1 frame in {args.stride}"
     table.add_row(
-        f"per-frame loop, lab script style ({stride})", f"{ref_pairs:,}", f"{ref_s:.3f}",
-        f"{ref_rate:,.0f}", "1.0x",
+        f"per-frame loop, lab script style ({stride})", f"{ref_pairs:,}",
+        f"{best['reference']:.3f}", f"{ref_rate:,.0f}", "1.0x",
     )  # fmt: skip
     console.print(table)
     console.print(
-        f"masks identical on all {sum(len(v) for v in ref.values()):,} reference frames; "
+        f"masks identical on all {sum(len(v) for v in ref.values()):,} reference frames "
+        f"(and between the engines on every frame); "
         f"pairs = sum over frames of n (n - 1), n the entries listed; numpy {np.__version__}"
     )
 

@@ -36,6 +36,7 @@ metres for ZED and 0.5 millimetres for OptiTrack).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -51,6 +52,10 @@ _R = RELATION_ID
 _LEFT, _RIGHT = _R["left of"], _R["right of"]
 #: Per axis x, y, z: (relation of s when s.hi < o.lo, relation of s when o.hi < s.lo).
 _AXIS_RELATIONS = (("left of", "right of"), ("below", "above"), ("behind of", "in front of"))
+#: the relation of (j, i) for each relation of (i, j): each axis pair and inside/surround swap
+_CONVERSE = np.arange(N_RELATIONS)
+for _a, _b in (*_AXIS_RELATIONS, ("inside", "surround")):
+    _CONVERSE[_R[_a]], _CONVERSE[_R[_b]] = _R[_b], _R[_a]
 
 
 @dataclass(frozen=True)
@@ -99,12 +104,16 @@ def shift_past(boxes: np.ndarray, valid: np.ndarray, offset: int) -> tuple[np.nd
     return np.asarray(boxes)[idx], np.asarray(valid, dtype=bool)[idx]
 
 
+Engine = Literal["auto", "numpy", "numba"]
+
+
 def compute_relations(
     boxes: np.ndarray,
     past_boxes: np.ndarray | None,
     valid: np.ndarray,
     config: RelationConfig = RelationConfig(),
     past_valid: np.ndarray | None = None,
+    engine: Engine = "auto",
 ) -> np.ndarray:
     """Relation bit masks for every frame and ordered pair.
 
@@ -113,12 +122,30 @@ def compute_relations(
     -> masks (T, N, N) uint16, bit r set where relation id r holds with subject i, object j.
     With ``config.past_offset`` set, the past is ``shift_past(boxes, valid, offset)``.
     """
+    b, pb, valid, past_valid = _checked(boxes, past_boxes, valid, config, past_valid)
+    if engine == "numba" or (engine == "auto" and _numba_kernel() is not None):
+        kernel = _numba_kernel()
+        if kernel is None:
+            raise ValueError("engine='numba' needs numba (pip install 'bimacs-taskgraph[fast]')")
+        return _relations_kernel(kernel, b, pb, valid, config, past_valid)
+    if engine not in ("auto", "numpy"):
+        raise ValueError(f"unknown relation engine {engine!r}")
+    return _relations_numpy(b, pb, valid, config, past_valid)
+
+
+def _checked(
+    boxes: np.ndarray,
+    past_boxes: np.ndarray | None,
+    valid: np.ndarray,
+    config: RelationConfig,
+    past_valid: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The arguments of :func:`compute_relations` checked, and the past chosen."""
     if config.mode not in ("compatible", "corrected"):
         raise ValueError(f"unknown relation mode {config.mode!r}")
     b = np.asarray(boxes, dtype=np.float64)
     if b.ndim != 3 or b.shape[-1] != len(BOX_AXES):
         raise ValueError(f"boxes must have shape (T, N, 6), got {b.shape}")
-    T, N, _ = b.shape
     valid = np.asarray(valid, dtype=bool)
     if config.past_offset is not None:
         pb, past_valid = shift_past(b, valid, config.past_offset)
@@ -128,6 +155,19 @@ def compute_relations(
         pb = np.asarray(past_boxes, dtype=np.float64)
         if pb.shape != b.shape:
             raise ValueError(f"past_boxes shape {pb.shape} != boxes shape {b.shape}")
+    return b, pb, valid, past_valid
+
+
+def _relations_numpy(
+    b: np.ndarray,
+    pb: np.ndarray,
+    valid: np.ndarray,
+    config: RelationConfig,
+    past_valid: np.ndarray | None,
+) -> np.ndarray:
+    """The numpy engine: every ordered pair at once as (T, N, N) arrays. The reference that
+    the compiled kernel is tested against."""
+    T, N, _ = b.shape
     ok = _finite_valid(b, valid)  # (T, N)
     past_ok = ok & _finite_valid(pb, past_valid)
     off_diag = ~np.eye(N, dtype=bool)
@@ -181,6 +221,131 @@ def compute_relations(
     put("stable", apart & (np.abs(delta) <= config.zeta))
 
     masks *= pair_ok  # diagonal and pairs with an invalid member
+    return masks
+
+
+# --- the compiled kernel (numba, optional) --------------------------------------------------
+
+
+def _bits() -> np.ndarray:
+    """Relation ids the kernel sets, in a fixed order (see ``_kernel_source``)."""
+    names = ("contact", "left of", "right of", "below", "above", "behind of", "in front of",
+             "inside", "surround", "moving together", "halting together",
+             "fixed moving together", "getting close", "moving apart", "stable")  # fmt: skip
+    return np.array([_R[n] for n in names], dtype=np.int64)
+
+
+def _kernel_source(b, pb, ok, past_ok, zeta, corrected, ids, converse, masks):
+    """The heuristic per frame and pair i < j, as loops (compiled by numba; the same float64
+    operations in the same order as the numpy engine, so the same masks). ``ids``: relation
+    ids in :func:`_bits` order; ``converse``: _CONVERSE."""
+    T, N = ok.shape
+    half = zeta / 2
+    for t in range(T):
+        for i in range(N):
+            if not ok[t, i]:
+                continue
+            for j in range(i + 1, N):
+                if not ok[t, j]:
+                    continue
+                s0, s1, s2, s3, s4, s5 = b[t, i, 0], b[t, i, 1], b[t, i, 2], b[t, i, 3], b[t, i, 4], b[t, i, 5]  # noqa: E501
+                o0, o1, o2, o3, o4, o5 = b[t, j, 0], b[t, j, 1], b[t, j, 2], b[t, j, 3], b[t, j, 4], b[t, j, 5]  # noqa: E501
+                lx, rx, ly, ry, lz, rz = s1 < o0, o1 < s0, s3 < o2, o3 < s2, s5 < o4, o5 < s4
+                contact = not (lx or rx or ly or ry or lz or rz)
+                f = 0
+                if contact:
+                    f |= 1 << ids[0]
+                if lx:
+                    f |= 1 << ids[1]
+                if rx:
+                    f |= 1 << ids[2]
+                if ly:
+                    f |= 1 << ids[3]
+                if ry:
+                    f |= 1 << ids[4]
+                if lz:
+                    f |= 1 << ids[5]
+                if rz:
+                    f |= 1 << ids[6]
+                if o0 < s0 and s1 < o1 and o4 < s4 and s5 < o5 and o2 < s2 and s2 <= o3:
+                    f |= 1 << ids[7]  # i inside j
+                if corrected and s0 < o0 and o1 < s1 and s4 < o4 and o5 < s5 and s2 < o2 and (
+                    o2 <= s3
+                ):
+                    f |= 1 << ids[8]  # j inside i: i surrounds j
+                if past_ok[t, i] and past_ok[t, j]:
+                    p0, p1, p2, p3, p4, p5 = pb[t, i, 0], pb[t, i, 1], pb[t, i, 2], pb[t, i, 3], pb[t, i, 4], pb[t, i, 5]  # noqa: E501
+                    q0, q1, q2, q3, q4, q5 = pb[t, j, 0], pb[t, j, 1], pb[t, j, 2], pb[t, j, 3], pb[t, j, 4], pb[t, j, 5]  # noqa: E501
+                    past_contact = not (
+                        p1 < q0 or q1 < p0 or p3 < q2 or q3 < p2 or p5 < q4 or q5 < p4
+                    )
+                    ci = (0.5 * (s0 + s1), 0.5 * (s2 + s3), 0.5 * (s4 + s5))
+                    cj = (0.5 * (o0 + o1), 0.5 * (o2 + o3), 0.5 * (o4 + o5))
+                    pi = (0.5 * (p0 + p1), 0.5 * (p2 + p3), 0.5 * (p4 + p5))
+                    pj = (0.5 * (q0 + q1), 0.5 * (q2 + q3), 0.5 * (q4 + q5))
+                    if contact and past_contact:
+                        d0, d1, d2 = ci[0] - pi[0], ci[1] - pi[1], ci[2] - pi[2]
+                        e0, e1, e2 = cj[0] - pj[0], cj[1] - pj[1], cj[2] - pj[2]
+                        n = int(np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) < half) + int(
+                            np.sqrt(e0 * e0 + e1 * e1 + e2 * e2) < half
+                        )
+                        if n == 2:
+                            f |= 1 << ids[9 if not corrected else 10]
+                        elif n == 0:
+                            f |= 1 << ids[10 if not corrected else 9]
+                        else:
+                            f |= 1 << ids[11]
+                    elif not contact and not past_contact:
+                        d0, d1, d2 = ci[0] - cj[0], ci[1] - cj[1], ci[2] - cj[2]
+                        e0, e1, e2 = pi[0] - pj[0], pi[1] - pj[1], pi[2] - pj[2]
+                        delta = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - np.sqrt(
+                            e0 * e0 + e1 * e1 + e2 * e2
+                        )
+                        if delta < -zeta:
+                            f |= 1 << ids[12]
+                        if delta > zeta:
+                            f |= 1 << ids[13]
+                        if abs(delta) <= zeta:
+                            f |= 1 << ids[14]
+                g = 0
+                for r in range(16):
+                    if (f >> r) & 1:
+                        g |= 1 << converse[r]
+                masks[t, i, j] = f
+                masks[t, j, i] = g
+
+
+_KERNEL: list = []  # [the compiled kernel or None], filled on first use
+
+
+def _numba_kernel() -> Callable | None:
+    """The compiled kernel, or None without numba (imported on first use: it takes a while)."""
+    if not _KERNEL:
+        try:
+            import numba
+        except ImportError:
+            _KERNEL.append(None)
+        else:
+            _KERNEL.append(numba.njit(cache=True, nogil=True)(_kernel_source))
+    return _KERNEL[0]
+
+
+def _relations_kernel(
+    kernel: Callable,
+    b: np.ndarray,
+    pb: np.ndarray,
+    valid: np.ndarray,
+    config: RelationConfig,
+    past_valid: np.ndarray | None,
+) -> np.ndarray:
+    T, N, _ = b.shape
+    ok = _finite_valid(b, valid)
+    past_ok = ok & _finite_valid(pb, past_valid)
+    masks = np.zeros((T, N, N), dtype=np.uint16)
+    kernel(
+        np.ascontiguousarray(b), np.ascontiguousarray(pb), ok, past_ok, float(config.zeta),
+        config.mode == "corrected", _bits(), _CONVERSE, masks,
+    )  # fmt: skip
     return masks
 
 
