@@ -303,40 +303,39 @@ class ZipSource(Source):
         return [n for n in self._directory()[0] if n.endswith(_WANTED_SUFFIXES)]
 
     def _read(self, name: str) -> bytes:
-        e = _ZipEntry._make(self._directory()[1][name])
-        if e.size > rules.MAX_MEMBER_BYTES:
-            self._too_big(name, e.size)
-        if e.size > rules.EXPANSION_MIN_BYTES and e.size > rules.MAX_EXPANSION * max(e.csize, 1):
+        offset, csize, size, crc, method, flags, raw_name = self._directory()[1][name]
+        if size > rules.MAX_MEMBER_BYTES:
+            self._too_big(name, size)
+        if size > rules.EXPANSION_MIN_BYTES and size > rules.MAX_EXPANSION * max(csize, 1):
             raise IngestError(
                 self.describe(name),
-                f"member expands {e.size / max(e.csize, 1):.0f} times "
-                f"(limit {rules.MAX_EXPANSION})",
+                f"member expands {size / max(csize, 1):.0f} times (limit {rules.MAX_EXPANSION})",
             )
-        if e.method not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or e.flags & 0x1:
+        if method not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or flags & 0x1:
             with self._zipfile().open(name) as f:  # bzip2, lzma, encrypted: the slow reader
                 return f.read(rules.MAX_MEMBER_BYTES + 1)
         m = self._mapping()
-        sig, n, k = _LOCAL.unpack_from(m, e.offset)
+        sig, n, k = _LOCAL.unpack_from(m, offset)
         if sig != zipfile.stringFileHeader:
             raise zipfile.BadZipFile("Bad magic number for file header")
-        if m[e.offset + 30 : e.offset + 30 + n] != e.raw_name:
+        if m[offset + 30 : offset + 30 + n] != raw_name:
             raise zipfile.BadZipFile(f"File name in directory {name!r} and header differ.")
-        start = e.offset + 30 + n + k
-        if start + e.csize > len(m):
+        start = offset + 30 + n + k
+        if start + csize > len(m):
             raise EOFError("the archive ends inside the member")
-        view = memoryview(m)[start : start + e.csize]
+        view = memoryview(m)[start : start + csize]
         try:
-            if e.method == zipfile.ZIP_DEFLATED:
+            if method == zipfile.ZIP_DEFLATED:
                 # at most the size the directory gives, as zipfile reads: a lying header
                 # cannot make this inflate more
-                data = zlib.decompressobj(-15).decompress(view, e.size)
+                data = zlib.decompressobj(-15).decompress(view, size)
             else:
-                data = bytes(view[: e.size])
+                data = bytes(view[:size])
         except zlib.error as err:
             raise zipfile.BadZipFile(f"corrupt deflate data ({err})") from None
         finally:
             view.release()
-        if zlib.crc32(data) != e.crc:
+        if zlib.crc32(data) != crc:
             raise zipfile.BadZipFile(f"Bad CRC-32 for file {name!r}")
         return data
 
