@@ -1,6 +1,7 @@
 """Ingest throughput next to the raw rate of merely reading and decoding the same files.
 
     python benchmarks/ingest.py [--repeat 3] [--kit DIR] [--only zed-folder,kit-zips,...]
+                                [--baseline OTHER_CHECKOUT/.venv/bin]
 
 Inputs (each one row group of the table):
 
@@ -21,6 +22,10 @@ repeat r + 1), best of ``--repeat``:
   pass, members inflated from a mapping, CRC-32 checked), to show what the zip reader gains;
 * ``bimacs ingest -j 1`` and ``-j 2``: the whole command as a fresh process (interpreter start,
   imports, listing, parsing, writing, manifest) into a fresh folder.
+
+* with ``--baseline BIN``: the same two commands with the ``bimacs`` of another checkout's
+  environment (``BIN/bimacs``, e.g. the main branch before a change), in the same interleaved
+  loop, so that before and after see the same load.
 
 The ratio is raw seconds / ingest seconds (higher is faster; 1.0 = ingest takes as long as
 merely reading and decoding). The issue's targets: KIT zips >= 1.6 with 2 cores and >= 0.7 with
@@ -105,11 +110,11 @@ def raw_dir(root: Path) -> int:
     return frames
 
 
-def ingest_process(paths: list[Path], jobs: int) -> int:
+def ingest_process(paths: list[Path], jobs: int, bimacs: Path = BIMACS) -> int:
     """``bimacs ingest`` as its own process into a fresh folder; the frames it ingested."""
     out = Path(tempfile.mkdtemp(prefix="bench_ingest_"))
     try:
-        cmd = [str(BIMACS), "ingest", *map(str, paths), "--out", str(out / "d"), "-j", str(jobs)]
+        cmd = [str(bimacs), "ingest", *map(str, paths), "--out", str(out / "d"), "-j", str(jobs)]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         manifest = orjson.loads((out / "d" / "manifest.json").read_bytes())
         assert not manifest["failed"], manifest["failed"]
@@ -134,6 +139,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--kit", type=Path, default=Path(tempfile.gettempdir()) / "bimacs-bench-kit")
     ap.add_argument("--only", default="", help="comma-separated inputs (default: all)")
+    ap.add_argument("--baseline", type=Path, help="bin folder of another checkout's venv")
     args = ap.parse_args()
     if not all(p.exists() for p in TARS.values()):
         sys.exit(f"real recordings not found in {REAL}")
@@ -167,6 +173,10 @@ def main() -> None:
                 variants[f"bimacs ingest -j {jobs} (whole process)"] = (
                     lambda j=jobs, p=paths: ingest_process(p, j)
                 )
+                if args.baseline is not None:
+                    variants[f"baseline: bimacs ingest -j {jobs}"] = (
+                        lambda j=jobs, p=paths: ingest_process(p, j, args.baseline / "bimacs")
+                    )
             best = dict.fromkeys(variants, float("inf"))
             frames: dict[str, int] = {}
             for _ in range(args.repeat):
