@@ -1,15 +1,22 @@
 """Parsing one take's raw files into flat numpy arrays (no canonicalisation yet).
 
 The fast path decodes with orjson and pulls fields with ``itemgetter``; only when it fails does a
-slow validator walk the frames again to name the file and the exact problem. JSON with ``NaN`` or
-``Infinity`` literals (which Python's json writes for non-finite boxes) falls back to the standard
-library decoder, which accepts them.
+slow validator walk the frames again to name the file and the exact problem.
+
+Files with ``NaN`` or ``Infinity`` literals (which Python's json writes for non-finite boxes) are
+decoded once (:func:`_loads_nonfinite`): the literals become ``null`` / ``true`` / ``false``
+bytes, which orjson reads, and are put back as floats. That is exactly what the standard
+library decoder gives when the file held none of those three literals before, every
+replacement is found again as a value (none fell inside a string) and no number has 19 digits
+or more (where orjson reads floats and the standard library integers); otherwise the file goes
+the old way, orjson then the standard library decoder, which accepts the literals.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from itertools import chain
@@ -26,13 +33,69 @@ _BOX = itemgetter("x0", "x1", "y0", "y1", "z0", "z1")
 _BOX_KEYS = ("x0", "x1", "y0", "y1", "z0", "z1")
 
 
-def loads(data: bytes, where: str | Callable[[], str]) -> object:
-    """Decode JSON; name the file on failure (truncated, empty, not JSON). ``where`` may be a
-    callable, evaluated only on failure."""
+_NONFINITE = ((b"-Infinity", b"false"), (b"Infinity", b"true"), (b"NaN", b"null"))
+_STAND_INS = (b"null", b"true", b"false")
+_FLOAT_OF = {None: math.nan, True: math.inf, False: -math.inf}
+_NO_DOC = object()
+_LONG_DIGITS = re.compile(rb"[0-9]{19}")
+
+
+def _put_back(doc: object, expected: int) -> bool:
+    """Replace every ``None`` / ``True`` / ``False`` in ``doc`` by NaN / inf / -inf, in place;
+    whether exactly ``expected`` were found."""
+    found = 0
+    stack = [doc]
+    while stack:
+        node = stack.pop()
+        items = node.items() if type(node) is dict else enumerate(node)  # type: ignore[arg-type]
+        for k, v in items:
+            tv = type(v)
+            if tv is dict or tv is list:
+                stack.append(v)
+            elif v is None or tv is bool:
+                node[k] = _FLOAT_OF[v]  # type: ignore[index]
+                found += 1
+    return found == expected
+
+
+def _loads_nonfinite(data: bytes) -> object:
+    """One orjson pass over a file with ``NaN`` / ``Infinity`` literals (module docstring), or
+    ``_NO_DOC`` when that cannot be proven equal to the standard library's reading."""
+    if any(lit in data for lit in _STAND_INS):
+        return _NO_DOC  # a null, true or false of its own: the stand-ins would be ambiguous
+    if _LONG_DIGITS.search(data):
+        return _NO_DOC  # integers past 64 bits: orjson reads floats, the standard library ints
+    n = 0
+    for lit, stand_in in _NONFINITE:
+        c = data.count(lit)
+        if c:
+            data, n = data.replace(lit, stand_in), n + c
     try:
-        return orjson.loads(data)
+        doc = orjson.loads(data)
     except orjson.JSONDecodeError:
-        pass
+        return _NO_DOC
+    if type(doc) is dict or type(doc) is list:
+        return doc if _put_back(doc, n) else _NO_DOC
+    return _FLOAT_OF[doc] if n == 1 and (doc is None or type(doc) is bool) else _NO_DOC
+
+
+def _has_nonfinite(data: bytes) -> bool:
+    # a one-byte search (memchr) first: the two capitals are rare in these files
+    return (b"N" in data and b"NaN" in data) or (b"I" in data and b"Infinity" in data)
+
+
+def loads(data: bytes, where: str | Callable[[], str], orjson_failed: bool = False) -> object:
+    """Decode JSON; name the file on failure (truncated, empty, not JSON). ``where`` may be a
+    callable, evaluated only on failure; ``orjson_failed``: orjson already refused ``data``."""
+    if _has_nonfinite(data):
+        doc = _loads_nonfinite(data)
+        if doc is not _NO_DOC:
+            return doc
+    if not orjson_failed:
+        try:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError:
+            pass
     try:
         return json.loads(data)  # accepts NaN / Infinity literals
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -60,11 +123,18 @@ class RawDetections:
         return len(self.counts)
 
 
-def _loads_frame(data: bytes, where: Callable[[int], str], t: int) -> object:
+def _loads_objects(data: bytes, where: Callable[[int], str], t: int) -> object:
+    """A 3d_objects file: the non-finite literals are looked for first (one parse)."""
+    return loads(data, lambda: where(t))
+
+
+def _loads_relations(data: bytes, where: Callable[[int], str], t: int) -> object:
+    """A spatial_relations file (integers and names: a literal there is an error, found by
+    the fallback)."""
     try:
         return orjson.loads(data)
     except orjson.JSONDecodeError:
-        return loads(data, lambda: where(t))
+        return loads(data, lambda: where(t), orjson_failed=True)
 
 
 def _entry(o: dict) -> tuple:
@@ -221,15 +291,50 @@ def _check_values(cols: tuple, frame: np.ndarray, pos: np.ndarray, where: Callab
             )
 
 
-def parse_objects(
-    blobs: Sequence[bytes], where: Callable[[int], str], scale_to_m: float = 1.0
-) -> RawDetections:
-    """Parse the 3d_objects files of frames 0..T-1 (``blobs[t]``); ``where(t)`` names file t.
+#: frame files decoded, pulled apart and dropped together, so that their objects are still in
+#: the cache when read again; a whole take decoded first is walked cold, then freed cold
+_CHUNK = 16
 
-    Every entry is checked against :mod:`bimacs_pipeline.input_rules` (``scale_to_m``: the file
-    unit, for the coordinate bound)."""
-    box = rules.box_rule(scale_to_m)
-    docs = [_loads_frame(b, where, t) for t, b in enumerate(blobs)]
+
+class _IrregularError(Exception):
+    """The streamed fast path met what only the whole-take path handles: a file to name in an
+    error, or entries without an optional field."""
+
+
+def _objects_streamed(blobs: Sequence[bytes]) -> tuple[tuple, np.ndarray]:
+    """Columns and per-frame counts, ``_CHUNK`` files at a time; equal to
+    :func:`_objects_whole` wherever it returns (it raises :class:`_IrregularError` instead of
+    anything else: every file decodes to a list, every entry has every field, well-typed)."""
+    parts = []
+    counts = np.empty(len(blobs), dtype=np.int64)
+    for start in range(0, len(blobs), _CHUNK):
+        try:
+            docs = [loads(b, "") for b in blobs[start : start + _CHUNK]]
+        except IngestError:
+            raise _IrregularError from None
+        if any(type(d) is not list or len(d) > rules.MAX_ENTRIES_PER_FRAME for d in docs):
+            raise _IrregularError
+        counts[start : start + len(docs)] = [len(d) for d in docs]  # type: ignore[arg-type]
+        flat = list(chain.from_iterable(docs))  # type: ignore[arg-type]
+        if flat:  # (an empty chunk adds nothing; _columns_fast refuses an empty list)
+            try:
+                parts.append(_columns_fast(flat))
+            except (KeyError, TypeError, AttributeError, ValueError, OverflowError):
+                raise _IrregularError from None
+        del docs, flat
+    if not parts:
+        raise _IrregularError
+    instance = list(chain.from_iterable(p[0] for p in parts))
+    class_name = list(chain.from_iterable(p[1] for p in parts))
+    arrays = [np.concatenate([p[i] for p in parts]) for i in range(2, 7)]
+    return (instance, class_name, *arrays), counts
+
+
+def _objects_whole(
+    blobs: Sequence[bytes], where: Callable[[int], str], box: NumberRule
+) -> tuple[tuple, np.ndarray]:
+    """Columns and per-frame counts from every file at once; names the first bad file."""
+    docs = [_loads_objects(b, where, t) for t, b in enumerate(blobs)]
     if any(type(d) is not list or len(d) > rules.MAX_ENTRIES_PER_FRAME for d in docs):
         for t, doc in enumerate(docs):
             _validate_objects(doc, where(t), box)
@@ -241,7 +346,22 @@ def parse_objects(
             _validate_objects(doc, where(t), box)
         cols = _columns_general(flat)  # valid, with optional fields absent
     counts = np.fromiter(map(len, docs), dtype=np.int64, count=len(docs))  # type: ignore[arg-type]
-    frame = np.repeat(np.arange(len(docs), dtype=np.int32), counts)
+    return cols, counts
+
+
+def parse_objects(
+    blobs: Sequence[bytes], where: Callable[[int], str], scale_to_m: float = 1.0
+) -> RawDetections:
+    """Parse the 3d_objects files of frames 0..T-1 (``blobs[t]``); ``where(t)`` names file t.
+
+    Every entry is checked against :mod:`bimacs_pipeline.input_rules` (``scale_to_m``: the file
+    unit, for the coordinate bound)."""
+    box = rules.box_rule(scale_to_m)
+    try:
+        cols, counts = _objects_streamed(blobs)
+    except _IrregularError:
+        cols, counts = _objects_whole(blobs, where, box)
+    frame = np.repeat(np.arange(len(counts), dtype=np.int32), counts)
     starts = np.repeat(np.cumsum(counts) - counts, counts)
     pos = (np.arange(len(frame)) - starts).astype(np.int16)
     _check_values(cols, frame, pos, where, box)
@@ -265,6 +385,35 @@ _OBJ = itemgetter("object_index")
 _NAME = itemgetter("relation_name")
 
 
+def _relations_streamed(
+    blobs: dict[int, bytes], frames: list[int], relation_ids: dict[str, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(subject_pos, object_pos, relation id, relations per file), ``_CHUNK`` files at a time;
+    equal to the whole-take path wherever it returns (else :class:`_IrregularError`)."""
+    sps, ops, rels, lens = [], [], [], []
+    for start in range(0, len(frames), _CHUNK):
+        try:
+            docs = [orjson.loads(blobs[t]) for t in frames[start : start + _CHUNK]]
+        except orjson.JSONDecodeError:
+            raise _IrregularError from None
+        if any(type(d) is not list or len(d) > rules.MAX_RELATIONS_PER_FRAME for d in docs):
+            raise _IrregularError
+        lens.append(np.fromiter(map(len, docs), dtype=np.int64, count=len(docs)))
+        flat = list(chain.from_iterable(docs))
+        R = len(flat)
+        try:
+            sps.append(np.array(_numbers(list(map(_SUBJ, flat)), {int}), np.int64).reshape(R))
+            ops.append(np.array(_numbers(list(map(_OBJ, flat)), {int}), np.int64).reshape(R))
+            names = list(map(_NAME, flat))
+            rels.append(np.fromiter(map(relation_ids.__getitem__, names), np.int8, count=R))
+        except (KeyError, TypeError, ValueError, OverflowError):
+            raise _IrregularError from None
+        del docs, flat, names
+    if not frames:
+        raise _IrregularError
+    return tuple(np.concatenate(x) for x in (sps, ops, rels, lens))  # type: ignore[return-value]
+
+
 def parse_relations(
     blobs: dict[int, bytes],
     counts: np.ndarray,
@@ -273,7 +422,31 @@ def parse_relations(
 ) -> RawRelations:
     """Parse spatial_relations files (``blobs[frame]``), checking names and index ranges."""
     frames = sorted(blobs)
-    docs = [_loads_frame(blobs[t], where, t) for t in frames]
+    try:
+        sp, op, rel, lens = _relations_streamed(blobs, frames, relation_ids)
+    except _IrregularError:
+        sp, op, rel, lens = _relations_whole(blobs, frames, relation_ids, where)
+    frame = np.repeat(np.array(frames, dtype=np.int32), lens)
+    n = counts[frame] if len(frame) else np.zeros(0, dtype=np.int64)
+    bad = np.flatnonzero((sp < 0) | (sp >= n) | (op < 0) | (op >= n))
+    if len(bad):
+        j = bad[0]
+        raise IngestError(
+            where(int(frame[j])),
+            f"relation index out of range: subject_index {sp[j]}, object_index {op[j]} but the "
+            f"frame's 3d_objects list has {n[j]} entries ({len(bad)} such relations in the take)",
+        )
+    return RawRelations(frame, sp.astype(np.int16), op.astype(np.int16), rel)
+
+
+def _relations_whole(
+    blobs: dict[int, bytes],
+    frames: list[int],
+    relation_ids: dict[str, int],
+    where: Callable[[int], str],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every file at once; names the first bad file, field or relation name."""
+    docs = [_loads_relations(blobs[t], where, t) for t in frames]
     try:
         if any(type(d) is not list or len(d) > rules.MAX_RELATIONS_PER_FRAME for d in docs):
             raise TypeError("not a list, or too long")
@@ -305,16 +478,7 @@ def parse_relations(
     except (KeyError, TypeError):
         j = next(i for i, n in enumerate(names) if type(n) is not str or n not in relation_ids)
         raise IngestError(where(int(frame[j])), f"unknown relation name {names[j]!r}") from None
-    n = counts[frame] if len(frame) else np.zeros(0, dtype=np.int64)
-    bad = np.flatnonzero((sp < 0) | (sp >= n) | (op < 0) | (op >= n))
-    if len(bad):
-        j = bad[0]
-        raise IngestError(
-            where(int(frame[j])),
-            f"relation index out of range: subject_index {sp[j]}, object_index {op[j]} but the "
-            f"frame's 3d_objects list has {n[j]} entries ({len(bad)} such relations in the take)",
-        )
-    return RawRelations(frame, sp.astype(np.int16), op.astype(np.int16), rel)
+    return sp, op, rel, lens
 
 
 _REL_KEYS = ("subject_index", "object_index", "relation_name")

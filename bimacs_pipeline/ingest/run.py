@@ -155,6 +155,9 @@ def _take_results(
             if stop():
                 return
         return
+    # the longest takes first (by frame files): the last take to finish is a short one, so
+    # the workers end together (longest-processing-time-first scheduling)
+    todo = sorted(todo, key=lambda item: -len(item[0].objects))
     tasks, done = ctx.Queue(), ctx.Queue()
     own = [s.for_worker() for s in sources]
     args = (own, out, options, tasks, done, os.getpid())
@@ -185,8 +188,8 @@ def _take_results(
 
 def _fingerprint(tf: TakeFiles, sources: list[Source], options: TakeOptions) -> str:
     h = hashlib.sha256(f"{options.key()};{tf.profile.name}".encode())
-    for si, name in tf.members():
-        h.update(f"{name}\0{sources[si].digest_hint(name)}\n".encode())
+    # one update of the joined lines: the same bytes, so the same digest, as one per member
+    h.update("".join(f"{n}\0{sources[si].digest_hint(n)}\n" for si, n in tf.members()).encode())
     return h.hexdigest()
 
 
