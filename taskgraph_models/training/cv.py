@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -55,6 +56,91 @@ def floor_rows(
     return rows
 
 
+class CVRun(NamedTuple):
+    """One training run of the grid: a model, a held-out subject and a seed."""
+
+    model: str
+    subject: str
+    seed: int
+
+
+def check_subjects(store: GraphStore, subjects: Sequence[str] | None) -> list[str]:
+    """The held-out subjects (default: every subject of the shards); refuses shards with one."""
+    subjects = list(subjects or store.meta.split["subjects"])
+    if len(subjects) < 2 and subjects == list(store.meta.split["subjects"]):
+        raise ValueError(
+            f"leave-one-subject-out needs at least two subjects; the shards have {subjects}"
+        )
+    return subjects
+
+
+def cv_runs(
+    store: GraphStore,
+    models: Sequence[str],
+    seeds: Sequence[int],
+    tasks: Sequence[str] | None = None,
+    subjects: Sequence[str] | None = None,
+) -> list[CVRun]:
+    """The grid models x held-out subjects x seeds, in that order, leaving out folds without
+    training or test takes (job expansion, shared with :mod:`taskgraph_models.sweep`)."""
+    folds = [s for s in subjects or store.meta.split["subjects"]
+             if all(len(x) for x in fold_takes(store, s, tasks))]  # fmt: skip
+    return [CVRun(m, s, k) for m in models for s in folds for k in seeds]
+
+
+def run_dir(out: Path, run: CVRun) -> Path:
+    """``OUT/<model>/<subject>/seed<k>`` (the subject's ``/`` becomes ``_``)."""
+    return Path(out) / run.model / run.subject.replace("/", "_") / f"seed{run.seed}"
+
+
+def run_cv_job(
+    store: GraphStore,
+    run: CVRun,
+    folder: Path,
+    cfg: TrainConfig = TrainConfig(),
+    tasks: Sequence[str] | None = None,
+    model_overrides: dict | None = None,
+    on_step: Callable[[int, int, float], None] | None = None,
+    on_epoch: Callable[[dict], None] | None = None,
+) -> dict[str, float]:
+    """One run of the grid in ``folder`` with ``cfg`` at the run's seed: the test metrics of a
+    finished run, else train (or resume from ``last/``) and return them."""
+    done = finished(folder)
+    if done is not None:
+        return done["test"]
+    train, test = fold_takes(store, run.subject, tasks)
+    norm = store.meta.normalisation["folds"][run.subject]
+    res = train_run(store, train, test, run.model, folder, replace(cfg, seed=run.seed), norm,
+                    model_overrides, on_step=on_step, on_epoch=on_epoch)  # fmt: skip
+    return res.metrics
+
+
+def cv_title(tasks: Sequence[str] | None, n_subjects: int, n_seeds: int) -> str:
+    return (
+        f"LOSO CV ({', '.join(tasks) if tasks else 'all tasks'}; {n_subjects} "
+        f"subjects x {n_seeds} seeds)"
+    )
+
+
+def aggregate(
+    store: GraphStore,
+    results: Sequence[tuple[CVRun, dict[str, float]]],
+    out: Path,
+    tasks: Sequence[str] | None,
+    subjects: Sequence[str],
+    n_seeds: int,
+    missing: Sequence[str] = (),
+) -> pd.DataFrame:
+    """The floors of every fold, then one row per finished run; writes the tables and the plot
+    (``missing``: runs without a result, listed in the summary)."""
+    rows = floor_rows(store, tasks, subjects)
+    rows += [{"model": r.model, "subject": r.subject, "seed": r.seed, **m} for r, m in results]
+    df = pd.DataFrame(rows)
+    if len(df):
+        write_results(df, Path(out), cv_title(tasks, len(subjects), n_seeds), missing)
+    return df
+
+
 def n_runs(
     store: GraphStore,
     models: Sequence[str],
@@ -63,9 +149,7 @@ def n_runs(
     subjects: Sequence[str] | None = None,
 ) -> int:
     """How many training runs :func:`cross_validate` has to do or skip."""
-    folds = [s for s in subjects or store.meta.split["subjects"]
-             if all(len(x) for x in fold_takes(store, s, tasks))]  # fmt: skip
-    return len(models) * len(folds) * seeds
+    return len(cv_runs(store, models, range(seeds), tasks, subjects))
 
 
 def cross_validate(
@@ -80,48 +164,17 @@ def cross_validate(
     on_run: Callable[[str, str, int, str], None] | None = None,
     on_step: Callable[[int, int, float], None] | None = None,
 ) -> pd.DataFrame:
-    """Run (or resume) every fold and seed of every model; write the tables and the plot."""
+    """Run (or resume) every fold and seed of every model, one after another in this process;
+    write the tables and the plot (``taskgraph sweep`` runs the same grid on an executor)."""
     out = Path(out)
-    subjects = list(subjects or store.meta.split["subjects"])
-    if len(subjects) < 2 and subjects == list(store.meta.split["subjects"]):
-        raise ValueError(
-            f"leave-one-subject-out needs at least two subjects; the shards have {subjects}"
-        )
-    rows = floor_rows(store, tasks, subjects)
-    for model in models:
-        for subject in subjects:
-            train, test = fold_takes(store, subject, tasks)
-            if not len(train) or not len(test):
-                continue
-            norm = store.meta.normalisation["folds"][subject]
-            for seed in seeds:
-                run_dir = out / model / subject.replace("/", "_") / f"seed{seed}"
-                done = finished(run_dir)
-                if on_run:
-                    on_run(model, subject, seed, "skipped" if done else "training")
-                if done is None:
-                    res = train_run(
-                        store,
-                        train,
-                        test,
-                        model,
-                        run_dir,
-                        replace(cfg, seed=seed),
-                        norm,
-                        model_overrides,
-                        on_step=on_step,
-                    )
-                    metrics = res.metrics
-                else:
-                    metrics = done["test"]
-                if on_run:
-                    on_run(model, subject, seed, "done")
-                rows.append({"model": model, "subject": subject, "seed": seed, **metrics})
-    df = pd.DataFrame(rows)
-    if len(df):
-        title = (
-            f"LOSO CV ({', '.join(tasks) if tasks else 'all tasks'}; {len(subjects)} "
-            f"subjects x {len(seeds)} seeds)"
-        )
-        write_results(df, out, title)
-    return df
+    subjects = check_subjects(store, subjects)
+    results = []
+    for run in cv_runs(store, models, seeds, tasks, subjects):
+        folder = run_dir(out, run)
+        if on_run:
+            on_run(*run, "skipped" if finished(folder) is not None else "training")
+        metrics = run_cv_job(store, run, folder, cfg, tasks, model_overrides, on_step)
+        if on_run:
+            on_run(*run, "done")
+        results.append((run, metrics))
+    return aggregate(store, results, out, tasks, subjects, len(seeds))

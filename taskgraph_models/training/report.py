@@ -7,6 +7,7 @@ floor, so that a model below its floor cannot go unnoticed.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -158,8 +159,11 @@ def curve_plot(history: list[dict], floors: dict[str, dict[str, float]], best_ep
     return atomic_save_figure(fig, path)
 
 
-def write_results(rows: pd.DataFrame, out: Path, title: str = "") -> dict[str, Path]:
-    """``results.csv`` (one row per run), ``results.json``, ``summary.md``, ``results.png``."""
+def write_results(
+    rows: pd.DataFrame, out: Path, title: str = "", missing: Sequence[str] = ()
+) -> dict[str, Path]:
+    """``results.csv`` (one row per run), ``results.json``, ``summary.md``, ``results.png``;
+    ``missing`` names runs without a result (a sweep's failed jobs), listed in the summary."""
     out.mkdir(parents=True, exist_ok=True)
     summary = summarise(rows)
     paths = {
@@ -170,8 +174,10 @@ def write_results(rows: pd.DataFrame, out: Path, title: str = "") -> dict[str, P
     }
     atomic_write_bytes(paths["csv"], rows.to_csv(index=False).encode())
     atomic_write_bytes(paths["json"], rows.to_json(orient="records", indent=2).encode())
-    atomic_write_bytes(
-        paths["markdown"], ((f"# {title}\n\n" if title else "") + markdown(summary)).encode()
-    )
+    md = (f"# {title}\n\n" if title else "") + markdown(summary)
+    if missing:
+        md += (f"\n**Missing ({len(missing)} runs without a result; the means above leave "
+               "them out):**\n\n" + "".join(f"- {m}\n" for m in missing))  # fmt: skip
+    atomic_write_bytes(paths["markdown"], md.encode())
     bar_chart(summary, paths["png"], title)
     return paths

@@ -134,10 +134,12 @@ def train_run(
     trainable: Callable[[torch.nn.Module], list] | None = None,
     init_from: Path | None = None,
     on_step: Callable[[int, int, float], None] | None = None,
+    on_epoch: Callable[[dict], None] | None = None,
 ) -> RunResult:
     """Train (or resume) one run. ``trainable(model)`` selects the parameters to optimise
     (default all: decoder-only finetuning passes the decoder's); ``init_from`` starts from a
-    checkpoint's weights."""
+    checkpoint's weights; ``on_epoch(entry)`` is called with each epoch's history entry once
+    ``last/`` holds that epoch (a sweep reports it, with ``last/`` as its checkpoint)."""
     from taskgraph_models.training.report import curve_plot
 
     run_dir = Path(run_dir)
@@ -264,6 +266,8 @@ def train_run(
             best = entry
             epoch_bundle.save_pretrained(best_dir)
         epoch_bundle.save_pretrained(last, optimizer=opt)
+        if on_epoch:
+            on_epoch(entry)
     if best is not None:
         # a rerun of a finished run finds best/ removed: final/ holds the same epoch
         src = best_dir if (best_dir / CONFIG).exists() else run_dir / "final"
