@@ -15,7 +15,7 @@ $(PY):
 install: $(PY)
 	@$(PY) -c "import torch" 2>/dev/null || \
 	  $(PY) -m pip install -q "torch==$(TORCH_LOCAL)" 2>/dev/null || true
-	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m pip install -q -e ".[dev,ray]"
 
 demo: install
 	$(VENV)/bin/bimacs synth $(DEMO)/release

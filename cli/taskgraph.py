@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import replace
 from enum import Enum, StrEnum
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import click
 import typer
@@ -27,6 +27,9 @@ from bimacs_pipeline.errors import BimacsError
 from bimacs_taskgraph_cli.progress import CommandProgress, QuietOpt
 from taskgraph_models.models import MODELS
 from taskgraph_models.training.trainer import TrainConfig
+
+if TYPE_CHECKING:
+    from taskgraph_models.sweep.run import SweepReport
 
 #: --model choices: the registry's names and "all"
 ModelName = Enum("ModelName", {n: n for n in (*MODELS, "all")}, type=str)
@@ -100,6 +103,20 @@ class Policy(StrEnum):
 class DecideOn(StrEnum):
     segment = "segment"
     step = "step"
+
+
+class Executor(StrEnum):
+    local = "local"
+    ray = "ray"
+
+
+ExecutorOpt = Annotated[
+    Executor, typer.Option(help="local: one job after another here; ray: jobs in parallel on "
+                           "Ray (pip install -e '.[ray]'), see docs/sweeps.md")
+]
+AddressOpt = Annotated[
+    str | None, typer.Option(help="Ray cluster to join (default: start one on this machine)")
+]
 
 
 class PairRule(StrEnum):
@@ -247,6 +264,8 @@ def cv(
     translate_m: TranslateOpt = _DEFAULT.translate_m,
     paper_settings: PaperOpt = False,
     quiet: QuietOpt = False,
+    executor: ExecutorOpt = Executor.local,
+    address: AddressOpt = None,
 ) -> None:
     """Leave-one-subject-out cross-validation over subjects and seeds, beside the trivial
     floors of every fold; tables and a plot."""
@@ -254,9 +273,12 @@ def cv(
     from taskgraph_models.training.cv import cross_validate, n_runs
 
     names = _models(model)
-    store = read_store(shards)
     cfg = _train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
                      paper_settings, translate_m)  # fmt: skip
+    if executor is not Executor.local:
+        return _cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
+                               quiet)  # fmt: skip
+    store = read_store(shards)
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task("cv: runs", total=n_runs(store, names, seeds, task, subject))
         label = ["cv"]
@@ -568,6 +590,62 @@ def plan_eval_cmd(
                   max_seconds=max_seconds, on_trial=lambda i, r: prog.advance(bar))  # fmt: skip
     _print_summary(out / "summary.md")
     console.print(f"trials: {out}/trials.csv; one trial: {out}/trial0.png")
+
+
+def _cv_on_executor(shards: Path, out: Path, names: list[str], seeds: int, cfg: TrainConfig,
+                    task: list[str] | None, subject: list[str] | None, executor: Executor,
+                    address: str | None, quiet: bool = False) -> None:  # fmt: skip
+    """``taskgraph cv --executor ray``: the same grid as one sweep; the tables where cv puts
+    them. Like cv it always resumes (finished runs are skipped)."""
+    from taskgraph_models.sweep.jobs import cv_sweep
+    from taskgraph_models.sweep.monitor import Monitor
+    from taskgraph_models.sweep.run import run_sweep
+
+    plan = cv_sweep(shards, out, names, range(seeds), cfg, task, subject,
+                    gpus=1.0 if cfg.device == "cuda" else 0.0)  # fmt: skip
+    monitor = Monitor([j.id for j in plan.jobs], console, quiet=quiet)
+    report = run_sweep(plan, executor.value, resume=True, address=address, monitor=monitor)
+    _report_sweep(report, out, [out])
+
+
+def _report_sweep(report: SweepReport, out: Path, tables: list[Path]) -> None:
+    for folder in tables:
+        if (folder / "summary.md").exists():
+            _print_summary(folder / "summary.md")
+    console.print(f"jobs: {out}/jobs.md, {out}/jobs.csv", soft_wrap=True)
+    if report.failed:
+        console.print(f"{len(report.failed)} job(s) failed: {', '.join(report.failed)}; "
+                      "rerun with --resume to retry them", soft_wrap=True)  # fmt: skip
+        raise typer.Exit(1)
+
+
+@app.command()
+def sweep(
+    config: Annotated[Path, typer.Argument(help="sweep config (.toml, .yaml); see configs/")],
+    executor: ExecutorOpt = Executor.local,
+    address: AddressOpt = None,
+    resume: Annotated[
+        bool, typer.Option(help="skip finished jobs and resume the others from their last epoch")
+    ] = False,
+    out: Annotated[
+        Path | None, typer.Option(help="output folder (default: the config's out)")
+    ] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Run a sweep (experiments x models x held-out subjects x seeds) on an executor, with a
+    live table of its jobs; every experiment's tables as `taskgraph cv` writes them. Exit code
+    1 when a job failed for good (it is listed, with its error, in OUT/jobs.md)."""
+    from taskgraph_models.sweep.config import load_config
+    from taskgraph_models.sweep.jobs import plan_sweep
+    from taskgraph_models.sweep.monitor import Monitor
+    from taskgraph_models.sweep.run import run_sweep
+
+    plan = plan_sweep(load_config(config), config, out)
+    console.print(f"{len(plan.jobs)} jobs in {len(plan.experiments)} experiment(s) -> {plan.out}",
+                  soft_wrap=True)  # fmt: skip
+    monitor = Monitor([j.id for j in plan.jobs], console, quiet=quiet)
+    report = run_sweep(plan, executor.value, resume=resume, address=address, monitor=monitor)
+    _report_sweep(report, plan.out, [e.out for e in plan.experiments])
 
 
 def main() -> None:

@@ -1,0 +1,282 @@
+"""The sweep config file (TOML or YAML): read, validated, every error with its line.
+
+A sweep is a list of experiments; each is one ``taskgraph cv`` (a shard set, a task set, models,
+held-out subjects, seeds) with its training and model overrides. Values given at the top level
+are the defaults of every experiment; an experiment's own ``train`` / ``model`` tables are
+merged over them key by key. Paths (``out``, ``shards``) are relative to the config file.
+
+.. code-block:: toml
+
+    out = "../runs/sweep-synth"
+    models = ["mpnn", "decoder_only"]
+    seeds = 2
+    max_failures = 2
+    [train]
+    epochs = 2
+    [resources]
+    cpus = 1
+    [[experiment]]
+    name = "cooking"
+    shards = "../demo_out/shards"
+    tasks = ["cooking"]
+
+Validation is pydantic's (unknown keys are errors, so a typo cannot silently fall back to a
+default); the training overrides are checked against :class:`~taskgraph_models.training.trainer.
+TrainConfig`'s fields and types, the model overrides against the model's config class. An error
+reads ``FILE:LINE: experiment[1].train.epochs: <problem>``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import re
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import pydantic
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from bimacs_pipeline.errors import BimacsError
+from taskgraph_models.models import MODELS, make_config
+from taskgraph_models.training.trainer import TrainConfig
+
+#: TrainConfig fields a sweep sets itself (the job's seed; threads from its CPUs)
+JOB_FIELDS = ("seed", "threads")
+_TRAIN_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)} - set(JOB_FIELDS)
+_TRAIN_ADAPTER = pydantic.TypeAdapter(TrainConfig)
+
+
+class SweepConfigError(BimacsError, ValueError):
+    """A sweep config that cannot be read or does not validate (the message names file and
+    line)."""
+
+
+class Resources(BaseModel):
+    """What one job reserves on its executor (Ray schedules by it; torch gets ``cpus`` threads)."""
+
+    model_config = ConfigDict(extra="forbid")
+    cpus: int = Field(1, ge=1)
+    gpus: float = Field(0.0, ge=0.0)
+
+
+class _Common(BaseModel):
+    """Keys an experiment inherits from the top level unless it sets them."""
+
+    model_config = ConfigDict(extra="forbid")
+    models: list[str] | None = None
+    seeds: int | list[int] | None = None
+    subjects: list[str] | None = None
+    paper_settings: bool | None = None
+    train: dict[str, Any] = {}
+    model: dict[str, Any] = {}
+    resources: Resources | None = None
+
+    @field_validator("models")
+    @classmethod
+    def _known_models(cls, v: list[str] | None) -> list[str] | None:
+        if v is None:
+            return v
+        if not v:
+            raise ValueError("give at least one model")
+        names = list(MODELS) if "all" in v else v
+        unknown = [m for m in names if m not in MODELS]
+        if unknown:
+            raise ValueError(f"unknown model(s) {unknown}; registered: {list(MODELS)} or 'all'")
+        return list(dict.fromkeys(names))
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, v: int | list[int] | None) -> int | list[int] | None:
+        if isinstance(v, int) and v < 1:
+            raise ValueError("seeds: a count of at least 1, or a list of seeds")
+        if isinstance(v, list) and (not v or len(set(v)) != len(v)):
+            raise ValueError("seeds: a non-empty list without repeats")
+        return v
+
+    @field_validator("train")
+    @classmethod
+    def _train(cls, v: dict[str, Any]) -> dict[str, Any]:
+        bad = sorted(set(v) - _TRAIN_FIELDS)
+        if bad:
+            raise ValueError(f"unknown training settings {bad} (a sweep sets {list(JOB_FIELDS)} "
+                             f"itself); known: {sorted(_TRAIN_FIELDS)}")  # fmt: skip
+        try:  # types and values of TrainConfig's fields
+            _TRAIN_ADAPTER.validate_python(v)
+        except pydantic.ValidationError as e:
+            raise ValueError("; ".join(f"{'.'.join(map(str, x['loc']))}: {x['msg']}"
+                                       for x in e.errors())) from None  # fmt: skip
+        return v
+
+
+class Experiment(_Common):
+    """One cross-validation: a shard set (a dataset or a mix of datasets) and a task set."""
+
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+    shards: str
+    tasks: list[str] | None = None  # None: every task in the shards (multi-task)
+    kind: Literal["cv"] = "cv"
+
+
+class SweepConfig(_Common):
+    """The whole file: defaults for every experiment, then ``[[experiment]]`` tables."""
+
+    out: str | None = None
+    max_failures: int = Field(2, ge=0)  # retries of a job before it counts as failed
+    experiment: list[Experiment] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _unique_names_and_models(self) -> SweepConfig:
+        names = [e.name for e in self.experiment]
+        if len(set(names)) != len(names):
+            raise ValueError(f"experiment names repeat: {names}")
+        for i, e in enumerate(self.experiment):
+            for model in resolved(self, e).models:
+                try:  # unknown model fields are the model config's own error
+                    make_config(model, **copy.deepcopy(self.model | e.model))
+                except (TypeError, ValueError) as err:
+                    raise ValueError(f"experiment[{i}].model: {err}") from None
+        return self
+
+
+@dataclasses.dataclass(frozen=True)
+class Resolved:
+    """An experiment with the top level's defaults filled in."""
+
+    models: list[str]
+    seeds: list[int]
+    subjects: list[str] | None
+    paper_settings: bool
+    train: dict[str, Any]
+    model: dict[str, Any]
+    resources: Resources
+
+
+def resolved(cfg: SweepConfig, e: Experiment) -> Resolved:
+    seeds = e.seeds if e.seeds is not None else cfg.seeds if cfg.seeds is not None else 4
+    return Resolved(
+        models=e.models or cfg.models or ["mpnn"],
+        seeds=list(range(seeds)) if isinstance(seeds, int) else list(seeds),
+        subjects=e.subjects if e.subjects is not None else cfg.subjects,
+        paper_settings=bool(
+            e.paper_settings if e.paper_settings is not None else cfg.paper_settings
+        ),
+        train=cfg.train | e.train,
+        model=cfg.model | e.model,
+        resources=e.resources or cfg.resources or Resources(),
+    )
+
+
+# --- reading, with line numbers ------------------------------------------------------------
+
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
+_KEY = re.compile(r"^\s*([A-Za-z0-9_\-.\"' ]+?)\s*=")
+
+
+def _toml_lines(text: str) -> dict[tuple, int]:
+    """Where each table and key of a TOML file starts: path -> 1-based line (tomllib keeps no
+    positions). Array-of-tables headers count their index, like the parsed data."""
+    where: dict[tuple, int] = {}
+    counts: dict[tuple, int] = {}
+    current: tuple = ()
+    for n, line in enumerate(text.splitlines(), 1):
+        if m := _HEADER.match(line):
+            parts = tuple(p.strip().strip("\"'") for p in m[2].split("."))
+            # a sub-table of an array of tables belongs to its latest element
+            path: tuple = ()
+            for p in parts[:-1]:
+                path += (p,)
+                if path in counts:
+                    path += (counts[path] - 1,)
+            path += (parts[-1],)
+            if m[1] == "[[":
+                counts[path] = counts.get(path, 0) + 1
+                where.setdefault(path, n)
+                path += (counts[path] - 1,)
+            current = path
+            where.setdefault(current, n)
+        elif m := _KEY.match(line):
+            keys = tuple(k.strip().strip("\"'") for k in m[1].split("."))
+            where.setdefault(current + keys, n)
+    return where
+
+
+def _yaml_lines(text: str) -> dict[tuple, int]:
+    import yaml
+
+    where: dict[tuple, int] = {}
+
+    def walk(node: Any, path: tuple) -> None:
+        where.setdefault(path, node.start_mark.line + 1)
+        if isinstance(node, yaml.MappingNode):
+            for k, v in node.value:
+                where.setdefault((*path, k.value), k.start_mark.line + 1)
+                walk(v, (*path, k.value))
+        elif isinstance(node, yaml.SequenceNode):
+            for i, v in enumerate(node.value):
+                walk(v, (*path, i))
+
+    if (root := yaml.compose(text)) is not None:
+        walk(root, ())
+    return where
+
+
+def _line(where: dict[tuple, int], loc: tuple) -> int | None:
+    """The line of ``loc`` or of its nearest enclosing key that the file has."""
+    for k in range(len(loc), -1, -1):
+        if loc[:k] in where:
+            return where[loc[:k]]
+    return 1
+
+
+def _dotted(loc: tuple) -> str:
+    out = ""
+    for p in loc:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "(top level)"
+
+
+def _parse(path: Path, text: str) -> tuple[Any, dict[tuple, int]]:
+    if path.suffix == ".toml":
+        try:
+            return tomllib.loads(text), _toml_lines(text)
+        except tomllib.TOMLDecodeError as e:
+            raise SweepConfigError(f"{path}: not valid TOML: {e}") from None
+    if path.suffix in (".yaml", ".yml"):
+        import yaml
+
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            mark = getattr(e, "problem_mark", None)
+            at = f"{path}:{mark.line + 1}" if mark is not None else str(path)
+            problem = getattr(e, "problem", None) or e
+            raise SweepConfigError(f"{at}: not valid YAML: {problem}") from None
+        return data, _yaml_lines(text)
+    raise SweepConfigError(f"{path}: a sweep config is .toml, .yaml or .yml")
+
+
+def load_config(path: Path) -> SweepConfig:
+    """Read and validate ``path``; :class:`SweepConfigError` lists every problem with its line."""
+    path = Path(path)
+    data, where = _parse(path, path.read_text(encoding="utf-8"))
+    if not isinstance(data, dict):
+        kind = type(data).__name__
+        raise SweepConfigError(f"{path}: a sweep config is a table of keys, not {kind}")
+    try:
+        return SweepConfig.model_validate(data)
+    except pydantic.ValidationError as e:
+        problems = []
+        for err in e.errors():
+            loc = tuple(err["loc"])
+            # a model-level check names its place in its message ("experiment[1].model: ...")
+            if not loc and (m := re.search(r"experiment\[(\d+)\]\.(\w+)", err["msg"])):
+                loc = ("experiment", int(m[1]), m[2])
+            msg = err["msg"].removeprefix("Value error, ")
+            # a check of a whole table names the key at fault first ("epochs: ...")
+            if (m := re.match(r"([A-Za-z_]\w*): ", msg)) and (*loc, m[1]) in where:
+                loc += (m[1],)
+            line = _line(where, loc)
+            problems.append(f"{path}:{line or '?'}: {_dotted(loc)}: {msg}")
+        raise SweepConfigError("; ".join(problems)) from None

@@ -1,0 +1,224 @@
+"""A sweep's jobs: expansion of the config, their identity on disk, one job's run.
+
+A job is one run of ``taskgraph cv``'s grid (:class:`~taskgraph_models.training.cv.CVRun`) plus
+what makes it self-contained on any worker: the shards' absolute path, the task set, the full
+training config and model overrides, its resources and its run folder. It is plain data (JSON)
+so that Ray ships it to a worker and ``job.json`` in the run folder records it: a rerun with
+``--resume`` refuses a run folder whose job differs (another config would mix two runs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import orjson
+
+from bimacs_pipeline.config_io import from_dict, to_dict
+from bimacs_pipeline.errors import BimacsError
+from bimacs_pipeline.graphs import read_store
+from bimacs_pipeline.io import atomic_write_bytes
+from taskgraph_models.sweep.config import Resolved, SweepConfig, resolved
+from taskgraph_models.training.cv import CVRun, check_subjects, cv_runs, run_cv_job, run_dir
+from taskgraph_models.training.trainer import TrainConfig
+
+JOB_FILE = "job.json"
+
+
+@dataclass(frozen=True)
+class Job:
+    """One training run of a sweep (all fields JSON-able)."""
+
+    experiment: str  # "" for `taskgraph cv --executor ray` (one unnamed experiment)
+    shards: str  # absolute
+    tasks: list[str] | None
+    model: str
+    subject: str
+    seed: int
+    train: dict[str, Any]  # TrainConfig fields (seed and threads are set per job)
+    model_overrides: dict[str, Any]
+    cpus: int
+    gpus: float
+    run_dir: str  # absolute
+
+    @property
+    def id(self) -> str:
+        run = f"{self.model}/{self.subject.replace('/', '_')}/seed{self.seed}"
+        return f"{self.experiment}/{run}" if self.experiment else run
+
+    @property
+    def run(self) -> CVRun:
+        return CVRun(self.model, self.subject, self.seed)
+
+    def train_config(self) -> TrainConfig:
+        """The run's TrainConfig: its seed, and torch threads equal to its reserved CPUs."""
+        return replace(from_dict(TrainConfig, self.train), seed=self.seed, threads=self.cpus)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Job:
+        return cls(**d)
+
+
+@dataclass
+class Experiment:
+    """One cross-validation of the sweep: where its tables go and what it aggregates."""
+
+    name: str
+    out: Path
+    shards: Path
+    tasks: list[str] | None
+    subjects: list[str]
+    seeds: list[int]
+    jobs: list[Job] = field(default_factory=list)
+
+
+@dataclass
+class Sweep:
+    out: Path
+    experiments: list[Experiment]
+    max_failures: int = 2
+
+    @property
+    def jobs(self) -> list[Job]:
+        return [j for e in self.experiments for j in e.jobs]
+
+
+def train_dict(paper_settings: bool, overrides: dict[str, Any], gpus: float) -> dict[str, Any]:
+    """The full TrainConfig of an experiment as a dict: the measured defaults or the paper's,
+    then the overrides; a job that reserves a GPU trains on cuda unless the config says."""
+    base = TrainConfig.paper() if paper_settings else TrainConfig()
+    d = to_dict(replace(base, **overrides))
+    if gpus > 0 and "device" not in overrides:
+        d["device"] = "cuda"
+    return d
+
+
+def plan_experiment(
+    name: str,
+    out: Path,
+    shards: Path,
+    tasks: Sequence[str] | None,
+    r: Resolved,
+) -> Experiment:
+    """Expand one experiment into its jobs (``cv.cv_runs``: models x folds x seeds)."""
+    shards = Path(shards).resolve()
+    store = read_store(shards)
+    subjects = check_subjects(store, r.subjects)
+    tasks = list(tasks) if tasks else None
+    train = train_dict(r.paper_settings, r.train, r.resources.gpus)
+    exp = Experiment(name, Path(out).resolve(), shards, tasks, subjects, r.seeds)
+    for run in cv_runs(store, r.models, r.seeds, tasks, subjects):
+        exp.jobs.append(Job(name, str(shards), tasks, run.model, run.subject, run.seed, train,
+                            r.model, r.resources.cpus, r.resources.gpus,
+                            str(run_dir(exp.out, run))))  # fmt: skip
+    return exp
+
+
+def plan_sweep(cfg: SweepConfig, config_path: Path, out: Path | None = None) -> Sweep:
+    """Every experiment of the config expanded; paths relative to the config file."""
+    base = Path(config_path).resolve().parent
+    if out is None:
+        if cfg.out is None:
+            raise BimacsError(f"{config_path}: no `out` in the config; pass --out")
+        out = base / cfg.out
+    out = Path(out).resolve()
+    exps = [plan_experiment(e.name, out / e.name, base / e.shards, e.tasks, resolved(cfg, e))
+            for e in cfg.experiment]  # fmt: skip
+    return Sweep(out, exps, cfg.max_failures)
+
+
+def record(job: Job, resume: bool) -> None:
+    """Write ``job.json`` in the job's run folder, or check the one there: the same job
+    (execution settings aside) may resume, another is refused naming the file."""
+    folder = Path(job.run_dir)
+    path = folder / JOB_FILE
+    if path.exists():
+        try:
+            old = orjson.loads(path.read_bytes())
+        except orjson.JSONDecodeError as e:
+            msg = f"{path}: not valid JSON ({e}); delete {folder} to rerun it"
+            raise BimacsError(msg) from None
+        if _what(old) != _what(job.to_dict()):
+            diff = sorted(k for k in set(old) | set(job.to_dict())
+                          if old.get(k) != job.to_dict().get(k))  # fmt: skip
+            raise BimacsError(f"{path}: this run folder holds another job (differs in {diff}); "
+                              "use another out or delete the folder")  # fmt: skip
+        if not resume:
+            raise BimacsError(f"{path}: the job has run here before; pass --resume to skip it "
+                              "when finished and resume it otherwise")  # fmt: skip
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, orjson.dumps(job.to_dict(), option=orjson.OPT_INDENT_2))
+
+
+def _what(d: dict[str, Any]) -> dict[str, Any]:
+    """A job's identity: everything but where and how fast it runs."""
+    from taskgraph_models.training.trainer import EXECUTION_FIELDS
+
+    train = {k: v for k, v in d.get("train", {}).items() if k not in EXECUTION_FIELDS}
+    return {k: v for k, v in d.items() if k not in ("cpus", "gpus", "train")} | {"train": train}
+
+
+def run_job(
+    job: Job,
+    on_epoch: Callable[[dict], None] | None = None,
+    on_step: Callable[[int, int, float], None] | None = None,
+) -> dict[str, float]:
+    """Run (or resume, or skip when finished) one job where this process runs; the test
+    metrics. Both executors call this, so a job computes the same on either."""
+    store = read_store(Path(job.shards))
+    return run_cv_job(store, job.run, Path(job.run_dir), job.train_config(), job.tasks,
+                      job.model_overrides, on_step=on_step, on_epoch=on_epoch)  # fmt: skip
+
+
+@dataclass
+class Outcome:
+    """How a job ended in this run: ``done``, ``skipped`` (finished before) or ``failed`` (for
+    good: after ``max_failures`` retries), with the error and the retries it took."""
+
+    state: str
+    error: str = ""
+    retries: int = 0
+
+
+def one_line(e: BaseException) -> str:
+    """An exception as one line: its type and message."""
+    msg = " ".join((str(e) or "").split())
+    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
+
+
+def epoch_info(entry: dict) -> dict:
+    """What an epoch reports: its number, train loss and (with validation) validation loss and
+    a_{t+1} accuracy, flat (Ray Tune's metrics are a flat dict)."""
+    info = {"epoch": entry["epoch"], "loss": entry["loss"], "seconds": entry["seconds"]}
+    if "val" in entry:
+        info |= {"val_loss": entry["val"]["loss"], "val_a_next": entry["val"]["a_next"]}
+    return info
+
+
+def cv_sweep(
+    shards: Path,
+    out: Path,
+    models: Sequence[str],
+    seeds: Sequence[int],
+    cfg: TrainConfig,
+    tasks: Sequence[str] | None = None,
+    subjects: Sequence[str] | None = None,
+    model_overrides: dict[str, Any] | None = None,
+    cpus: int = 1,
+    gpus: float = 0.0,
+    max_failures: int = 2,
+) -> Sweep:
+    """``taskgraph cv``'s grid as a one-experiment sweep whose tables and run folders sit where
+    ``taskgraph cv`` puts them (``OUT/<model>/<subject>/seed<k>``)."""
+    from taskgraph_models.sweep.config import JOB_FIELDS, Resources
+
+    train = {k: v for k, v in to_dict(cfg).items() if k not in JOB_FIELDS}
+    r = Resolved(list(models), list(seeds), list(subjects) if subjects else None, False, train,
+                 dict(model_overrides or {}), Resources(cpus=cpus, gpus=gpus))  # fmt: skip
+    return Sweep(Path(out).resolve(), [plan_experiment("", out, shards, tasks, r)], max_failures)
