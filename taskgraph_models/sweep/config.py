@@ -39,6 +39,7 @@ import pydantic
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from bimacs_pipeline.errors import BimacsError
+from bimacs_pipeline.vocab import resolve_task
 from taskgraph_models.models import MODELS, make_config
 from taskgraph_models.training.trainer import TrainConfig
 
@@ -100,8 +101,8 @@ class _Common(BaseModel):
     def _train(cls, v: dict[str, Any]) -> dict[str, Any]:
         bad = sorted(set(v) - _TRAIN_FIELDS)
         if bad:
-            raise ValueError(f"unknown training settings {bad} (a sweep sets {list(JOB_FIELDS)} "
-                             f"itself); known: {sorted(_TRAIN_FIELDS)}")  # fmt: skip
+            raise ValueError(f"{bad[0]}: unknown training setting(s) {bad} (a sweep sets "
+                             f"{list(JOB_FIELDS)} itself); known: {sorted(_TRAIN_FIELDS)}")  # fmt: skip
         try:  # types and values of TrainConfig's fields
             _TRAIN_ADAPTER.validate_python(v)
         except pydantic.ValidationError as e:
@@ -117,6 +118,16 @@ class Experiment(_Common):
     shards: str
     tasks: list[str] | None = None  # None: every task in the shards (multi-task)
     kind: Literal["cv"] = "cv"
+
+    @field_validator("tasks")
+    @classmethod
+    def _known_tasks(cls, v: list[str] | None) -> list[str] | None:
+        for t in v or ():
+            try:
+                resolve_task(t)
+            except KeyError as e:
+                raise ValueError(e.args[0]) from None
+        return v
 
 
 class SweepConfig(_Common):
@@ -277,6 +288,7 @@ def load_config(path: Path) -> SweepConfig:
             # a check of a whole table names the key at fault first ("epochs: ...")
             if (m := re.match(r"([A-Za-z_]\w*): ", msg)) and (*loc, m[1]) in where:
                 loc += (m[1],)
+                msg = msg[m.end():]
             line = _line(where, loc)
             problems.append(f"{path}:{line or '?'}: {_dotted(loc)}: {msg}")
         raise SweepConfigError("; ".join(problems)) from None

@@ -151,6 +151,9 @@ def run_ray(
             ray.init(num_cpus=num_cpus, object_store_memory=OBJECT_STORE_BYTES,
                      include_dashboard=False, log_to_driver=False,
                      logging_level="WARNING")  # fmt: skip
+    # a checkpoint every epoch is the point (the run's last/); Tune warns about it otherwise
+    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # the live table replaces Tune's output
     root = (Path(out) / TUNE_DIR).resolve()
     trainable = tune.with_resources(_trainable, _resources)
     name, restore = _experiment(root, jobs, resume)
@@ -163,7 +166,8 @@ def run_ray(
             tuner = tune.Tuner(
                 trainable,
                 param_space={"job": tune.grid_search([j.to_dict() for j in jobs])},
-                tune_config=tune.TuneConfig(trial_dirname_creator=_dirname, reuse_actors=False),
+                # an actor (a worker process) runs job after job: torch is imported once each
+                tune_config=tune.TuneConfig(trial_dirname_creator=_dirname, reuse_actors=True),
                 run_config=tune.RunConfig(
                     name=name,
                     storage_path=str(root),
