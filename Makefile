@@ -25,7 +25,7 @@ demo: install
 	  --seeds 1 --epochs 1 --max-steps 20
 
 test: install
-	$(PY) -m pytest -q -n 2
+	$(PY) -m pytest -q -n 2 --dist loadgroup  # loadgroup: the Ray tests share one worker
 
 lint: install
 	$(VENV)/bin/ruff check .

@@ -101,8 +101,9 @@ class _Common(BaseModel):
     def _train(cls, v: dict[str, Any]) -> dict[str, Any]:
         bad = sorted(set(v) - _TRAIN_FIELDS)
         if bad:
+            known = sorted(_TRAIN_FIELDS)
             raise ValueError(f"{bad[0]}: unknown training setting(s) {bad} (a sweep sets "
-                             f"{list(JOB_FIELDS)} itself); known: {sorted(_TRAIN_FIELDS)}")  # fmt: skip
+                             f"{list(JOB_FIELDS)} itself); known: {known}")  # fmt: skip
         try:  # types and values of TrainConfig's fields
             _TRAIN_ADAPTER.validate_python(v)
         except pydantic.ValidationError as e:

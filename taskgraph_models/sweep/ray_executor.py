@@ -24,6 +24,7 @@ checks it), so the local executor and the rest of the toolkit never need it.
 
 from __future__ import annotations
 
+import logging
 import os
 import platform
 import re
@@ -72,11 +73,14 @@ def _job_id(trial: object) -> str:
 
 
 def _error(trial: object) -> str:
-    """The last line of a trial's error (its exception type and message)."""
+    """The last line of a trial's error (its exception type and message) and the file that
+    holds the whole traceback."""
     path = getattr(trial, "error_file", None)
     text = Path(path).read_text(errors="replace") if path and Path(path).exists() else ""
     lines = [x.strip() for x in text.splitlines() if x.strip()]
-    return lines[-1] if lines else "the trial failed (no error recorded)"
+    if not lines:
+        return "the trial failed (no error recorded)"
+    return f"{lines[-1]} (traceback: {path})"
 
 
 class _Events(tune.Callback):
@@ -158,6 +162,9 @@ def run_ray(
     trainable = tune.with_resources(_trainable, _resources)
     name, restore = _experiment(root, jobs, resume)
     _monitor = monitor
+    tune_log = logging.getLogger("ray.tune")
+    level = tune_log.level
+    tune_log.setLevel(logging.CRITICAL)  # errors reach the monitor and jobs.md, with their file
     try:
         if restore:
             tuner = tune.Tuner.restore(str(root / name), trainable, resume_unfinished=True,
@@ -179,6 +186,7 @@ def run_ray(
             )
         grid = tuner.fit()
     finally:
+        tune_log.setLevel(level)
         _monitor = None
         if started:
             ray.shutdown()

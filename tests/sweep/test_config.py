@@ -68,7 +68,8 @@ def test_toml_and_yaml_give_the_same_config_and_defaults_merge(tmp_path):
         ("lr = 0.01", "lr = 0.01\nepoch = 2", 20, ["experiment[1].train.epoch", "unknown"]),
         ("lr = 0.01", 'lr = "fast"', 19, ["experiment[1].train.lr: Input should be a valid num"]),
         ('models = ["mpnn", "decoder_only"]', 'models = ["mpnn", "gnn"]', 2, ["models", "gnn"]),
-        ('tasks = ["cooking"]', 'tasks = ["cooking"]\nheld_out = 3', 12, ["experiment[0].held_out", "Extra inputs"]),
+        ('tasks = ["cooking"]', 'tasks = ["cooking"]\nheld_out = 3', 12,
+         ["experiment[0].held_out", "Extra inputs"]),
         ('name = "all"', 'name = "a/b"', 14, ["experiment[1].name", "pattern"]),
         ("seeds = 2", "seeds = 0", 3, ["seeds", "at least 1"]),
         ('tasks = ["cooking"]', 'tasks = ["cookin"]', 11, ["experiment[0].tasks", "'cookin'"]),
@@ -103,7 +104,7 @@ def test_syntax_model_fields_and_missing_keys(tmp_path):
     with pytest.raises(SweepConfigError, match=r"unknown config fields \['width'\]"):
         load_config(p)
     p = _write(tmp_path, "s.toml", GOOD_TOML.replace('shards = "sh"\nseeds', "seeds"))
-    with pytest.raises(SweepConfigError, match=rf"^{p}:13: experiment\[1\]\.shards: Field required"):
+    with pytest.raises(SweepConfigError, match=rf"^{p}:13: experiment\[1\]\.shards: Field req"):
         load_config(p)
     p = _write(tmp_path, "s.toml", GOOD_TOML.replace('name = "all"', 'name = "cooking"'))
     with pytest.raises(SweepConfigError, match="experiment names repeat"):
