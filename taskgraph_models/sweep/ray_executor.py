@@ -133,6 +133,36 @@ def _experiment(root: Path, jobs: Sequence[Job], resume: bool) -> tuple[str, boo
     return name, False
 
 
+def _tuner(trainable: object, jobs: Sequence[Job], root: Path, name: str, restore: bool,
+           max_failures: int) -> tune.Tuner:  # fmt: skip
+    if restore:
+        return tune.Tuner.restore(str(root / name), trainable, resume_unfinished=True,
+                                  resume_errored=True)  # fmt: skip
+    return tune.Tuner(
+        trainable,
+        param_space={"job": tune.grid_search([j.to_dict() for j in jobs])},
+        # an actor (a worker process) runs job after job: torch is imported once per worker
+        tune_config=tune.TuneConfig(trial_dirname_creator=_dirname, reuse_actors=True),
+        run_config=tune.RunConfig(
+            name=name,
+            storage_path=str(root),
+            failure_config=tune.FailureConfig(max_failures=max_failures),
+            checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
+            callbacks=[_Events()],
+            verbose=0,
+        ),
+    )
+
+
+def _errors(grid: tune.ResultGrid) -> dict[str, str]:
+    out = {}
+    for result in grid:
+        if result.error is not None:
+            jid = Job.from_dict(result.config["job"]).id
+            out[jid] = " ".join(str(result.error).split())[-300:]
+    return out
+
+
 def run_ray(
     jobs: Sequence[Job],
     max_failures: int,
@@ -160,51 +190,34 @@ def run_ray(
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # the live table replaces Tune's output
     root = (Path(out) / TUNE_DIR).resolve()
     trainable = tune.with_resources(_trainable, _resources)
-    name, restore = _experiment(root, jobs, resume)
     _monitor = monitor
     tune_log = logging.getLogger("ray.tune")
     level = tune_log.level
     tune_log.setLevel(logging.CRITICAL)  # errors reach the monitor and jobs.md, with their file
+    errors: dict[str, str] = {}
     try:
-        if restore:
-            tuner = tune.Tuner.restore(str(root / name), trainable, resume_unfinished=True,
-                                       resume_errored=True)  # fmt: skip
-        else:
-            tuner = tune.Tuner(
-                trainable,
-                param_space={"job": tune.grid_search([j.to_dict() for j in jobs])},
-                # an actor (a worker process) runs job after job: torch is imported once each
-                tune_config=tune.TuneConfig(trial_dirname_creator=_dirname, reuse_actors=True),
-                run_config=tune.RunConfig(
-                    name=name,
-                    storage_path=str(root),
-                    failure_config=tune.FailureConfig(max_failures=max_failures),
-                    checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
-                    callbacks=[_Events()],
-                    verbose=0,
-                ),
-            )
-        grid = tuner.fit()
+        name, restore = _experiment(root, jobs, resume)
+        errors = _errors(_tuner(trainable, jobs, root, name, restore, max_failures).fit())
+        # a restored experiment does not rerun a trial it counts as finished: a job whose run
+        # folder is unfinished all the same (e.g. deleted by hand) runs in a new experiment
+        left = [j for j in jobs if j.id not in errors and finished(Path(j.run_dir)) is None]
+        if restore and left:
+            name, _ = _experiment(root, left, resume=False)
+            errors |= _errors(_tuner(trainable, left, root, name, False, max_failures).fit())
     finally:
         tune_log.setLevel(level)
         _monitor = None
         if started:
             ray.shutdown()
-    errors: dict[str, str] = {}
-    retries: dict[str, int] = {}
-    for result in grid:
-        jid = Job.from_dict(result.config["job"]).id
-        if result.error is not None:
-            errors[jid] = " ".join(str(result.error).split())[-300:]
     for jid, s in monitor.jobs.items():
-        retries[jid] = s.retries
         if s.state == "failed" and s.error:
             errors[jid] = s.error
     outcomes = {}
     for j in jobs:
+        retries = monitor.jobs[j.id].retries if j.id in monitor.jobs else 0
         if finished(Path(j.run_dir)) is not None:
-            outcomes[j.id] = Outcome("done", retries=retries.get(j.id, 0))
+            outcomes[j.id] = Outcome("done", retries=retries)
         else:
             outcomes[j.id] = Outcome("failed", errors.get(j.id, "ended without a result"),
-                                     retries.get(j.id, 0))  # fmt: skip
+                                     retries)  # fmt: skip
     return outcomes
