@@ -113,12 +113,28 @@ class _Common(BaseModel):
 
 
 class Experiment(_Common):
-    """One cross-validation: a shard set (a dataset or a mix of datasets) and a task set."""
+    """One cross-validation (``kind = "cv"``): a shard set (a dataset or a mix of datasets) and a
+    task set; or the finetuning protocol (``kind = "finetune"``, Table I): a pretrained
+    ``checkpoint`` and the target shards, rows target only / pretrained / finetuned per seed."""
 
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
     shards: str
     tasks: list[str] | None = None  # None: every task in the shards (multi-task)
-    kind: Literal["cv"] = "cv"
+    kind: Literal["cv", "finetune"] = "cv"
+    checkpoint: str | None = None  # finetune: the pretrained bundle (relative to the file)
+
+    @model_validator(mode="after")
+    def _finetune_keys(self) -> Experiment:
+        if self.kind == "finetune":
+            if self.checkpoint is None:
+                raise ValueError("checkpoint: a finetune experiment needs the pretrained bundle")
+            given = [k for k in ("tasks", "models", "subjects") if getattr(self, k) is not None]
+            if given:
+                raise ValueError(f"{given[0]}: not a key of a finetune experiment (its model is "
+                                 "the checkpoint's, its split the protocol's)")  # fmt: skip
+        elif self.checkpoint is not None:
+            raise ValueError('checkpoint: only a kind = "finetune" experiment takes one')
+        return self
 
     @field_validator("tasks")
     @classmethod
@@ -144,7 +160,7 @@ class SweepConfig(_Common):
         if len(set(names)) != len(names):
             raise ValueError(f"experiment names repeat: {names}")
         for i, e in enumerate(self.experiment):
-            for model in resolved(self, e).models:
+            for model in resolved(self, e).models if e.kind == "cv" else ():
                 try:  # unknown model fields are the model config's own error
                     make_config(model, **copy.deepcopy(self.model | e.model))
                 except (TypeError, ValueError) as err:
@@ -286,8 +302,9 @@ def load_config(path: Path) -> SweepConfig:
             if not loc and (m := re.search(r"experiment\[(\d+)\]\.(\w+)", err["msg"])):
                 loc = ("experiment", int(m[1]), m[2])
             msg = err["msg"].removeprefix("Value error, ")
-            # a check of a whole table names the key at fault first ("epochs: ...")
-            if (m := re.match(r"([A-Za-z_]\w*): ", msg)) and (*loc, m[1]) in where:
+            # a check of a whole table names the key at fault first ("epochs: ..."); a key
+            # that is missing gets the line of its table
+            if m := re.match(r"([a-z_][a-z0-9_]*): ", msg):
                 loc += (m[1],)
                 msg = msg[m.end():]
             line = _line(where, loc)

@@ -35,18 +35,21 @@ class Job:
     experiment: str  # "" for `taskgraph cv --executor ray` (one unnamed experiment)
     shards: str  # absolute
     tasks: list[str] | None
-    model: str
-    subject: str
+    model: str  # finetune: the Table I row (target_only, finetuned)
+    subject: str  # finetune: ""
     seed: int
     train: dict[str, Any]  # TrainConfig fields (seed and threads are set per job)
     model_overrides: dict[str, Any]
     cpus: int
     gpus: float
     run_dir: str  # absolute
+    kind: str = "cv"  # or "finetune"
+    checkpoint: str | None = None  # finetune: the pretrained bundle (absolute)
 
     @property
     def id(self) -> str:
-        run = f"{self.model}/{self.subject.replace('/', '_')}/seed{self.seed}"
+        subject = f"{self.subject.replace('/', '_')}/" if self.subject else ""
+        run = f"{self.model}/{subject}seed{self.seed}"
         return f"{self.experiment}/{run}" if self.experiment else run
 
     @property
@@ -76,6 +79,8 @@ class Experiment:
     subjects: list[str]
     seeds: list[int]
     jobs: list[Job] = field(default_factory=list)
+    kind: str = "cv"
+    checkpoint: Path | None = None
 
 
 @dataclass
@@ -120,6 +125,29 @@ def plan_experiment(
     return exp
 
 
+def plan_finetune(name: str, out: Path, shards: Path, checkpoint: Path, r: Resolved) -> Experiment:
+    """The finetuning protocol's jobs: target only and finetuned per seed (``OUT/<row>/seed<k>``;
+    the pretrained row and the floors need no training and come with the aggregation)."""
+    from taskgraph_models.training.finetune import ARMS
+
+    shards, checkpoint = Path(shards).resolve(), Path(checkpoint).resolve()
+    if not (checkpoint / "config.json").exists():
+        raise BimacsError(f"{checkpoint}: no pretrained bundle (config.json) here; train it "
+                          "first (a finetune experiment needs it when the sweep is "
+                          "planned)")  # fmt: skip
+    read_store(shards)  # refuses a folder that is not a shard set, naming it
+    train = train_dict(r.paper_settings, r.train, r.resources.gpus)
+    exp = Experiment(name, Path(out).resolve(), shards, None, [], r.seeds, kind="finetune",
+                     checkpoint=checkpoint)  # fmt: skip
+    for seed in r.seeds:
+        for arm in ARMS:
+            exp.jobs.append(Job(name, str(shards), None, arm, "", seed, train, {},
+                                r.resources.cpus, r.resources.gpus,
+                                str(exp.out / arm / f"seed{seed}"), "finetune",
+                                str(checkpoint)))  # fmt: skip
+    return exp
+
+
 def plan_sweep(cfg: SweepConfig, config_path: Path, out: Path | None = None) -> Sweep:
     """Every experiment of the config expanded; paths relative to the config file."""
     base = Path(config_path).resolve().parent
@@ -129,6 +157,9 @@ def plan_sweep(cfg: SweepConfig, config_path: Path, out: Path | None = None) -> 
         out = base / cfg.out
     out = Path(out).resolve()
     exps = [plan_experiment(e.name, out / e.name, base / e.shards, e.tasks, resolved(cfg, e))
+            if e.kind == "cv" else
+            plan_finetune(e.name, out / e.name, base / e.shards, base / e.checkpoint,
+                          resolved(cfg, e))
             for e in cfg.experiment]  # fmt: skip
     return Sweep(out, exps, cfg.max_failures)
 
@@ -172,6 +203,11 @@ def run_job(
     """Run (or resume, or skip when finished) one job where this process runs; the test
     metrics. Both executors call this, so a job computes the same on either."""
     store = read_store(Path(job.shards))
+    if job.kind == "finetune":
+        from taskgraph_models.training.finetune import run_arm
+
+        return run_arm(Path(job.checkpoint), store, job.model, Path(job.run_dir),
+                       job.train_config(), on_step=on_step, on_epoch=on_epoch)  # fmt: skip
     return run_cv_job(store, job.run, Path(job.run_dir), job.train_config(), job.tasks,
                       job.model_overrides, on_step=on_step, on_epoch=on_epoch)  # fmt: skip
 

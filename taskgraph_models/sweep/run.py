@@ -98,20 +98,29 @@ def run_sweep(
 
 
 def aggregate_sweep(sweep: Sweep, outcomes: dict[str, Outcome]) -> dict[str, pd.DataFrame]:
-    """Every experiment's tables from its finished run folders; the others listed as missing."""
+    """Every experiment's tables from its finished run folders (``cv.aggregate``, or Table I's
+    ``finetune.table_one_rows``); the jobs without a result listed as missing."""
+    from taskgraph_models.training.finetune import table_one_rows
+
     tables = {}
     for e in sweep.experiments:
         results, missing = [], []
         for j in e.jobs:
             done = finished(Path(j.run_dir))
             if done is not None:
-                results.append((j.run, done["test"]))
+                results.append((j, done["test"]))
             else:
                 o = outcomes.get(j.id, Outcome("failed", "not run"))
                 missing.append(f"{j.id}: {o.error or o.state}")
         store = read_store(e.shards)
-        tables[e.name] = aggregate(store, results, e.out, e.tasks, e.subjects, len(e.seeds),
-                                   missing)  # fmt: skip
+        if e.kind == "finetune":
+            by_row = {(j.model, j.seed): m for j, m in results}
+            tables[e.name] = table_one_rows(e.checkpoint, store, by_row, e.seeds, e.out,
+                                            missing=missing)  # fmt: skip
+        else:
+            runs = [(j.run, m) for j, m in results]
+            tables[e.name] = aggregate(store, runs, e.out, e.tasks, e.subjects, len(e.seeds),
+                                       missing)  # fmt: skip
     return tables
 
 

@@ -16,7 +16,7 @@ first held-out subject), else by holding out a seeded fraction of its recordings
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -32,7 +32,7 @@ from taskgraph_models.models.base import TaskGraphModel
 from taskgraph_models.training.floors import floor_metrics
 from taskgraph_models.training.metrics import evaluate
 from taskgraph_models.training.report import FLOOR_PREFIX, write_results
-from taskgraph_models.training.trainer import RunResult, TrainConfig, train_run
+from taskgraph_models.training.trainer import RunResult, TrainConfig, finished, train_run
 
 
 def decoder_only(model: TaskGraphModel) -> list[torch.nn.Parameter]:
@@ -78,6 +78,7 @@ def finetune(
     run_dir: Path,
     cfg: TrainConfig = TrainConfig(),
     on_step: Callable[[int, int, float], None] | None = None,
+    on_epoch: Callable[[dict], None] | None = None,
 ) -> RunResult:
     """Decoder-only finetuning of ``checkpoint`` on ``train_takes``; returns the RunResult."""
     ck = _pretrained(checkpoint, store)
@@ -92,7 +93,67 @@ def finetune(
         trainable=decoder_only,
         init_from=checkpoint,
         on_step=on_step,
+        on_epoch=on_epoch,
     )
+
+
+#: Table I's trained rows: run folder ``OUT/<arm>/seed<k>`` -> row name
+ARMS = {"target_only": "target only", "finetuned": "finetuned"}
+
+
+def run_arm(
+    checkpoint: Path,
+    store: GraphStore,
+    arm: str,
+    folder: Path,
+    cfg: TrainConfig = TrainConfig(),
+    test_fraction: float = 0.3,
+    on_step: Callable[[int, int, float], None] | None = None,
+    on_epoch: Callable[[dict], None] | None = None,
+) -> dict[str, float]:
+    """One trained row of Table I at ``cfg.seed`` in ``folder`` (a finished run's metrics are
+    read back): ``target_only`` from scratch, ``finetuned`` from the checkpoint (shared with
+    :mod:`taskgraph_models.sweep`)."""
+    done = finished(folder)
+    if done is not None:
+        return done["test"]
+    train, test, _ = target_split(store, test_fraction)
+    if arm == "finetuned":
+        return finetune(checkpoint, store, train, test, folder, cfg, on_step, on_epoch).metrics
+    if arm != "target_only":
+        raise ValueError(f"unknown Table I row {arm!r}; {list(ARMS)}")
+    name = _pretrained(checkpoint, store).name
+    return train_run(store, train, test, name, folder, cfg, on_step=on_step,
+                     on_epoch=on_epoch).metrics  # fmt: skip
+
+
+def table_one_rows(
+    checkpoint: Path,
+    store: GraphStore,
+    results: dict[tuple[str, int], dict[str, float]],
+    seeds: Sequence[int],
+    out: Path,
+    test_fraction: float = 0.3,
+    missing: Sequence[str] = (),
+) -> pd.DataFrame:
+    """Table I from the trained rows' metrics (``(arm, seed) -> metrics``): per seed target only,
+    pretrained (not finetuned), finetuned, then the floors; writes the tables and the plot."""
+    train, test, how = target_split(store, test_fraction)
+    ck = _pretrained(checkpoint, store)
+    norm = ck.standardiser.to_dict()
+    pre = evaluate(ck.model, GraphWindows(store, test, norm))
+    rows = []
+    for seed in seeds:
+        for arm in ("target_only", None, "finetuned"):
+            if arm is None:
+                rows.append({"model": "pretrained", "seed": seed, **pre})
+            elif (arm, seed) in results:
+                rows.append({"model": ARMS[arm], "seed": seed, **results[(arm, seed)]})
+    floors = floor_metrics(GraphWindows(store, train, norm), GraphWindows(store, test, norm))
+    rows += [{"model": f"{FLOOR_PREFIX}{k}", "seed": -1, **m} for k, m in floors.items()]
+    df = pd.DataFrame(rows)
+    write_results(df, out, f"Table I protocol: {ck.name} ({how})", missing)
+    return df
 
 
 def table_one(
@@ -105,24 +166,11 @@ def table_one(
     on_step: Callable[[int, int, float], None] | None = None,
 ) -> pd.DataFrame:
     """The three rows of Table I on the target shards; writes the tables and the plot."""
-    train, test, how = target_split(store, test_fraction)
-    ck = _pretrained(checkpoint, store)
-    name, norm = ck.name, ck.standardiser.to_dict()
-    rows = []
-    pre = evaluate(ck.model, GraphWindows(store, test, norm))
+    results = {}
     for seed in seeds:
-        c = replace(cfg, seed=seed)
-        scratch = train_run(store, train, test, name, out / "target_only" / f"seed{seed}", c,
-                            on_step=on_step)  # fmt: skip
-        fine = finetune(checkpoint, store, train, test, out / "finetuned" / f"seed{seed}", c,
-                        on_step)  # fmt: skip
-        rows += [
-            {"model": "target only", "seed": seed, **scratch.metrics},
-            {"model": "pretrained", "seed": seed, **pre},
-            {"model": "finetuned", "seed": seed, **fine.metrics},
-        ]
-    floors = floor_metrics(GraphWindows(store, train, norm), GraphWindows(store, test, norm))
-    rows += [{"model": f"{FLOOR_PREFIX}{k}", "seed": -1, **m} for k, m in floors.items()]
-    df = pd.DataFrame(rows)
-    write_results(df, out, f"Table I protocol: {name} ({how})")
-    return df
+        for arm in ARMS:
+            folder = out / arm / f"seed{seed}"
+            c = replace(cfg, seed=seed)
+            results[(arm, seed)] = run_arm(checkpoint, store, arm, folder, c, test_fraction,
+                                           on_step)  # fmt: skip
+    return table_one_rows(checkpoint, store, results, seeds, out, test_fraction)
