@@ -1,6 +1,6 @@
 """Wall time of one 8-job sweep on 1 and on 2 Ray workers, and the speedup.
 
-    python benchmarks/sweep.py [--steps 60] [--epochs 2] [--model mpnn] [--local]
+    python benchmarks/sweep.py [--steps 30] [--epochs 2] [--model mpnn] [--local]
 
 The sweep is ``taskgraph cv``'s grid on a synthetic shard set (3 subjects x 2 cooking takes,
 generated, ingested and built first): 2 held-out subjects x 4 seeds = 8 jobs, each with one
@@ -64,7 +64,7 @@ def one_sweep(sh: Path, out: Path, args: argparse.Namespace, executor: str,
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--steps", type=int, default=60, help="training steps per epoch (batch 128)")
+    p.add_argument("--steps", type=int, default=30, help="training steps per epoch (batch 128)")
     p.add_argument("--epochs", type=int, default=2)
     p.add_argument("--model", default="mpnn")
     p.add_argument("--local", action="store_true", help="also time the local executor")

@@ -141,8 +141,10 @@ def _tuner(trainable: object, jobs: Sequence[Job], root: Path, name: str, restor
     return tune.Tuner(
         trainable,
         param_space={"job": tune.grid_search([j.to_dict() for j in jobs])},
-        # an actor (a worker process) runs job after job: torch is imported once per worker
-        tune_config=tune.TuneConfig(trial_dirname_creator=_dirname, reuse_actors=True),
+        # a fresh worker process per job: a reused one kept each finished job's memory
+        # (measured: 1.3 GB per MPNN job here, a reused worker grew to 4.5 GB after three
+        # jobs); the cost is a torch import per job, seconds against a job's minutes
+        tune_config=tune.TuneConfig(trial_dirname_creator=_dirname, reuse_actors=False),
         run_config=tune.RunConfig(
             name=name,
             storage_path=str(root),
