@@ -188,11 +188,14 @@ def record(job: Job, resume: bool) -> None:
 
 
 def _what(d: dict[str, Any]) -> dict[str, Any]:
-    """A job's identity: everything but where and how fast it runs."""
+    """A job's identity: everything but where and how fast it runs (its resources, the
+    trainer's execution fields, and the run folder's path: an output moved as a whole may
+    resume)."""
     from taskgraph_models.training.trainer import EXECUTION_FIELDS
 
     train = {k: v for k, v in d.get("train", {}).items() if k not in EXECUTION_FIELDS}
-    return {k: v for k, v in d.items() if k not in ("cpus", "gpus", "train")} | {"train": train}
+    skip = ("cpus", "gpus", "train", "run_dir")
+    return {k: v for k, v in d.items() if k not in skip} | {"train": train}
 
 
 def run_job(
