@@ -4,7 +4,9 @@ Executors report events (:meth:`Monitor.event`): a job is ``queued``, ``running`
 ``epoch``, is ``retrying`` after a failure, ``done`` or ``failed`` (for good), or ``skipped``
 (finished before this run). On a terminal the table redraws in place (rich ``Live``) with the
 state, epoch, latest validation loss, retries and time of every job and a footer with the
-counts and an ETA; when stderr is not a terminal each state change is one line, so a log file
+counts and an ETA; when stderr is not a terminal each state change is one line in the form of
+the commands' plain progress (``cli/progress.py``: ``sweep <job> <state>: <finished>/<jobs>
+[0:01:02 elapsed, ~0:03:00 left]``), so a log file
 or SLURM's output holds a readable history instead of redraw codes; ``quiet`` (the commands'
 ``--quiet``) shows neither (results and errors still print).
 
@@ -27,6 +29,11 @@ from rich.table import Table
 STATES = ("queued", "running", "retrying", "done", "skipped", "failed")
 _STYLE = {"running": "cyan", "retrying": "yellow", "done": "green", "skipped": "dim",
           "failed": "red", "queued": ""}  # fmt: skip
+
+
+def _clock(seconds: float) -> str:
+    s = round(seconds)
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
 @dataclass
@@ -97,8 +104,8 @@ class Monitor:
                 if what == "failed":
                     s.error = info.get("error", s.error)
                 s.state = what
-                line = f"{job}: {what}" + (f" ({s.error})" if what in ("retrying", "failed")
-                                           else "")  # fmt: skip
+                line = f"sweep {job} {what}" + (f" ({s.error})" if what in ("retrying", "failed")
+                                                 else "")  # fmt: skip
             running = sum(1 for x in self.jobs.values() if x.state == "running")
             self._most_running = max(self._most_running, running)
         if self.hook:
@@ -106,6 +113,11 @@ class Monitor:
         if self._live is not None:
             self._live.update(self.table())
         elif line is not None and not self.quiet:
+            c = self.counts()
+            ended = c["done"] + c["skipped"] + c["failed"]
+            eta = self.eta_s()
+            left = f", ~{_clock(eta)} left" if eta is not None else ""
+            line += f": {ended}/{len(self.jobs)} [{_clock(now - self._t0)} elapsed{left}]"
             self.console.print(line, soft_wrap=True, markup=False, highlight=False)
 
     def counts(self) -> dict[str, int]:

@@ -7,6 +7,7 @@ import io
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from rich.console import Console
@@ -67,6 +68,15 @@ def tiny(tmp_path_factory):
     return {"rel": root / "rel", "ds": root / "ds", "sh": shards, "run": run, "lib": lib}
 
 
+def _sweep(t: dict, o: Path) -> list[str]:
+    """`taskgraph sweep` of a one-experiment config written into ``o``."""
+    o.mkdir(parents=True, exist_ok=True)
+    (o / "s.toml").write_text(f"""out = "out"\nmodels = ["decoder_only"]\nseeds = 1
+[train]\nepochs = 1\nbatch_size = 16\nmax_steps_per_epoch = 1
+[[experiment]]\nname = "e"\nshards = "{t['sh']}"\n""")
+    return ["sweep", str(o / "s.toml")]
+
+
 #: command -> (app, arguments given the tiny inputs and an output folder, a line it must print)
 COMMANDS = {
     "ingest": (bimacs_app, lambda t, o: ["ingest", str(t["rel"]), "--out", str(o), "-j", "1"],
@@ -86,6 +96,7 @@ COMMANDS = {
                                            "--model", "decoder_only", "--epochs", "1",
                                            "--batch", "16", "--max-steps", "1"],
               "decoder_only: done"),
+    "sweep": (taskgraph_app, _sweep, "sweep e/decoder_only/"),
     "finetune": (taskgraph_app, lambda t, o: ["finetune", "--checkpoint", str(t["run"] / "final"),
                                               "--shards", str(t["sh"]), "--out", str(o),
                                               "--no-protocol", "--epochs", "1", "--batch", "16",

@@ -8,6 +8,7 @@ from typer.testing import CliRunner
 
 from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.graphs import read_store
+from bimacs_taskgraph_cli.progress import PLAIN_LINE
 from bimacs_taskgraph_cli.taskgraph import app
 from taskgraph_models.sweep import local
 from taskgraph_models.sweep.config import load_config
@@ -120,9 +121,14 @@ def test_cli_sweep_and_its_errors(shards, tmp_path):
     r = CliRunner().invoke(app, ["sweep", str(cfg_path)])
     assert r.exit_code == 0, r.output
     assert "4 jobs in 1 experiment(s)" in r.output and "| decoder_only |" in r.output
-    assert r.output.count(": done") == 4  # plain lines: the runner's stderr is no terminal
+    # plain lines (the runner's stderr is no terminal), in the form of cli/progress.py's
+    done = [m for m in PLAIN_LINE.finditer(r.output) if m["what"].endswith(" done")]
+    assert [m["done"] for m in done] == ["1", "2", "3", "4"] and done[-1]["total"] == "4"
+    assert all(m["what"].startswith("sweep cooking/decoder_only/") for m in done), r.output
     r = CliRunner().invoke(app, ["sweep", str(cfg_path), "--resume"])
-    assert r.exit_code == 0 and r.output.count(": skipped") == 4, r.output
+    assert r.exit_code == 0 and r.output.count(" skipped: ") == 4, r.output
+    r = CliRunner().invoke(app, ["sweep", str(cfg_path), "--resume", "--quiet"])
+    assert r.exit_code == 0 and not PLAIN_LINE.search(r.output) and "| decoder_only |" in r.output
     bad = tmp_path / "bad.toml"
     bad.write_text(cfg_path.read_text().replace("epochs = 1", "epochs = -1x"))
     r = CliRunner().invoke(app, ["sweep", str(bad)])
