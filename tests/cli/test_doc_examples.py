@@ -72,6 +72,12 @@ NOT_RUN: dict[tuple[str, str], str] = {
                         "clear_up cooking; do"):
         "needs the Table II bundles of scripts/robot_table2.sh (hours on CPU); README's "
         "second example runs plan-eval on demo_out",
+    ("docs/sweeps.md", "make demo  # demo_out/shards: 3 subjects, cooking + clear_up"):
+        "12 training jobs and a Ray start take minutes here; tests/sweep/test_local.py runs "
+        "sweep, --resume and its table on tiny shards",
+    ("docs/sweeps.md", "taskgraph sweep configs/kit_single_task.toml --executor ray"):
+        "needs the KIT shards of configs/kit_single_task.toml",
+    ("docs/sweeps.md", "#!/bin/bash"): "needs a SLURM cluster",
 }  # fmt: skip
 #: docs whose blocks are listed in NOT_RUN without a marker yet (edited on another branch)
 MARKS_PENDING: set[str] = set()
