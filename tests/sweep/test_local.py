@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pandas as pd
 import pytest
 from typer.testing import CliRunner
@@ -34,7 +36,7 @@ def _quiet(jobs):
 def test_cv_as_a_sweep_equals_cross_validate(shards, tmp_path):
     """Same jobs, same run folders, same tables as `taskgraph cv` (threads 1 on both)."""
     store = read_store(shards)
-    cfg = QUICK.__class__(**{**QUICK.__dict__, "threads": 1})
+    cfg = replace(QUICK, threads=1)  # a sweep job's threads are its cpus (1)
     df = cross_validate(store, ["decoder_only"], tmp_path / "cv", seeds=(1,), cfg=cfg,
                         model_overrides=TINY_MODEL)  # fmt: skip
     plan = cv_sweep(shards, tmp_path / "sw", ["decoder_only"], [1], QUICK,
