@@ -15,13 +15,14 @@ def tiny_sweep_shards(root: Path) -> Path:
     return synth_shards(root, 2, 2, 5)
 
 
-def write_config(path: Path, shards: Path, epochs: int = 2, steps: int = 2,
-                 extra: str = "", max_failures: int = 1) -> Path:  # fmt: skip
-    """One experiment, decoder_only, both held-out subjects x seeds 0 and 1 (4 jobs)."""
+def write_config(path: Path, shards: Path, epochs: int = 2, steps: int = 2, extra: str = "",
+                 max_failures: int = 1, seeds: str = "[0, 1]") -> Path:  # fmt: skip
+    """One experiment, decoder_only, both held-out subjects x ``seeds`` (default 0 and 1: 4
+    jobs)."""
     path.write_text(f"""\
 out = "out"
 models = ["decoder_only"]
-seeds = [0, 1]
+seeds = {seeds}
 max_failures = {max_failures}
 
 [train]

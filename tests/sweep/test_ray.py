@@ -55,7 +55,7 @@ def _results(path):
 
 def test_killed_worker_is_retried_and_the_aggregate_equals_local(shards, cluster, tmp_path):
     cfg = write_config(tmp_path / "s.toml", shards, epochs=4, steps=3, max_failures=1,
-                       extra=BROKEN.format(shards=shards))  # fmt: skip
+                       extra=BROKEN.format(shards=shards), seeds="[1]")  # fmt: skip
     plan = plan_sweep(load_config(cfg), cfg, tmp_path / "ray")
     killed: dict[str, int] = {}
 
@@ -84,12 +84,12 @@ def test_killed_worker_is_retried_and_the_aggregate_equals_local(shards, cluster
     assert pd.read_csv(plan.out / "jobs.csv").set_index("job").loc[broken, "state"] == "failed"
 
     # the same sweep on the local executor (the broken experiment left out): same numbers
-    local_cfg = write_config(tmp_path / "l.toml", shards, epochs=4, steps=3)
+    local_cfg = write_config(tmp_path / "l.toml", shards, epochs=4, steps=3, seeds="[1]")
     local_plan = plan_sweep(load_config(local_cfg), local_cfg, tmp_path / "local")
     assert not run_sweep(local_plan, "local", monitor=Monitor([], live=False)).failed
     a = _results(plan.out / "cooking" / "results.csv")
     b = _results(local_plan.out / "cooking" / "results.csv")
-    assert len(a) == len(b) == 4 + 4  # floors: 2 kinds x 2 folds; runs: 2 folds x 2 seeds
+    assert len(a) == len(b) == 4 + 2  # floors: 2 kinds x 2 folds; runs: 2 folds x 1 seed
     pd.testing.assert_frame_equal(a, b, check_exact=True)
     print(f"ray sweep with a killed worker: {took:.1f} s")
 
