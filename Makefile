@@ -15,7 +15,7 @@ $(PY):
 install: $(PY)
 	@$(PY) -c "import torch" 2>/dev/null || \
 	  $(PY) -m pip install -q "torch==$(TORCH_LOCAL)" 2>/dev/null || true
-	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m pip install -q -e ".[dev,ray]"
 
 demo: install
 	$(VENV)/bin/bimacs synth $(DEMO)/release
@@ -25,7 +25,7 @@ demo: install
 	  --seeds 1 --epochs 1 --max-steps 20
 
 test: install
-	$(PY) -m pytest -q -n 2
+	$(PY) -m pytest -q -n 2 --dist loadgroup  # loadgroup: the Ray tests share one worker
 
 lint: install
 	$(VENV)/bin/ruff check .
