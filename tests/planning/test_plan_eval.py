@@ -15,6 +15,7 @@ from taskgraph_models.bundle import Bundle
 from taskgraph_models.data import loso_takes
 from taskgraph_models.planning.evaluate import build_library, plan_eval
 from taskgraph_models.planning.library import ProMPLibrary
+from taskgraph_models.planning.planner import PlannerConfig
 from taskgraph_models.training.trainer import TrainConfig, train_run
 
 TINY = {"d_mp": 16, "decoder": {"d_ff": 16, "mlp_hidden": 16, "motion_hidden": 8}}
@@ -141,6 +142,12 @@ PINNED_MODEL_TRIALS = (
     + HEAD
     + "mpnn,clear_up,0,0.0,0.0,0.030924120762675558,32,False,8.0\n"
 )
+PINNED_MODEL_TRIALS_RULE = (
+    HEAD
+    + "mpnn,cooking,0,0.0,0.0,0.04158572765407523,19,False,8.0\n"
+    + HEAD
+    + "mpnn,clear_up,0,0.0,0.0,0.04269327913721067,23,False,8.0\n"
+)
 
 
 def test_pinned_library_and_robot_demos(library, tmp_path):
@@ -163,12 +170,17 @@ def test_pinned_reference_trials(library, tmp_path, task, policy, seed):
     assert (tmp_path / "trials.csv").read_text() == HEAD + PINNED_TRIALS[task, policy, seed]
 
 
-def test_pinned_model_trial(bundle, library, tmp_path):
+@pytest.mark.parametrize("deadlock_rule", [False, True])
+def test_pinned_model_trial(bundle, library, tmp_path, deadlock_rule):
+    """Pinned with the paper's planner (the rule off: the values pinned before the rule) and
+    with the default planner (never both hands idle: fewer queries of the untrained model)."""
     b, lib = Bundle.from_pretrained(bundle), ProMPLibrary.load(library)
-    plan_eval("cooking", 1, lib, tmp_path, b, seed=1, max_seconds=8)
-    plan_eval("clear_up", 1, lib, tmp_path / "c", b, seed=2, max_seconds=8)
+    cfg = PlannerConfig(break_idle_deadlock=deadlock_rule)
+    plan_eval("cooking", 1, lib, tmp_path, b, cfg=cfg, seed=1, max_seconds=8)
+    plan_eval("clear_up", 1, lib, tmp_path / "c", b, cfg=cfg, seed=2, max_seconds=8)
     got = (tmp_path / "trials.csv").read_text() + (tmp_path / "c" / "trials.csv").read_text()
-    assert _digits(got) == _digits(PINNED_MODEL_TRIALS)
+    want = PINNED_MODEL_TRIALS_RULE if deadlock_rule else PINNED_MODEL_TRIALS
+    assert _digits(got) == _digits(want)
 
 
 def _digits(csv: str) -> list[list[str]]:
