@@ -142,6 +142,22 @@ PatienceOpt = Annotated[
 TranslateOpt = Annotated[
     float, typer.Option(help="augmentation: std (m) of a random scene translation per sample")
 ]
+SceneDropOpt = Annotated[
+    float, typer.Option(help="decoder: per-sample probability that stages 1-2 see no scene "
+                        "summary (DecoderConfig.scene_drop; 0: off)", min=0.0, max=1.0)
+]
+DecoderDropoutOpt = Annotated[
+    float, typer.Option(help="decoder: dropout of its transformer layers (DecoderConfig."
+                        "dropout)", min=0.0, max=1.0)
+]
+
+
+def _decoder_overrides(scene_drop: float, dropout: float) -> dict | None:
+    """Model overrides for the decoder options that differ from the defaults (or None)."""
+    dec = {k: v for k, v in (("scene_drop", scene_drop), ("dropout", dropout)) if v}
+    return {"decoder": dec} if dec else None
+
+
 PaperOpt = Annotated[
     bool,
     typer.Option(
@@ -262,6 +278,8 @@ def cv(
     validation: ValidationOpt = Validation.auto,
     patience: PatienceOpt = _DEFAULT.patience or 0,
     translate_m: TranslateOpt = _DEFAULT.translate_m,
+    scene_drop: SceneDropOpt = 0.0,
+    decoder_dropout: DecoderDropoutOpt = 0.0,
     paper_settings: PaperOpt = False,
     quiet: QuietOpt = False,
     executor: ExecutorOpt = Executor.local,
@@ -275,7 +293,11 @@ def cv(
     names = _models(model)
     cfg = _train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
                      paper_settings, translate_m)  # fmt: skip
+    overrides = _decoder_overrides(scene_drop, decoder_dropout)
     if executor is not Executor.local:
+        if overrides:
+            _fail("--scene-drop/--decoder-dropout: on another executor, set them in a sweep "
+                  "config's [model] table (taskgraph sweep)")
         return _cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
                                quiet)  # fmt: skip
     store = read_store(shards)
@@ -300,6 +322,7 @@ def cv(
             cfg=cfg,
             tasks=task,
             subjects=subject,
+            model_overrides=overrides,
             on_run=on_run,
             on_step=on_step,
         )
@@ -349,6 +372,8 @@ def train(
     validation: ValidationOpt = Validation.auto,
     patience: PatienceOpt = _DEFAULT.patience or 0,
     translate_m: TranslateOpt = _DEFAULT.translate_m,
+    scene_drop: SceneDropOpt = 0.0,
+    decoder_dropout: DecoderDropoutOpt = 0.0,
     paper_settings: PaperOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -376,7 +401,8 @@ def train(
             prog.update(bar, completed=epoch)
             step_cb(epoch, step, loss)
 
-        res = train_run(store, tr, te, name, out, cfg, norm, on_step=on_step)
+        res = train_run(store, tr, te, name, out, cfg, norm,
+                        _decoder_overrides(scene_drop, decoder_dropout), on_step=on_step)
         prog.update(bar, completed=cfg.epochs, description=f"{name}: done")  # early stops too
     if res.resumed_from is not None:
         console.print(f"resumed from epoch {res.resumed_from}")
