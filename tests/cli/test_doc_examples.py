@@ -59,6 +59,9 @@ NOT_RUN: dict[tuple[str, str], str] = {
     ("docs/results.md", "OMP_NUM_THREADS=1 taskgraph cv --shards runs/shards/mixed --out "
                         "runs/cv_mixed"):
         "the measured real-data runs of docs/results.md take hours on CPU",
+    ("docs/results.md", "OMP_NUM_THREADS=1 taskgraph cv --shards runs/shards/mixed --out "
+                        "runs/cv_mixed_reg"):
+        "the measured real-data runs of docs/results.md take hours on CPU",
     ("docs/results.md", "OMP_NUM_THREADS=1 taskgraph cv --shards runs/shards/zed --out "
                         "runs/cv_zed"):
         "the measured real-data runs of docs/results.md take hours on CPU",
