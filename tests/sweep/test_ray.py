@@ -134,3 +134,21 @@ def test_a_stopped_sweep_is_restored_and_resumes_from_the_last_epoch(shards, clu
     # a job that had an epoch in last/ went on after it, not from epoch 0
     assert any(first_epoch.get(j.id, 0) > 0 for j in resumed), first_epoch
     assert len(pd.read_csv(plan.out / "cooking" / "results.csv").query("seed >= 0")) == 4
+
+
+def test_cv_on_the_ray_executor_equals_the_local_cv(shards, cluster, tmp_path):
+    """`taskgraph cv --executor ray` (on the running cluster) writes the table `taskgraph cv`
+    writes locally: same jobs, same seeds, the same metrics."""
+    from typer.testing import CliRunner
+
+    from bimacs_taskgraph_cli.taskgraph import app
+
+    args = ["cv", "--shards", str(shards), "--model", "decoder_only", "--seeds", "1",
+            "--epochs", "1", "--max-steps", "2", "--batch", "16", "-q"]  # fmt: skip
+    for where, extra in (("local", []), ("ray", ["--executor", "ray"])):
+        r = CliRunner().invoke(app, [*args, "--out", str(tmp_path / where), *extra])
+        assert r.exit_code == 0, r.output
+    local, on_ray = _results(tmp_path / "local" / "results.csv"), _results(
+        tmp_path / "ray" / "results.csv")  # fmt: skip
+    assert len(local) == len(on_ray) and (local["model"] == "decoder_only").sum() == 2
+    pd.testing.assert_frame_equal(local, on_ray)
