@@ -28,21 +28,17 @@ class MultiHeadAttention(nn.Module):
         Lk, nh = memory.shape[1], self.n_heads
         q = self.q(x).view(B, Lq, nh, D // nh).transpose(1, 2)  # (B, nh, Lq, Dh)
         k, v = self.kv(memory).view(B, Lk, 2, nh, D // nh).permute(2, 0, 3, 1, 4)  # (B, nh, Lk, Dh)
-        mask, alive = None, None
+        mask = None
         if key_mask is not None:
             mask = key_mask if key_mask.dim() == 3 else key_mask[:, None, :]  # (B, Lq|1, Lk)
             alive = mask.any(-1, keepdim=True)  # (B, Lq|1, 1)
-            if bool(alive.all()):
-                alive = None  # every query sees a key (e.g. the current frame): nothing to fix
-            else:
-                first = torch.zeros_like(mask)
-                first[..., 0] = True
-                mask = mask | (first & ~alive)
-            mask = mask[:, None]  # (B, 1, Lq|1, Lk)
+            first = torch.zeros_like(mask)
+            first[..., 0] = True
+            mask = (mask | (first & ~alive))[:, None]  # (B, 1, Lq|1, Lk)
         p = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)  # (B, nh, Lq, Dh)
         y = y.transpose(1, 2).reshape(B, Lq, D)  # (B, Lq, D)
-        if alive is not None:
+        if key_mask is not None:
             y = y * alive.to(y.dtype)  # (B, Lq, D), zero where no key was visible
         return self.out(y)
 

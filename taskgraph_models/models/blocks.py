@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from taskgraph_models.models.features import incoming, masked_mean, masked_sum
+from taskgraph_models.models.features import incoming, masked_mean
 from taskgraph_models.models.mlp import ConcatLinear, alpha
 
 
@@ -52,16 +52,8 @@ class NodeBlock(nn.Module):
         self.W3 = nn.Linear(d, d_hidden)  # the updated edges have width d
         self.W1 = ConcatLinear([d_hidden, d_hidden, d_in], d)
 
-    def forward(self, h: Tensor, f: Tensor, g: Tensor, pair: Tensor,
-                edge_sum: Tensor | None = None) -> Tensor:  # fmt: skip
-        """``edge_sum`` (B, N, H, D): sum of ``f`` over each node's senders, where the caller
-        has it (GraphNetwork computes it once for this block and the global block)."""
-        if edge_sum is None:
-            agg = incoming(f, pair, self.reduce)  # (B, N, H, D) over the senders of each node
-        elif self.reduce == "sum":
-            agg = edge_sum
-        else:
-            agg = edge_sum / pair.sum(1).clamp(min=1)[:, :, None, None].to(f.dtype)  # (B, N, 1, 1)
+    def forward(self, h: Tensor, f: Tensor, g: Tensor, pair: Tensor) -> Tensor:
+        agg = incoming(f, pair, self.reduce)  # (B, N, H, D) over the senders of each node
         m = self.norm(alpha(self.W1(alpha(self.W2(h)), alpha(self.W3(agg)), g[:, None])))
         return h + m if self.residual else m
 
@@ -76,15 +68,9 @@ class GlobalBlock(nn.Module):
         self.W3 = ConcatLinear([d, d], d_hidden)
         self.W1 = ConcatLinear([d_hidden, d_hidden], d)
 
-    def forward(self, g: Tensor, h: Tensor, f: Tensor, node_mask: Tensor, pair: Tensor,
-                edge_sum: Tensor | None = None) -> Tensor:  # fmt: skip
-        """``edge_sum``: as in :meth:`NodeBlock.forward` (then f is not read again)."""
+    def forward(self, g: Tensor, h: Tensor, f: Tensor, node_mask: Tensor, pair: Tensor) -> Tensor:
         h_bar = masked_mean(h, node_mask[:, :, None, None], 1)  # (B, H, D) over real nodes
-        if edge_sum is None:
-            f_bar = masked_mean(f, pair[:, :, :, None, None], (1, 2))  # (B, H, D) over real edges
-        else:
-            n_edges = pair.sum((1, 2)).clamp(min=1)[:, None, None].to(f.dtype)  # (B, 1, 1)
-            f_bar = edge_sum.sum(1) / n_edges  # (B, H, D): the same mean, from the node sums
+        f_bar = masked_mean(f, pair[:, :, :, None, None], (1, 2))  # (B, H, D) over real edges
         m = self.norm(alpha(self.W1(alpha(self.W2(g)), alpha(self.W3(h_bar, f_bar)))))  # (B, H, D)
         return g + m if self.residual else m
 
@@ -104,8 +90,6 @@ class GraphNetwork(nn.Module):
     def forward(self, h: Tensor, f: Tensor, g: Tensor, node_mask: Tensor,
                 pair: Tensor) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
         f = self.edge(f, h, g)
-        # one pass over the edges serves both the node aggregate and the global edge mean
-        edge_sum = masked_sum(f, pair[:, :, :, None, None], 1)  # (B, N, H, D) over senders
-        h = self.node(h, f, g, pair, edge_sum)
-        g = self.glob(g, h, f, node_mask, pair, edge_sum)
+        h = self.node(h, f, g, pair)
+        g = self.glob(g, h, f, node_mask, pair)
         return h, f, g

@@ -255,23 +255,3 @@ def test_concat_linear_equals_linear_on_the_concatenation() -> None:
     ref = torch.cat([a.expand(2, 6, 3), c.expand(2, 6, 5)], -1) @ lin.weight.T + lin.bias
     torch.testing.assert_close(lin(a, c), ref)
 
-
-@pytest.mark.parametrize("reduce", ["mean", "sum"])
-def test_graph_network_shares_one_edge_pass(reduce: str) -> None:
-    """GraphNetwork sums the edges onto their receivers once and hands that to the node and
-    global blocks: the result equals each block aggregating f itself, with padded nodes."""
-    from taskgraph_models.models.blocks import EdgeBlock, GlobalBlock, GraphNetwork, NodeBlock
-    from taskgraph_models.models.features import pair_mask
-
-    torch.manual_seed(0)
-    B, N, H, D = 3, 5, 4, 8
-    gn = GraphNetwork(EdgeBlock(D, 6), NodeBlock(D, 6, reduce=reduce), GlobalBlock(D, 6))
-    h, f, g = torch.randn(B, N, H, D), torch.randn(B, N, N, H, D), torch.randn(B, H, D)
-    node_mask = torch.rand(B, N) > 0.3
-    node_mask[:, 0], node_mask[2] = True, False  # the last sample: no real node at all
-    pair = pair_mask(node_mask)
-    h1, f1, g1 = gn(h, f, g, node_mask, pair)
-    h2 = gn.node(h, f1, g, pair)  # each block aggregating f1 on its own
-    g2 = gn.glob(g, h2, f1, node_mask, pair)
-    torch.testing.assert_close(h1, h2, atol=1e-6, rtol=1e-5)
-    torch.testing.assert_close(g1, g2, atol=1e-6, rtol=1e-5)
