@@ -295,11 +295,8 @@ def cv(
                      paper_settings, translate_m)  # fmt: skip
     overrides = _decoder_overrides(scene_drop, decoder_dropout)
     if executor is not Executor.local:
-        if overrides:
-            _fail("--scene-drop/--decoder-dropout: on another executor, set them in a sweep "
-                  "config's [model] table (taskgraph sweep)")
         return _cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
-                               quiet)  # fmt: skip
+                               overrides, quiet)  # fmt: skip
     store = read_store(shards)
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task("cv: runs", total=n_runs(store, names, seeds, task, subject))
@@ -620,14 +617,15 @@ def plan_eval_cmd(
 
 def _cv_on_executor(shards: Path, out: Path, names: list[str], seeds: int, cfg: TrainConfig,
                     task: list[str] | None, subject: list[str] | None, executor: Executor,
-                    address: str | None, quiet: bool = False) -> None:  # fmt: skip
+                    address: str | None, overrides: dict | None = None,
+                    quiet: bool = False) -> None:  # fmt: skip
     """``taskgraph cv --executor ray``: the same grid as one sweep; the tables where cv puts
     them. Like cv it always resumes (finished runs are skipped)."""
     from taskgraph_models.sweep.jobs import cv_sweep
     from taskgraph_models.sweep.monitor import Monitor
     from taskgraph_models.sweep.run import run_sweep
 
-    plan = cv_sweep(shards, out, names, range(seeds), cfg, task, subject,
+    plan = cv_sweep(shards, out, names, range(seeds), cfg, task, subject, overrides,
                     gpus=1.0 if cfg.device == "cuda" else 0.0)  # fmt: skip
     monitor = Monitor([j.id for j in plan.jobs], console, quiet=quiet)
     report = run_sweep(plan, executor.value, resume=True, address=address, monitor=monitor)

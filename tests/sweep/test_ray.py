@@ -5,6 +5,7 @@ All Ray tests share one xdist group (one pytest worker starts one cluster at a t
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -138,13 +139,15 @@ def test_a_stopped_sweep_is_restored_and_resumes_from_the_last_epoch(shards, clu
 
 def test_cv_on_the_ray_executor_equals_the_local_cv(shards, cluster, tmp_path):
     """`taskgraph cv --executor ray` (on the running cluster) writes the table `taskgraph cv`
-    writes locally: same jobs, same seeds, the same metrics."""
+    writes locally: same jobs, same seeds, the same metrics, with the decoder options passed
+    on to the jobs on both executors."""
     from typer.testing import CliRunner
 
     from bimacs_taskgraph_cli.taskgraph import app
 
     args = ["cv", "--shards", str(shards), "--model", "decoder_only", "--seeds", "1",
-            "--epochs", "1", "--max-steps", "2", "--batch", "16", "-q"]  # fmt: skip
+            "--epochs", "1", "--max-steps", "2", "--batch", "16", "-q",
+            "--scene-drop", "0.5", "--decoder-dropout", "0.1"]  # fmt: skip
     for where, extra in (("local", []), ("ray", ["--executor", "ray"])):
         r = CliRunner().invoke(app, [*args, "--out", str(tmp_path / where), *extra])
         assert r.exit_code == 0, r.output
@@ -152,3 +155,9 @@ def test_cv_on_the_ray_executor_equals_the_local_cv(shards, cluster, tmp_path):
         tmp_path / "ray" / "results.csv")  # fmt: skip
     assert len(local) == len(on_ray) and (local["model"] == "decoder_only").sum() == 2
     pd.testing.assert_frame_equal(local, on_ray)
+    for where in ("local", "ray"):
+        files = sorted((tmp_path / where / "decoder_only").glob("*/seed0/final/config.json"))
+        assert len(files) == 2, files
+        for f in files:
+            decoder = json.loads(f.read_text())["model_config"]["decoder"]
+            assert (decoder["scene_drop"], decoder["dropout"]) == (0.5, 0.1), (f, decoder)
