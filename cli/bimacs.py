@@ -173,6 +173,7 @@ def synth(
     object_labels: Annotated[
         bool, typer.Option(help="also write object-labelled ground truth")
     ] = True,
+    quiet: QuietOpt = False,
 ) -> None:
     """Generate a synthetic dataset in the KIT release format (the embedded default)."""
     from bimacs_pipeline.synth import SynthConfig, generate
@@ -189,7 +190,10 @@ def synth(
         )
     except KeyError as e:
         raise typer.BadParameter(str(e)) from None
-    paths = generate(out, cfg, progress=True)
+    with CommandProgress(console, quiet) as prog:
+        bar = prog.add_task("synth: takes", total=None)
+        paths = generate(out, cfg, lambda done, total: prog.update(bar, total=total,
+                                                                   completed=done))
     for p in paths:
         console.print(str(p))
 

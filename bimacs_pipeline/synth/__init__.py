@@ -11,7 +11,7 @@ simulated and every modelling choice are described in ``docs/synthetic.md``.
 from __future__ import annotations
 
 import shutil
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from bimacs_pipeline.synth import writer as w
@@ -48,19 +48,27 @@ def iter_takes(config: SynthConfig = SynthConfig()) -> Iterator[SynthTake]:
         yield simulate(task, style, k, config)
 
 
-def _track(items: list, progress: bool) -> Iterable:
-    if not progress:
-        return items
-    from rich.progress import track
+def _counted(items: list, on_take: Callable[[int, int], None] | None) -> Iterable:
+    """``items``, calling ``on_take(done, total)`` before the first and after each one."""
+    if on_take is None:
+        yield from items
+        return
+    on_take(0, len(items))
+    for i, item in enumerate(items, 1):
+        yield item
+        on_take(i, len(items))
 
-    return track(items, description="synthesising takes")
 
-
-def generate(out: Path, config: SynthConfig = SynthConfig(), progress: bool = False) -> list[Path]:
+def generate(
+    out: Path,
+    config: SynthConfig = SynthConfig(),
+    on_take: Callable[[int, int], None] | None = None,
+) -> list[Path]:
     """Write the synthetic release below ``out``; returns the top-level files/folders written.
 
     Output is byte-identical for equal configs. With ``format="dir"`` an existing output folder
-    of the same name is replaced (only the generator's own folder names are touched)."""
+    of the same name is replaced (only the generator's own folder names are touched).
+    ``on_take(done, total)`` reports progress (takes simulated so far)."""
     config.validate()
     out = Path(out)
     if config.format == "dir":
@@ -68,7 +76,8 @@ def generate(out: Path, config: SynthConfig = SynthConfig(), progress: bool = Fa
             target = out / name.removesuffix(".zip")
             if target.is_dir():
                 shutil.rmtree(target)
-    takes = (simulate(task, style, k, config) for style, task, k in _track(_jobs(config), progress))
+    jobs = _counted(_jobs(config), on_take)
+    takes = (simulate(task, style, k, config) for style, task, k in jobs)
     subjects = list(range(1, config.subjects + 1))
     cam = w.cam_norm_json(config.seed, subjects, len(config.tasks) * config.takes)
     return write_release(out, takes, cam, config.format, config.object_labels)

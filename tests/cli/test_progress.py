@@ -79,6 +79,8 @@ def _sweep(t: dict, o: Path) -> list[str]:
 
 #: command -> (app, arguments given the tiny inputs and an output folder, a line it must print)
 COMMANDS = {
+    "synth": (bimacs_app, lambda t, o: ["synth", str(o), "--subjects", "1", "--takes", "1",
+                                        "--tasks", "cooking"], "synth: takes"),
     "ingest": (bimacs_app, lambda t, o: ["ingest", str(t["rel"]), "--out", str(o), "-j", "1"],
                "ingest: takes"),
     "build-graphs": (bimacs_app, lambda t, o: ["build-graphs", str(t["ds"]), "--out", str(o),
