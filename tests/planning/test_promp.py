@@ -115,7 +115,9 @@ def test_sampling_statistics(promp: ProMP) -> None:
     flat = Y.transpose(0, 2, 1).reshape(4000, -1)  # dim-major (n, D*T)
     np.testing.assert_allclose(np.cov(flat.T), promp.cov_trajectory(z, normalize=False), atol=0.01)
     again = promp.sample_trajectories(z, 3, np.random.default_rng(0), normalize=False)
-    np.testing.assert_array_equal(again, Y[:3])
+    # the same draws: equal up to the last bits a batch of 3 and of 4000 round differently in
+    # (the BLAS blocking of the product with the factor)
+    np.testing.assert_allclose(again, Y[:3], rtol=1e-12, atol=1e-15)
 
 
 def test_scores_against_scipy(promp: ProMP) -> None:
