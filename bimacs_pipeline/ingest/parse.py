@@ -1,7 +1,13 @@
 """Parsing one take's raw files into flat numpy arrays (no canonicalisation yet).
 
-The fast path decodes with orjson and pulls fields with ``itemgetter``; only when it fails does a
-slow validator walk the frames again to name the file and the exact problem.
+The fast path decodes with msgspec straight into typed structs that hold just the fields ingest
+reads (``_Entry``, the relation struct of :func:`_relation_decoder`): msgspec checks every type
+in C (a bool or a string where a number belongs, a colour that is not three integers, an unknown
+relation name) and refuses the file; the fields are then read off the structs into numpy. A file
+it refuses, or one with an optional field absent, goes the orjson way, and only when that fails
+too does a slow validator walk the frames again to name the file and the exact problem. The fast
+path returns only where the orjson path would give the same columns (msgspec accepts a subset of
+what orjson does, reads the same numbers, and keeps the last of duplicated keys, as orjson does).
 
 Files with ``NaN`` or ``Infinity`` literals (which Python's json writes for non-finite boxes) are
 decoded once (:func:`_loads_nonfinite`): the literals become ``null`` / ``true`` / ``false``
@@ -20,10 +26,13 @@ import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from itertools import chain
-from operator import itemgetter
+from operator import attrgetter, itemgetter
+from typing import Literal
 
+import msgspec
 import numpy as np
 import orjson
+from msgspec.structs import astuple
 
 from bimacs_pipeline import input_rules as rules
 from bimacs_pipeline.errors import IngestError
@@ -301,27 +310,103 @@ class _IrregularError(Exception):
     error, or entries without an optional field."""
 
 
+class _Box(msgspec.Struct, gc=False):
+    """A box of the fast path, in the order of ``_BOX_KEYS`` (``astuple`` reads it so): numbers
+    only (msgspec makes integers floats, as numpy does, and refuses bools and strings)."""
+
+    x0: float
+    x1: float
+    y0: float
+    y1: float
+    z0: float
+    z1: float
+
+
+class _Entry(msgspec.Struct, gc=False):
+    """A 3d_objects entry of the fast path: every field ingest reads, each required (an entry
+    without one goes the orjson way, which knows the optional ones); other keys are skipped."""
+
+    instance_name: str
+    class_name: str
+    class_index: int
+    certainty: float
+    colour: tuple[int, int, int]
+    bounding_box: _Box
+    past_bounding_box: _Box
+
+
+_OBJECTS = msgspec.json.Decoder(list[_Entry])
+_E_INST, _E_CLS = attrgetter("instance_name"), attrgetter("class_name")
+_E_CIDX, _E_CERT, _E_COL = attrgetter("class_index"), attrgetter("certainty"), attrgetter("colour")
+_E_BB, _E_PB = attrgetter("bounding_box"), attrgetter("past_bounding_box")
+_MSGSPEC_ERRORS = (msgspec.DecodeError, msgspec.ValidationError)
+
+
+def _columns_structs(flat: list[_Entry]) -> tuple:
+    """The columns of :func:`_columns_fast` from typed entries (the types are checked): one
+    C-level pass per field, straight into numpy (``OverflowError`` past int64, as there)."""
+    E = len(flat)
+    instance, class_name = list(map(_E_INST, flat)), list(map(_E_CLS, flat))
+    if max(map(len, chain(instance, class_name))) > rules.MAX_NAME_CHARS:
+        raise ValueError("a name is too long")
+    boxes = chain.from_iterable(map(astuple, map(_E_BB, flat)))
+    pasts = chain.from_iterable(map(astuple, map(_E_PB, flat)))
+    return (
+        instance,
+        class_name,
+        np.fromiter(map(_E_CIDX, flat), np.int64, count=E),
+        np.fromiter(map(_E_CERT, flat), np.float64, count=E),
+        np.fromiter(chain.from_iterable(map(_E_COL, flat)), np.int64, count=3 * E).reshape(E, 3),
+        np.fromiter(boxes, np.float64, count=6 * E).reshape(E, 6),
+        np.fromiter(pasts, np.float64, count=6 * E).reshape(E, 6),
+    )
+
+
+def _chunk_orjson(blobs: Sequence[bytes]) -> tuple[list, tuple | None]:
+    """One chunk the orjson way (files with NaN / Infinity literals, which msgspec refuses):
+    the decoded lists and their columns (None when empty)."""
+    try:
+        docs = [loads(b, "") for b in blobs]
+    except IngestError:
+        raise _IrregularError from None
+    if any(type(d) is not list or len(d) > rules.MAX_ENTRIES_PER_FRAME for d in docs):
+        raise _IrregularError
+    flat = list(chain.from_iterable(docs))  # type: ignore[arg-type]
+    return docs, _columns_fast(flat) if flat else None
+
+
+def _chunk_msgspec(blobs: Sequence[bytes]) -> tuple[list, tuple | None]:
+    """One chunk decoded into :class:`_Entry` structs, and its columns (None when empty)."""
+    try:
+        docs = [_OBJECTS.decode(b) for b in blobs]
+    except _MSGSPEC_ERRORS:
+        raise _IrregularError from None
+    if any(len(d) > rules.MAX_ENTRIES_PER_FRAME for d in docs):
+        raise _IrregularError
+    flat = list(chain.from_iterable(docs))
+    return docs, _columns_structs(flat) if flat else None
+
+
 def _objects_streamed(blobs: Sequence[bytes]) -> tuple[tuple, np.ndarray]:
     """Columns and per-frame counts, ``_CHUNK`` files at a time; equal to
     :func:`_objects_whole` wherever it returns (it raises :class:`_IrregularError` instead of
-    anything else: every file decodes to a list, every entry has every field, well-typed)."""
+    anything else: every file decodes to a list, every entry has every field, well-typed).
+    A chunk with a NaN / Infinity literal goes the orjson way, the others through msgspec."""
     parts = []
     counts = np.empty(len(blobs), dtype=np.int64)
     for start in range(0, len(blobs), _CHUNK):
+        chunk = blobs[start : start + _CHUNK]
         try:
-            docs = [loads(b, "") for b in blobs[start : start + _CHUNK]]
-        except IngestError:
+            if any(map(_has_nonfinite, chunk)):
+                docs, cols = _chunk_orjson(chunk)
+            else:
+                docs, cols = _chunk_msgspec(chunk)
+        except (KeyError, TypeError, AttributeError, ValueError, OverflowError):
             raise _IrregularError from None
-        if any(type(d) is not list or len(d) > rules.MAX_ENTRIES_PER_FRAME for d in docs):
-            raise _IrregularError
-        counts[start : start + len(docs)] = [len(d) for d in docs]  # type: ignore[arg-type]
-        flat = list(chain.from_iterable(docs))  # type: ignore[arg-type]
-        if flat:  # (an empty chunk adds nothing; _columns_fast refuses an empty list)
-            try:
-                parts.append(_columns_fast(flat))
-            except (KeyError, TypeError, AttributeError, ValueError, OverflowError):
-                raise _IrregularError from None
-        del docs, flat
+        counts[start : start + len(docs)] = [len(d) for d in docs]
+        if cols is not None:  # (an empty chunk adds nothing)
+            parts.append(cols)
+        del docs, cols
     if not parts:
         raise _IrregularError
     instance = list(chain.from_iterable(p[0] for p in parts))
@@ -385,30 +470,50 @@ _OBJ = itemgetter("object_index")
 _NAME = itemgetter("relation_name")
 
 
+_RELATION_DECODERS: dict[tuple[str, ...], msgspec.json.Decoder] = {}
+_R_SUBJ, _R_OBJ = attrgetter("subject_index"), attrgetter("object_index")
+_R_NAME = attrgetter("relation_name")
+
+
+def _relation_decoder(names: tuple[str, ...]) -> msgspec.json.Decoder:
+    """A decoder of spatial_relations files into structs of the three fields, the name one of
+    ``names`` (a ``Literal``: msgspec refuses any other, and hands back the literal's own
+    string, whose hash is known, for the id lookup)."""
+    dec = _RELATION_DECODERS.get(names)
+    if dec is None:
+        name_type: object = Literal[names] if names else str  # type: ignore[valid-type]
+        fields = [("subject_index", int), ("object_index", int), ("relation_name", name_type)]
+        struct = msgspec.defstruct("_Relation", fields, gc=False)
+        dec = _RELATION_DECODERS[names] = msgspec.json.Decoder(list[struct])  # type: ignore[valid-type]
+    return dec
+
+
 def _relations_streamed(
     blobs: dict[int, bytes], frames: list[int], relation_ids: dict[str, int]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(subject_pos, object_pos, relation id, relations per file), ``_CHUNK`` files at a time;
-    equal to the whole-take path wherever it returns (else :class:`_IrregularError`)."""
+    """(subject_pos, object_pos, relation id, relations per file), ``_CHUNK`` files at a time,
+    decoded by :func:`_relation_decoder`; equal to the whole-take path wherever it returns
+    (else :class:`_IrregularError`: a file msgspec refuses goes the orjson way)."""
+    decode = _relation_decoder(tuple(relation_ids)).decode
     sps, ops, rels, lens = [], [], [], []
     for start in range(0, len(frames), _CHUNK):
         try:
-            docs = [orjson.loads(blobs[t]) for t in frames[start : start + _CHUNK]]
-        except orjson.JSONDecodeError:
+            docs = [decode(blobs[t]) for t in frames[start : start + _CHUNK]]
+        except _MSGSPEC_ERRORS:
             raise _IrregularError from None
-        if any(type(d) is not list or len(d) > rules.MAX_RELATIONS_PER_FRAME for d in docs):
+        if any(len(d) > rules.MAX_RELATIONS_PER_FRAME for d in docs):
             raise _IrregularError
         lens.append(np.fromiter(map(len, docs), dtype=np.int64, count=len(docs)))
         flat = list(chain.from_iterable(docs))
         R = len(flat)
         try:
-            sps.append(np.array(_numbers(list(map(_SUBJ, flat)), {int}), np.int64).reshape(R))
-            ops.append(np.array(_numbers(list(map(_OBJ, flat)), {int}), np.int64).reshape(R))
-            names = list(map(_NAME, flat))
+            sps.append(np.fromiter(map(_R_SUBJ, flat), np.int64, count=R))
+            ops.append(np.fromiter(map(_R_OBJ, flat), np.int64, count=R))
+            names = map(_R_NAME, flat)
             rels.append(np.fromiter(map(relation_ids.__getitem__, names), np.int8, count=R))
         except (KeyError, TypeError, ValueError, OverflowError):
             raise _IrregularError from None
-        del docs, flat, names
+        del docs, flat
     if not frames:
         raise _IrregularError
     return tuple(np.concatenate(x) for x in (sps, ops, rels, lens))  # type: ignore[return-value]
