@@ -76,8 +76,10 @@ def _run_take(
     held: dict[Member, bytes],
     out: Path,
     options: TakeOptions,
-    fingerprint: str,
+    fingerprint: str | None,
 ) -> TakeResult:
+    """Ingest one take; ``fingerprint`` None: taken here (see :func:`ingest`)."""
+
     def read(m: Member) -> bytes:
         return held[m] if m in held else sources[m[0]].read(m[1])
 
@@ -85,6 +87,8 @@ def _run_take(
         return sources[m[0]].describe(m[1])
 
     try:
+        if fingerprint is None:
+            fingerprint = _fingerprint(tf, sources, options)
         rec = ingest_take(
             tf, read, describe, [str(s.path) for s in sources], out, options, fingerprint
         )
@@ -119,7 +123,7 @@ def _tasks_until_orphaned(tasks: Queue, parent: int) -> Iterator[tuple]:
 def _worker(
     sources: list[Source], out: Path, options: TakeOptions, tasks: Queue, done: Queue, parent: int
 ) -> None:
-    """One worker process: ingest (take, fingerprint, held bytes) tasks until a None."""
+    """One worker process: ingest (take, fingerprint or None, held bytes) tasks until a None."""
     for tf, fp, held in _tasks_until_orphaned(tasks, parent):
         done.put(_run_take(tf, sources, held, out, options, fp))
 
@@ -137,7 +141,7 @@ def _next_result(done: Queue, workers: list[BaseProcess]) -> TakeResult:
 
 
 def _take_results(
-    todo: list[tuple[TakeFiles, str]],
+    todo: list[tuple[TakeFiles, str | None]],
     sources: list[Source],
     out: Path,
     options: TakeOptions,
@@ -311,11 +315,19 @@ def ingest(
         )
     warnings = _remove_leftovers(out) if out.is_dir() else []
     results: dict[str, TakeResult] = {}
-    todo: list[tuple[TakeFiles, str]] = []
+    todo: list[tuple[TakeFiles, str | None]] = []
     why_redo: dict[str, str] = {}
+    # a take with no take.json has nothing to compare its fingerprint with: the worker that
+    # ingests it takes it (in parallel; the parent's work before the workers start is serial)
+    hints_in_worker = all(s.hints_in_worker for s in sources)
     for tf in layout.takes.values():
-        fp = _fingerprint(tf, sources, options)
-        rec, why = (None, None) if tf.problems else _done(tf, out, fp)
+        record = None if tf.problems else take_dir(out, tf) / "take.json"
+        fp = (
+            None
+            if hints_in_worker and (record is None or not record.exists())
+            else _fingerprint(tf, sources, options)
+        )
+        rec, why = (None, None) if record is None or fp is None else _done(tf, out, fp)
         if rec is not None:
             results[tf.take_id] = TakeResult(
                 tf.take_id, "skipped", rec["n_frames"], len(rec["instances"]), rec["fps"]

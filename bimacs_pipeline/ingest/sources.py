@@ -37,6 +37,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
+
 from bimacs_pipeline import input_rules as rules
 from bimacs_pipeline.errors import IngestError
 
@@ -59,6 +61,11 @@ def gc_paused() -> Iterator[None]:
 
 class Source(ABC):
     """One ingest argument. Use :func:`open_source`."""
+
+    #: whether :meth:`digest_hint` costs a worker's copy (:meth:`for_worker`) no more than the
+    #: parent (a worker fingerprints its own takes then); not for tar archives, whose hints a
+    #: copy would have to decompress the archive again for
+    hints_in_worker: bool = True
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -237,26 +244,95 @@ def read_zip_directory(path: Path) -> tuple[list[str], dict[str, _ZipEntry]]:
         cd = f.read(size_cd)
     if len(cd) != size_cd:
         raise zipfile.BadZipFile("Truncated central directory")
+    with gc_paused():  # hundreds of thousands of tuples, none cyclic
+        fast = _directory_vectorised(cd, concat)
+        return fast if fast is not None else _directory_records(cd, concat)
+
+
+def _directory_records(cd: bytes, concat: int) -> tuple[list[str], dict[str, _ZipEntry]]:
+    """The central directory record by record (see :func:`read_zip_directory`)."""
+    size_cd = len(cd)
     names: list[str] = []
     entries: dict[str, _ZipEntry] = {}
     unpack, pos = _CENTRAL.unpack_from, 0
-    with gc_paused():  # hundreds of thousands of tuples, none cyclic
-        while pos < size_cd:
-            if pos + 46 > size_cd:
-                raise zipfile.BadZipFile("Truncated central directory")
-            sig, flags, method, crc, csize, size, n, m, k, offset = unpack(cd, pos)
-            if sig != zipfile.stringCentralDir:
-                raise zipfile.BadZipFile("Bad magic number for central directory")
-            raw = cd[pos + 46 : pos + 46 + n]
-            name = raw.decode("utf-8" if flags & 0x800 else "cp437")
-            if "\0" in name:
-                name = name[: name.index("\0")]
-            if _ZIP64 in (csize, size, offset):
-                extra = cd[pos + 46 + n : pos + 46 + n + m]
-                csize, size, offset = _zip64(extra, csize, size, offset)
-            pos += 46 + n + m + k
-            names.append(name)
-            entries[name] = (offset + concat, csize, size, crc, method, flags, raw)  # a _ZipEntry
+    while pos < size_cd:
+        if pos + 46 > size_cd:
+            raise zipfile.BadZipFile("Truncated central directory")
+        sig, flags, method, crc, csize, size, n, m, k, offset = unpack(cd, pos)
+        if sig != zipfile.stringCentralDir:
+            raise zipfile.BadZipFile("Bad magic number for central directory")
+        raw = cd[pos + 46 : pos + 46 + n]
+        name = raw.decode("utf-8" if flags & 0x800 else "cp437")
+        if "\0" in name:
+            name = name[: name.index("\0")]
+        if _ZIP64 in (csize, size, offset):
+            extra = cd[pos + 46 + n : pos + 46 + n + m]
+            csize, size, offset = _zip64(extra, csize, size, offset)
+        pos += 46 + n + m + k
+        names.append(name)
+        entries[name] = (offset + concat, csize, size, crc, method, flags, raw)  # a _ZipEntry
+    return names, entries  # type: ignore[return-value]
+
+
+#: the fields of a central-directory record (``_CENTRAL``) as a numpy record
+_CENTRAL_DTYPE = np.dtype(
+    {
+        "names": ["sig", "flags", "method", "crc", "csize", "size", "n", "m", "k", "offset"],
+        "formats": ["<u4", "<u2", "<u2", "<u4", "<u4", "<u4", "<u2", "<u2", "<u2", "<u4"],
+        "offsets": [0, 8, 10, 16, 20, 24, 28, 30, 32, 42],
+        "itemsize": 46,
+    }
+)
+_CENTRAL_SIG = int.from_bytes(zipfile.stringCentralDir, "little")
+
+
+def _directory_vectorised(cd: bytes, concat: int) -> tuple[list[str], dict[str, _ZipEntry]] | None:
+    """:func:`_directory_records`'s answer with numpy instead of a loop per record, or None
+    where it cannot be sure of giving the same: every signature in ``cd`` must be a record's,
+    the records must follow each other to the end, and every name must be plain ASCII without
+    NUL (cp437 and UTF-8 read it alike) and no size Zip64 (else the loop, which also says
+    what is wrong)."""
+    buf = np.frombuffer(cd, np.uint8)
+    if len(buf) < 46:
+        return None
+    # every position of the signature: four aligned 32-bit compares (shifts 0..3)
+    hit = np.zeros(len(buf), dtype=bool)
+    for shift in range(4):
+        words = np.frombuffer(cd, "<u4", count=(len(buf) - shift) // 4, offset=shift)
+        hit[shift : shift + 4 * len(words) : 4] = words == _CENTRAL_SIG
+    starts = np.flatnonzero(hit[: len(buf) - 45])  # a record needs its 46 bytes
+    if not len(starts) or starts[0] != 0:
+        return None
+    windows = np.lib.stride_tricks.sliding_window_view(buf, 46)
+    rec = windows[starts].copy().view(_CENTRAL_DTYPE)[:, 0]
+    n = rec["n"].astype(np.int64)
+    ends = starts + 46 + n + rec["m"] + rec["k"]
+    if not (np.array_equal(ends[:-1], starts[1:]) and ends[-1] == len(buf)):
+        return None  # a signature inside a name or field, or a truncated directory
+    if np.any(rec["sig"] != _CENTRAL_SIG) or np.any(
+        (rec["csize"] == _ZIP64) | (rec["size"] == _ZIP64) | (rec["offset"] == _ZIP64)
+    ):
+        return None
+    name_at = starts + 46
+    raw = [cd[a:b] for a, b in zip(name_at.tolist(), (name_at + n).tolist())]
+    plain = b"".join(raw)
+    if not plain.isascii() or b"\0" in plain:
+        return None
+    names = b"\0".join(raw).decode("ascii").split("\0")
+    entries = dict(
+        zip(
+            names,
+            zip(
+                (rec["offset"].astype(np.int64) + concat).tolist(),
+                rec["csize"].tolist(),
+                rec["size"].tolist(),
+                rec["crc"].tolist(),
+                rec["method"].tolist(),
+                rec["flags"].tolist(),
+                raw,
+            ),
+        )
+    )
     return names, entries  # type: ignore[return-value]
 
 
@@ -346,6 +422,8 @@ class ZipSource(Source):
 
 class TarSource(Source):
     """A tar archive, read in one sequential pass; members (and header hints) held in memory."""
+
+    hints_in_worker = False
 
     def __init__(self, path: Path) -> None:
         super().__init__(path)
