@@ -202,6 +202,26 @@ class _ZipEntry(NamedTuple):
     raw_name: bytes  # as stored, to check against the local header
 
 
+try:  # libdeflate (optional, the `fast` extra): about 1.7x zlib's inflate
+    from deflate import DeflateError as _DeflateError
+    from deflate import deflate_decompress as _libdeflate
+except ImportError:  # pragma: no cover - without the extra
+    _libdeflate = None
+
+
+def _inflate(data: memoryview, size: int) -> bytes:
+    """A raw DEFLATE stream inflated to at most ``size`` bytes, as
+    ``zlib.decompressobj(-15).decompress(data, size)`` does. libdeflate first, where installed:
+    it decodes a valid stream to the same bytes, and refuses one that is corrupt or inflates to
+    more than ``size`` bytes, which then goes to zlib, for zlib's answer of before."""
+    if _libdeflate is not None:
+        try:
+            return bytes(_libdeflate(data, size))
+        except _DeflateError:
+            pass
+    return zlib.decompressobj(-15).decompress(data, size)
+
+
 _CENTRAL = struct.Struct("<4s4xHH4xLLLHHH8xL")  # 46 bytes; see read_zip_directory
 _LOCAL = struct.Struct("<4s22xHH")  # 30 bytes: signature ... name length, extra length
 _ZIP64 = 0xFFFFFFFF
@@ -404,7 +424,7 @@ class ZipSource(Source):
             if method == zipfile.ZIP_DEFLATED:
                 # at most the size the directory gives, as zipfile reads: a lying header
                 # cannot make this inflate more
-                data = zlib.decompressobj(-15).decompress(view, size)
+                data = _inflate(view, size)
             else:
                 data = bytes(view[:size])
         except zlib.error as err:

@@ -4,7 +4,8 @@
   ``parse._relations_streamed``) against the orjson whole-take path that names bad files: where
   the fast path returns, it returns the same columns; where it does not, the whole-take path
   decides, with the same error as before;
-* the zip central directory read with numpy against the loop per record;
+* the zip central directory read with numpy against the loop per record, and members inflated
+  by libdeflate against zlib;
 * a take fingerprinted by its worker against the parent's fingerprint.
 """
 
@@ -13,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +27,7 @@ from bimacs_pipeline.errors import IngestError
 from bimacs_pipeline.ingest import parse, sources
 from bimacs_pipeline.ingest.layout import discover
 from bimacs_pipeline.ingest.run import _fingerprint, ingest, resolve_sources
+from bimacs_pipeline.ingest.sources import ZipSource
 from bimacs_pipeline.ingest.take import TakeOptions
 from bimacs_pipeline.input_rules import box_rule
 from bimacs_pipeline.vocab import RELATION_ID
@@ -291,3 +294,46 @@ def test_a_worker_fingerprints_a_take_as_the_parent_would(tmp_path: Path, jobs: 
         assert rec["input_fingerprint"] == _fingerprint(tf, srcs, TakeOptions())
     again = ingest([src], out, jobs=jobs)
     assert {r.status for r in again.results} == {"skipped"}
+
+
+# --- members inflated by libdeflate, where installed ------------------------------------------
+
+
+def _zlib_inflate(data: bytes, size: int) -> bytes:
+    return zlib.decompressobj(-15).decompress(data, size)
+
+
+@pytest.mark.skipif(sources._libdeflate is None, reason="libdeflate (deflate) not installed")
+@pytest.mark.parametrize("n", [0, 1, 100, 10_000])
+def test_libdeflate_inflates_as_zlib_does(n: int) -> None:
+    payload = json.dumps([{"x0": i * 0.5, "name": f"bowl_{i}"} for i in range(n)]).encode()
+    c = zlib.compressobj(6, zlib.DEFLATED, -15)
+    stream = c.compress(payload) + c.flush()
+    for size in {len(payload), max(len(payload) - 1, 0), len(payload) // 2, len(payload) + 7}:
+        # (a directory that says less than the stream holds: the first `size` bytes, as zlib)
+        assert sources._inflate(memoryview(stream), size) == _zlib_inflate(stream, size)
+    assert type(sources._inflate(memoryview(stream), len(payload))) is bytes
+    corrupt = bytes([stream[0] ^ 0xFF]) + stream[1:] if stream else b"\xff"
+    try:
+        want: bytes | type[zlib.error] = _zlib_inflate(corrupt, len(payload))
+    except zlib.error:
+        want = zlib.error
+    if want is zlib.error:
+        with pytest.raises(zlib.error):
+            sources._inflate(memoryview(corrupt), len(payload))
+    else:
+        assert sources._inflate(memoryview(corrupt), len(payload)) == want
+
+
+def test_the_zip_reader_reads_the_same_with_and_without_libdeflate(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "a.zip"
+    members = {f"r/{i}.json": json.dumps(list(range(i * 50))).encode() for i in range(20)}
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+    with_lib = {n: ZipSource(path).read(n) for n in members}
+    monkeypatch.setattr(sources, "_libdeflate", None)
+    without = {n: ZipSource(path).read(n) for n in members}
+    assert with_lib == without == members
