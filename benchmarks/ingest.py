@@ -18,8 +18,9 @@ repeat r + 1), best of ``--repeat``:
   decoder where orjson refuses a member: those holding NaN), nothing else. Zips are read with
   :mod:`zipfile`, tar archives with :mod:`tarfile` (including the xz decompression, which
   ingest pays too), folders with ``open().read()``;
-* ``raw, mmap+zlib`` (zips only): the same with the reader ingest uses (one central-directory
-  pass, members inflated from a mapping, CRC-32 checked), to show what the zip reader gains;
+* ``raw, ingest's zip reader`` (zips only): the same with the reader ingest uses (one
+  central-directory pass, members inflated from a mapping by libdeflate where the optional
+  ``deflate`` package is installed, else zlib, CRC-32 checked), to show what the reader gains;
 * ``bimacs ingest -j 1`` and ``-j 2``: the whole command as a fresh process (interpreter start,
   imports, listing, parsing, writing, manifest) into a fresh folder.
 
@@ -155,7 +156,10 @@ def main() -> None:
         zips = kit_release(args.kit)
         inputs["kit-zips"] = (
             zips,
-            {"raw": lambda: raw_zips(zips), "raw, mmap+zlib": lambda: raw_zips_mmap(zips)},
+            {
+                "raw": lambda: raw_zips(zips),
+                "raw, ingest's zip reader": lambda: raw_zips_mmap(zips),
+            },
         )
     for name, tar in TARS.items():
         if f"{name}-folder" in wanted:
@@ -192,6 +196,10 @@ def main() -> None:
     finally:
         shutil.rmtree(unpacked)
     Console().print(table)
+    from bimacs_pipeline.ingest import sources
+
+    inflater = "libdeflate" if sources._libdeflate is not None else "zlib"
+    print(f"ingest's zip reader inflates with {inflater}")
     print(
         f"load average before the run {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}; "
         f"after {' '.join(f'{x:.1f}' for x in os.getloadavg())}"
