@@ -19,6 +19,7 @@ removed at the start of the next run.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import multiprocessing as mp
 import os
@@ -40,7 +41,7 @@ from bimacs_pipeline.ingest.layout import Layout, Member, TakeFiles, discover
 from bimacs_pipeline.ingest.manifest import MANIFEST, write_manifest
 from bimacs_pipeline.ingest.parse import loads
 from bimacs_pipeline.ingest.profiles import PROFILES, SourceProfile, detect_profile
-from bimacs_pipeline.ingest.sources import TAR_SUFFIXES, Source, open_source
+from bimacs_pipeline.ingest.sources import TAR_SUFFIXES, Source, gc_paused, open_source
 from bimacs_pipeline.ingest.take import TakeOptions, ingest_take, take_dir
 from bimacs_pipeline.input_rules import check_dataset_name
 from bimacs_pipeline.io import remove_stale, sha256_file
@@ -166,8 +167,14 @@ def _take_results(
     own = [s.for_worker() for s in sources]
     args = (own, out, options, tasks, done, os.getpid())
     workers = [ctx.Process(target=_worker, args=args, daemon=True) for _ in range(jobs)]
-    for w in workers:
-        w.start()
+    # what a forked worker inherits (directories, layout: hundreds of thousands of objects) is
+    # frozen first, so that its garbage collector never walks, and so never copies, those pages
+    gc.freeze()
+    try:
+        for w in workers:
+            w.start()
+    finally:
+        gc.unfreeze()
     waiting = iter(todo)
     try:
         handed = 0
@@ -304,10 +311,11 @@ def ingest(
     out = Path(out)
     if name is not None:
         check_dataset_name(name)
-    sources, profiles = resolve_sources(paths, source)
-    names = [s.names() for s in sources]  # reads tar sources once, in the parent
-    datasets = [name or p.name for p in profiles]
-    layout: Layout = discover(names, profiles, datasets)
+    with gc_paused():  # hundreds of thousands of names, tuples and dicts, none cyclic
+        sources, profiles = resolve_sources(paths, source)
+        names = [s.names() for s in sources]  # reads tar sources once, in the parent
+        datasets = [name or p.name for p in profiles]
+        layout: Layout = discover(names, profiles, datasets)
     if not layout.takes:
         raise IngestError(
             ", ".join(str(s.path) for s in sources),
