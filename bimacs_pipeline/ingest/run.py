@@ -19,6 +19,7 @@ removed at the start of the next run.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import multiprocessing as mp
 import os
@@ -40,7 +41,7 @@ from bimacs_pipeline.ingest.layout import Layout, Member, TakeFiles, discover
 from bimacs_pipeline.ingest.manifest import MANIFEST, write_manifest
 from bimacs_pipeline.ingest.parse import loads
 from bimacs_pipeline.ingest.profiles import PROFILES, SourceProfile, detect_profile
-from bimacs_pipeline.ingest.sources import TAR_SUFFIXES, Source, open_source
+from bimacs_pipeline.ingest.sources import TAR_SUFFIXES, Source, gc_paused, open_source
 from bimacs_pipeline.ingest.take import TakeOptions, ingest_take, take_dir
 from bimacs_pipeline.input_rules import check_dataset_name
 from bimacs_pipeline.io import remove_stale, sha256_file
@@ -76,8 +77,10 @@ def _run_take(
     held: dict[Member, bytes],
     out: Path,
     options: TakeOptions,
-    fingerprint: str,
+    fingerprint: str | None,
 ) -> TakeResult:
+    """Ingest one take; ``fingerprint`` None: taken here (see :func:`ingest`)."""
+
     def read(m: Member) -> bytes:
         return held[m] if m in held else sources[m[0]].read(m[1])
 
@@ -85,6 +88,8 @@ def _run_take(
         return sources[m[0]].describe(m[1])
 
     try:
+        if fingerprint is None:
+            fingerprint = _fingerprint(tf, sources, options)
         rec = ingest_take(
             tf, read, describe, [str(s.path) for s in sources], out, options, fingerprint
         )
@@ -119,7 +124,7 @@ def _tasks_until_orphaned(tasks: Queue, parent: int) -> Iterator[tuple]:
 def _worker(
     sources: list[Source], out: Path, options: TakeOptions, tasks: Queue, done: Queue, parent: int
 ) -> None:
-    """One worker process: ingest (take, fingerprint, held bytes) tasks until a None."""
+    """One worker process: ingest (take, fingerprint or None, held bytes) tasks until a None."""
     for tf, fp, held in _tasks_until_orphaned(tasks, parent):
         done.put(_run_take(tf, sources, held, out, options, fp))
 
@@ -137,7 +142,7 @@ def _next_result(done: Queue, workers: list[BaseProcess]) -> TakeResult:
 
 
 def _take_results(
-    todo: list[tuple[TakeFiles, str]],
+    todo: list[tuple[TakeFiles, str | None]],
     sources: list[Source],
     out: Path,
     options: TakeOptions,
@@ -162,8 +167,14 @@ def _take_results(
     own = [s.for_worker() for s in sources]
     args = (own, out, options, tasks, done, os.getpid())
     workers = [ctx.Process(target=_worker, args=args, daemon=True) for _ in range(jobs)]
-    for w in workers:
-        w.start()
+    # what a forked worker inherits (directories, layout: hundreds of thousands of objects) is
+    # frozen first, so that its garbage collector never walks, and so never copies, those pages
+    gc.freeze()
+    try:
+        for w in workers:
+            w.start()
+    finally:
+        gc.unfreeze()
     waiting = iter(todo)
     try:
         handed = 0
@@ -300,10 +311,11 @@ def ingest(
     out = Path(out)
     if name is not None:
         check_dataset_name(name)
-    sources, profiles = resolve_sources(paths, source)
-    names = [s.names() for s in sources]  # reads tar sources once, in the parent
-    datasets = [name or p.name for p in profiles]
-    layout: Layout = discover(names, profiles, datasets)
+    with gc_paused():  # hundreds of thousands of names, tuples and dicts, none cyclic
+        sources, profiles = resolve_sources(paths, source)
+        names = [s.names() for s in sources]  # reads tar sources once, in the parent
+        datasets = [name or p.name for p in profiles]
+        layout: Layout = discover(names, profiles, datasets)
     if not layout.takes:
         raise IngestError(
             ", ".join(str(s.path) for s in sources),
@@ -311,11 +323,19 @@ def ingest(
         )
     warnings = _remove_leftovers(out) if out.is_dir() else []
     results: dict[str, TakeResult] = {}
-    todo: list[tuple[TakeFiles, str]] = []
+    todo: list[tuple[TakeFiles, str | None]] = []
     why_redo: dict[str, str] = {}
+    # a take with no take.json has nothing to compare its fingerprint with: the worker that
+    # ingests it takes it (in parallel; the parent's work before the workers start is serial)
+    hints_in_worker = all(s.hints_in_worker for s in sources)
     for tf in layout.takes.values():
-        fp = _fingerprint(tf, sources, options)
-        rec, why = (None, None) if tf.problems else _done(tf, out, fp)
+        record = None if tf.problems else take_dir(out, tf) / "take.json"
+        fp = (
+            None
+            if hints_in_worker and (record is None or not record.exists())
+            else _fingerprint(tf, sources, options)
+        )
+        rec, why = (None, None) if record is None or fp is None else _done(tf, out, fp)
         if rec is not None:
             results[tf.take_id] = TakeResult(
                 tf.take_id, "skipped", rec["n_frames"], len(rec["instances"]), rec["fps"]
