@@ -28,7 +28,7 @@ from bimacs_pipeline.preprocess.gaps import seconds_to_frames
 class OutlierConfig:
     """Settings of :func:`reject_outliers`."""
 
-    window_s: float = 0.5  # median window: 15 frames at 30 fps, wider than any spike burst
+    window_s: float = 0.5  # median window: 15 frames at 30 fps; ZED bursts need 2 s (docs)
     max_jump_m: float = 0.15  # hands move < 2 m/s: 0.15 m from the local median is not motion
     keep_file_relations: bool = False
 

@@ -463,6 +463,28 @@ def test_outliers_catch_the_zed_depth_spikes_and_spare_mocap(real) -> None:
     assert sum(v for k, v in flagged.items() if k.startswith("optitrack")) == 0
 
 
+def test_a_two_second_window_also_catches_the_long_zed_bursts(real) -> None:
+    """The left hand's depth bursts of zed/subject_2 last up to about 40 frames: after the gap
+    fill the 0.5 s median leaves 39 of the 97 frame-to-frame jumps of more than 10 cm, a 2 s
+    one 13 (measured), and flags a handful of OptiTrack frames at most (docs/preprocessing.md)."""
+    from bimacs_pipeline.preprocess.outliers import OutlierConfig, reject_outliers
+
+    def jumps(take: TakeArrays, window_s: float) -> int:
+        filled = fill_gaps(reject_outliers(take, OutlierConfig(window_s=window_s)))
+        j = filled.instances.index("left_hand_1")
+        c, v = filled.centres()[:, j], filled.valid[:, j]
+        step = np.linalg.norm(np.diff(c, axis=0), axis=-1)
+        return int(((step > 0.10) & v[1:] & v[:-1]).sum())
+
+    zed2 = [t for t in real if t.take_id.startswith("zed/subject_2")]
+    short, wide_ = sum(jumps(t, 0.5) for t in zed2), sum(jumps(t, 2.0) for t in zed2)
+    assert zed2 and 2 * wide_ < short, (short, wide_)
+    mocap = [t for t in real if t.take_id.startswith("optitrack")]
+    wide = OutlierConfig(window_s=2.0)
+    flagged = sum(int((t.valid & ~reject_outliers(t, wide).valid).sum()) for t in mocap)
+    assert flagged <= 10, flagged
+
+
 def test_outlier_literal_spike_is_removed_then_filled() -> None:
     from bimacs_pipeline.preprocess.outliers import reject_outliers
 
