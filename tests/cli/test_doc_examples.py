@@ -62,6 +62,12 @@ NOT_RUN: dict[tuple[str, str], str] = {
     ("docs/results.md", "OMP_NUM_THREADS=1 taskgraph cv --shards runs/shards/mixed --out "
                         "runs/cv_mixed_reg"):
         "the measured real-data runs of docs/results.md take hours on CPU",
+    ("docs/results.md", "OMP_NUM_THREADS=1 taskgraph cv --shards runs/shards/mixed --out "
+                        "runs/cv_mixed_reg2"):
+        "the measured real-data runs of docs/results.md take hours on CPU",
+    ("docs/results.md", """echo '{"preprocess": {"enabled": ["background", "outliers", "gaps", """
+                        """"smooth", "resample"],"""):
+        "the measured real-data runs of docs/results.md take hours on CPU",
     ("docs/results.md", "OMP_NUM_THREADS=1 taskgraph cv --shards runs/shards/zed --out "
                         "runs/cv_zed"):
         "the measured real-data runs of docs/results.md take hours on CPU",
