@@ -329,9 +329,8 @@ def _directory_vectorised(cd: bytes, concat: int) -> tuple[list[str], dict[str, 
     ends = starts + 46 + n + rec["m"] + rec["k"]
     if not (np.array_equal(ends[:-1], starts[1:]) and ends[-1] == len(buf)):
         return None  # a signature inside a name or field, or a truncated directory
-    if np.any(rec["sig"] != _CENTRAL_SIG) or np.any(
-        (rec["csize"] == _ZIP64) | (rec["size"] == _ZIP64) | (rec["offset"] == _ZIP64)
-    ):
+    # (every start is a signature by construction: rec["sig"] needs no check)
+    if np.any((rec["csize"] == _ZIP64) | (rec["size"] == _ZIP64) | (rec["offset"] == _ZIP64)):
         return None
     name_at = starts + 46
     raw = [cd[a:b] for a, b in zip(name_at.tolist(), (name_at + n).tolist())]
