@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 from enum import StrEnum
+from itertools import accumulate
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -92,6 +93,25 @@ ReleaseFormat = StrEnum("ReleaseFormat", ["zip", "dir"])
 Relations = StrEnum("Relations", ["files", "recompute"])
 
 
+#: takes a summary table lists by default (a KIT-scale ingest has 360; the manifest has all)
+TABLE_ROWS = 20
+RowsOpt = Annotated[
+    int, typer.Option(help="takes the summary table lists (failed ones always; 0: all)", min=0)
+]
+
+
+def listed(items: list, always: list[bool], limit: int) -> tuple[list, int]:
+    """The items a summary table shows, in their order: every ``always`` one (failed takes)
+    and the first others up to ``limit`` rows in all (0: every item); and how many are left
+    out."""
+    if not limit or len(items) <= limit:
+        return list(items), 0
+    room = max(limit - sum(always), 0)  # rows left for the others
+    others = list(accumulate(not a for a in always))  # the others up to and including each
+    keep = [a or n <= room for a, n in zip(always, others)]
+    return [x for x, k in zip(items, keep) if k], len(items) - sum(keep)
+
+
 @_command()
 def ingest(
     sources: Annotated[list[Path], typer.Argument(help="folders, release zips, .tar.xz archives")],
@@ -104,6 +124,7 @@ def ingest(
         bool, typer.Option(help="ingest takes without ground truth")
     ] = False,
     jobs: Annotated[int, typer.Option("--jobs", "-j", help="worker processes (0: all cores)")] = 0,
+    rows: RowsOpt = TABLE_ROWS,
     quiet: QuietOpt = False,
 ) -> None:
     """Read recordings into canonical per-take Parquet tables and a manifest."""
@@ -136,7 +157,8 @@ def ingest(
     for col in ("status", "frames", "instances", "fps"):
         table.add_column(col, no_wrap=True)
     table.add_column("quirks / error", overflow="fold")
-    for r in result.results:
+    shown, hidden = listed(result.results, [r.status == "failed" for r in result.results], rows)
+    for r in shown:
         style = {"failed": "red", "skipped": "dim"}.get(r.status, "")
         table.add_row(
             r.take_id,
@@ -148,6 +170,9 @@ def ingest(
             style=style,
         )
     Console(width=max(Console().width, 140)).print(table)
+    if hidden:
+        console.print(f"... and {hidden} more takes (--rows 0 lists all); every take: "
+                      f"{out / 'manifest.json'}", soft_wrap=True)  # fmt: skip
     counts = {
         s: sum(r.status == s for r in result.results) for s in ("ingested", "skipped", "failed")
     }
@@ -216,6 +241,7 @@ def build_graphs_cmd(
     ] = None,
     formats: Annotated[str, typer.Option(help="parquet,hdf5")] = "parquet,hdf5",
     force: Annotated[bool, typer.Option(help="rebuild even when up to date")] = False,
+    rows: RowsOpt = TABLE_ROWS,
     quiet: QuietOpt = False,
 ) -> None:
     """Preprocess, augment and write the per-frame graphs as Parquet and HDF5 shards."""
@@ -263,7 +289,8 @@ def build_graphs_cmd(
     table = Table(title=f"build-graphs -> {out}")
     for col in ("take", "nodes kept", "frames", "fps", "targets", "dropped / changed"):
         table.add_column(col, overflow="fold")
-    for t in rep["takes"]:
+    shown, hidden = listed(rep["takes"], [False] * len(rep["takes"]), rows)
+    for t in shown:
         table.add_row(
             t["take_id"],
             f"{t['nodes_kept']}/{t['nodes_in']}",
@@ -273,6 +300,9 @@ def build_graphs_cmd(
             "; ".join(t["history"]),
         )
     Console(width=max(Console().width, 140)).print(table)
+    if hidden:
+        console.print(f"... and {hidden} more takes (--rows 0 lists all); every take: "
+                      f"{out / 'shards.json'}", soft_wrap=True)  # fmt: skip
     sizes = ", ".join(
         f"{k} {v / 1e6:.2f} MB ({rep['bytes_per_sample'][k]:.0f} B/sample)"
         for k, v in rep["bytes"].items()

@@ -41,6 +41,7 @@ from bimacs_taskgraph_cli.taskgraph_options import (
     PaperOpt,
     PatienceOpt,
     SceneDropOpt,
+    SelectOnOpt,
     ShardsOpt,
     TranslateOpt,
     Validation,
@@ -136,6 +137,7 @@ def cv(
     validation: ValidationOpt = Validation.auto,
     patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
     translate_m: TranslateOpt = DEFAULT_TRAIN.translate_m,
+    select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
     scene_drop: SceneDropOpt = 0.0,
     decoder_dropout: DecoderDropoutOpt = 0.0,
     paper_settings: PaperOpt = False,
@@ -150,7 +152,7 @@ def cv(
 
     names = model_names(model)
     cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
-                     paper_settings, translate_m)  # fmt: skip
+                     paper_settings, translate_m, select_on)  # fmt: skip
     overrides = decoder_overrides(scene_drop, decoder_dropout)
     if executor is not Executor.local:
         return cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
@@ -227,6 +229,7 @@ def train(
     validation: ValidationOpt = Validation.auto,
     patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
     translate_m: TranslateOpt = DEFAULT_TRAIN.translate_m,
+    select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
     scene_drop: SceneDropOpt = 0.0,
     decoder_dropout: DecoderDropoutOpt = 0.0,
     paper_settings: PaperOpt = False,
@@ -247,7 +250,7 @@ def train(
         else store.meta.normalisation["all"]
     )
     cfg = train_cfg(epochs, batch, lr, seed, max_steps, device, validation, patience,
-                     paper_settings, translate_m)  # fmt: skip
+                     paper_settings, translate_m, select_on)  # fmt: skip
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task(name, total=cfg.epochs)
         step_cb = EpochNotes(prog, bar, [name], cfg.epochs)

@@ -15,6 +15,7 @@ from rich.text import Text
 from bimacs_pipeline.errors import BimacsError
 from bimacs_taskgraph_cli.progress import CommandProgress
 from taskgraph_models.models import MODELS
+from taskgraph_models.training.metrics import METRICS
 from taskgraph_models.training.trainer import TrainConfig
 
 console = Console(stderr=True)
@@ -38,6 +39,9 @@ def error_line(e: BaseException) -> str:
 
 
 DEFAULT_TRAIN = TrainConfig()
+
+#: --select-on choices
+SELECT_ON = ("loss", "skill", *METRICS)
 
 
 class Device(StrEnum):
@@ -98,6 +102,10 @@ ValidationOpt = Annotated[
 PatienceOpt = Annotated[
     int, typer.Option(help="early stopping: epochs without validation improvement (0: never)")
 ]
+SelectOnOpt = Annotated[
+    str, typer.Option(help="what picks the best validation epoch: loss, skill (the mean skill "
+                      "against the validation floors over the 7 metrics) or a metric name")
+]
 TranslateOpt = Annotated[
     float, typer.Option(help="augmentation: std (m) of a random scene translation per sample")
 ]
@@ -138,13 +146,16 @@ def train_cfg(
     patience: int = DEFAULT_TRAIN.patience or 0,
     paper: bool = False,
     translate_m: float = DEFAULT_TRAIN.translate_m,
+    select_on: str = DEFAULT_TRAIN.select_on,
 ) -> TrainConfig:
     common = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed,
               "max_steps_per_epoch": max_steps, "device": device.value}  # fmt: skip
+    if select_on not in SELECT_ON:
+        raise typer.BadParameter(f"--select-on {select_on!r}: one of {', '.join(SELECT_ON)}")
     if paper:
         return TrainConfig.paper(**common)
     return TrainConfig(**common, validation=validation.value, patience=patience or None,
-                       translate_m=translate_m)  # fmt: skip
+                       translate_m=translate_m, select_on=select_on)  # fmt: skip
 
 
 def model_names(chosen: list[ModelName]) -> list[str]:

@@ -91,6 +91,14 @@ class DecoderConfig:
     #: initial gain: the model starts close to repeating (AdamW moves a scalar by about lr per
     #: step, so a gain learnt from 0 takes thousands of steps to reach a useful size)
     copy_init: Annotated[float, Field(ge=-1e3, le=1e3)] = 4.0
+    #: silent: a copy gate on the current object o_t (the pointer-generator mixture of See et
+    #: al. 2017): every object prediction (o_{t+1}, o_F, each horizon step) is
+    #: g onehot(o_t) + (1 - g) softmax(classifier), with g from a small MLP beside the
+    #: classifier, per hand. "The next segment acts on the object this one does" (approach X ->
+    #: lift X -> place X) is then one probability for every object class, including those rare
+    #: in the training takes, whose classifier logit is learnt down (docs/training.md, "The copy
+    #: gate")
+    copy_gate: bool = True
     #: silent: predict motion as a displacement from each object's current position (the
     #: models that see geometry; measured in docs/training.md). Dreher's config turns it off:
     #: it would hand geometry to an encoder that must not see it

@@ -14,7 +14,9 @@
 Where the paper is silent (``DecoderConfig``): the later stages read the earlier predictions
 with the gradient stopped (``detach_stages``), and a learned gain on the current pair is added
 to the a_{t+1}, o_{t+1} and horizon logits (``copy_skip``), so that repeating the current
-action, the strongest trivial predictor, is one parameter away.
+action, the strongest trivial predictor, is one parameter away; and a copy gate (``copy_gate``)
+mixes the current object o_t into every object prediction (o_{t+1}, o_F, each horizon step) with
+an input-dependent probability, as a pointer-generator network copies a source token.
 """
 
 from __future__ import annotations
@@ -29,6 +31,19 @@ from taskgraph_models.models.configuration import DecoderConfig, VocabSizes
 from taskgraph_models.models.features import one_hot, pool_time
 from taskgraph_models.models.mlp import MLP, ConcatLinear, alpha
 from taskgraph_models.models.rope import RotaryEmbedding
+
+
+def copy_mixture(logits: Tensor, gate: Tensor, current: Tensor) -> Tensor:
+    """The pointer-generator mixture: log(g * onehot(o_t) + (1 - g) * softmax(logits)) with
+    g = sigmoid(gate), as log-probabilities (what the losses and metrics read as logits: their
+    softmax is the mixture itself). ``logits`` (..., O1), ``gate`` (...), ``current`` the one-hot
+    current object (..., O1), broadcasting against ``logits``; all zeros where the hand has no
+    label, and there g is 0, so the classifier alone predicts."""
+    has = current.sum(-1) > 0  # (...)
+    gate = torch.where(has, gate, torch.full_like(gate, -torch.inf))
+    gen = logits.log_softmax(-1) + nn.functional.logsigmoid(-gate)[..., None]  # (..., O1)
+    cp = nn.functional.logsigmoid(gate)[..., None].expand_as(gen)  # (..., O1)
+    return torch.where(current > 0, torch.logaddexp(gen, cp), gen)
 
 
 class MultiStageDecoder(nn.Module):
@@ -57,6 +72,10 @@ class MultiStageDecoder(nn.Module):
         self.stage_dropout = nn.Dropout(cfg.stage_dropout)  # on g_bar before stages 1 and 2
         if cfg.copy_skip:  # logit gains on the current pair: a_{t+1}, o_{t+1}, then P steps each
             self.copy_gain = nn.Parameter(torch.full((2, 1 + self.P), cfg.copy_init))
+        if cfg.copy_gate:  # per hand, the logit of copying o_t: o_{t+1}, o_F, each horizon step
+            self.next_gate = MLP(d_pairs + D, hid, 2)
+            self.future_gate = MLP(d_pairs + D, hid, 2)
+            self.horizon_gate = MLP(D, hid, 2)
 
     def _pair(self, a: Tensor, o: Tensor, gt_a: Tensor | None, gt_o: Tensor | None) -> Tensor:
         """Stage-1/2 logits (B, 2, A), (B, 2, O1) -> what the next stage sees (B, 2, A + O1)."""
@@ -96,10 +115,14 @@ class MultiStageDecoder(nn.Module):
         if self.cfg.copy_skip:
             next_a = next_a + self.copy_gain[0, 0] * cur[..., :A]
             next_o = next_o + self.copy_gain[1, 0] * cur[..., A:]
+        if self.cfg.copy_gate:
+            next_o = copy_mixture(next_o, self.next_gate(x1), cur[..., A:])  # (B, 2, O1)
         nxt = self._pair(next_a, next_o, batch.get("next_action"), batch.get("next_object"))
         x2 = torch.cat([nxt.flatten(1), g_bar], -1)  # (B, 2 (A + O1) + D)
         fut_a = self.future_action(x2).view(B, 2, A)  # (B, 2, A)
         fut_o = self.future_object(x2).view(B, 2, O1)  # (B, 2, O1)
+        if self.cfg.copy_gate:
+            fut_o = copy_mixture(fut_o, self.future_gate(x2), cur[..., A:])  # (B, 2, O1)
         fut = self._pair(fut_a, fut_o, batch.get("future_action"), batch.get("future_object"))
         out = {"next_action": next_a, "next_object": next_o,
                "future_action": fut_a, "future_object": fut_o}  # fmt: skip
@@ -136,6 +159,9 @@ class MultiStageDecoder(nn.Module):
             g = self.copy_gain[:, 1:, None]  # (2, P, 1): per step
             act = act + g[0] * one_hot(batch["action"], self.A)[:, :, None]  # (B, 2, 1, A)
             obj = obj + g[1] * one_hot(batch["object"], self.O1)[:, :, None]
+        if self.cfg.copy_gate:
+            gate = self.horizon_gate(out).transpose(1, 2)  # (B, P, 2) -> (B, 2, P)
+            obj = copy_mixture(obj, gate, one_hot(batch["object"], self.O1)[:, :, None])
         return {"horizon_action": act, "horizon_object": obj}
 
     def motion(self, q: Tensor, q_mask: Tensor, enc: Encoded, batch: dict[str, Tensor]) -> Tensor:

@@ -12,6 +12,7 @@ Everything that is scored (models and the trivial floors of :mod:`.floors`) goes
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -74,6 +75,26 @@ class MetricAccumulator:
             res[f"{name}_bal"] = float((hits[seen] / sup[seen]).mean())
         res["motion_rmse_m"] = (self.sq_err / self.n_motion) ** 0.5 if self.n_motion else nan
         return res
+
+
+def skill(val: dict[str, float], floors: dict[str, dict[str, float]]) -> float:
+    """The mean skill over the paper's 7 metrics against the best trivial floor of each: an
+    accuracy's skill is (acc - f) / (1 - f), the motion's (f - rmse) / f, with f the best floor
+    on the same split; 0 is "as good as the floors", 1 perfect. Metrics with no labels (NaN)
+    are left out of the mean."""
+    parts = []
+    for m in METRICS:
+        v = val[m]
+        fs = [fl[m] for fl in floors.values() if np.isfinite(fl[m])]
+        if not np.isfinite(v) or not fs:
+            continue
+        if m == "motion_rmse_m":
+            f = min(fs)
+            parts.append((f - v) / f if f > 0 else 0.0)
+        else:
+            f = max(fs)
+            parts.append((v - f) / (1.0 - f) if f < 1.0 else 0.0)
+    return float(np.mean(parts)) if parts else float("nan")
 
 
 @torch.no_grad()

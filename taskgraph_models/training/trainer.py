@@ -38,7 +38,7 @@ from taskgraph_models.device import resolve_device, to_device
 from taskgraph_models.models import build_model
 from taskgraph_models.training.floors import floor_metrics
 from taskgraph_models.training.loss import TaskLoss
-from taskgraph_models.training.metrics import MetricAccumulator, evaluate
+from taskgraph_models.training.metrics import MetricAccumulator, evaluate, skill
 from taskgraph_models.training.schedule import lr_factor
 
 #: TrainConfig fields that say where and how fast a run executes, not what it computes
@@ -69,7 +69,9 @@ class TrainConfig:
     schedule: str = "cosine"  # linear warm-up then cosine decay; "constant" for none
     warmup: float = 0.05  # fraction of all steps
     validation: str = "auto"  # auto | subject | take | none (data.validation_takes)
-    select_on: str = "loss"  # validation quantity that picks the best epoch ("loss" or a metric)
+    #: validation quantity that picks the best epoch: "loss", a metric, or "skill" (the mean
+    #: skill against the validation floors over the 7 metrics, :func:`skill`)
+    select_on: str = "loss"
     patience: int | None = 2  # epochs without validation improvement before stopping
     #: augmentation: std (metres) of a random translation of the whole scene per training
     #: sample, history and targets alike (0: off)
@@ -106,8 +108,11 @@ def _same_run(a: dict, b: dict) -> bool:
     }
 
 
-def _score(entry: dict, select_on: str) -> float:
-    """Lower is better: the validation loss, the RMSE, or minus an accuracy."""
+def _score(entry: dict, select_on: str, floors: dict | None = None) -> float:
+    """Lower is better: the validation loss, the RMSE, minus an accuracy, or minus the
+    :func:`skill` against the validation floors (``select_on="skill"``)."""
+    if select_on == "skill":
+        return -skill(entry["val"], floors or {})
     v = entry["val"][select_on]
     return v if select_on in ("loss", "motion_rmse_m") else -v
 
@@ -203,7 +208,7 @@ def train_run(
                       metrics or {}, provenance)  # fmt: skip
 
     scored = [h for h in history if "val" in h]
-    best = min(scored, key=lambda h: _score(h, cfg.select_on)) if scored else None
+    best = min(scored, key=lambda h: _score(h, cfg.select_on, val_floors)) if scored else None
     for epoch in range(start_epoch, cfg.epochs):
         if best is not None and cfg.patience and epoch - best["epoch"] > cfg.patience:
             break
@@ -261,7 +266,8 @@ def train_run(
         history.append(entry)
         epoch_bundle = bundle({"epoch": epoch, "history": history})
         if val_ds is not None and (
-            best is None or _score(entry, cfg.select_on) < _score(best, cfg.select_on)
+            best is None
+            or _score(entry, cfg.select_on, val_floors) < _score(best, cfg.select_on, val_floors)
         ):
             best = entry
             epoch_bundle.save_pretrained(best_dir)

@@ -13,7 +13,7 @@ from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
 from taskgraph_models.batch import IGNORE
 from taskgraph_models.data import GraphWindows, loso_takes, validation_takes
 from taskgraph_models.training.floors import Floor, floor_metrics, successor_table
-from taskgraph_models.training.metrics import MetricAccumulator, evaluate
+from taskgraph_models.training.metrics import METRICS, MetricAccumulator, evaluate, skill
 from taskgraph_models.training.schedule import lr_factor
 
 
@@ -140,3 +140,18 @@ def test_device_is_resolved_or_refused_clearly():
             resolve_device("cuda")
     with pytest.raises(ValueError, match="use auto, cpu or cuda"):
         resolve_device("tpu")
+
+
+def test_skill_is_zero_at_the_best_floor_one_when_perfect_and_skips_unlabelled_metrics():
+    acc = [m for m in METRICS if m != "motion_rmse_m"]
+    floors = {"repeat_hold": {m: 0.8 for m in acc} | {"motion_rmse_m": 0.1},
+              "successor_velocity": {m: 0.6 for m in acc} | {"motion_rmse_m": 0.3}}  # fmt: skip
+    assert skill(floors["repeat_hold"], floors) == pytest.approx(0.0)
+    assert skill({m: 1.0 for m in acc} | {"motion_rmse_m": 0.0}, floors) == pytest.approx(1.0)
+    half = {m: 0.9 for m in acc} | {"motion_rmse_m": 0.05}
+    assert skill(half, floors) == pytest.approx(0.5)
+    worse = {m: 0.7 for m in acc} | {"motion_rmse_m": 0.1}  # under the best floor: negative
+    assert skill(worse, floors) == pytest.approx(6 * -0.5 / 7)
+    # a metric without labels (NaN) is left out of the mean, not counted as 0
+    assert skill(half | {"a_future": math.nan}, floors) == pytest.approx(0.5)
+    assert skill(worse | {"a_future": math.nan}, floors) == pytest.approx(5 * -0.5 / 6)

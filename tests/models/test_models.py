@@ -19,6 +19,7 @@ from taskgraph_models.models import (
     parameter_table,
 )
 from taskgraph_models.models.attention import MultiHeadAttention
+from taskgraph_models.models.decoder import copy_mixture
 from taskgraph_models.models.mlp import ConcatLinear
 from taskgraph_models.models.rope import RotaryEmbedding
 from tests._batches import random_batch
@@ -255,3 +256,45 @@ def test_concat_linear_equals_linear_on_the_concatenation() -> None:
     ref = torch.cat([a.expand(2, 6, 3), c.expand(2, 6, 5)], -1) @ lin.weight.T + lin.bias
     torch.testing.assert_close(lin(a, c), ref)
 
+
+
+def test_copy_mixture_is_the_pointer_generator_distribution() -> None:
+    g = torch.Generator().manual_seed(0)
+    logits, gate = torch.randn(5, 2, 7, generator=g), torch.randn(5, 2, generator=g)
+    current = F.one_hot(torch.randint(0, 7, (5, 2), generator=g), 7).float()
+    current[4, 1] = 0  # an unlabelled hand: the classifier alone
+    p = copy_mixture(logits, gate, current).exp()
+    has = current.sum(-1, keepdim=True)  # (5, 2, 1)
+    g_ = torch.sigmoid(gate)[..., None] * has
+    torch.testing.assert_close(p, g_ * current + (1 - g_) * logits.softmax(-1))
+    torch.testing.assert_close(p.sum(-1), torch.ones(5, 2))
+    torch.testing.assert_close(p[4, 1], logits[4, 1].softmax(-1))
+
+
+def test_copy_gate_predicts_a_current_object_its_classifier_learnt_down() -> None:
+    """An object class absent from the training takes gets its classifier logits learnt down;
+    with the gate open the model still predicts it as the current object, without the gate
+    (or with the gate shut) it never does."""
+    b = random_batch(**SMALL, seed=2)
+    c = 5  # the class the classifiers have learnt never to predict
+    b["object"] = torch.where(b["action"] >= 0, c, b["object"])
+    keys = ("next_object", "future_object", "horizon_object")
+
+    def predictions(gate: bool, bias: float) -> dict[str, Tensor]:
+        model = small_model("decoder_only", copy_gate=gate, copy_skip=False).eval()
+        dec = model.decoder
+        with torch.no_grad():
+            for head in (dec.next_object, dec.future_object, dec.horizon_object):
+                head[-1].bias.view(2, V.n_object_classes)[:, c] = -30.0  # (2 O1,) per hand
+            if gate:
+                for head in (dec.next_gate, dec.future_gate, dec.horizon_gate):
+                    head[-1].bias.fill_(bias)
+            out = model(b)
+        return {k: out[k].argmax(-1) for k in keys}
+
+    labelled = b["action"] >= 0  # (B, 2)
+    for k, pred in predictions(True, 10.0).items():
+        mask = labelled if pred.dim() == 2 else labelled[:, :, None].expand_as(pred)
+        assert (pred[mask] == c).all(), k
+    for preds in (predictions(False, 0.0), predictions(True, -30.0)):
+        assert all((p != c).all() for p in preds.values())

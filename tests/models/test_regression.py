@@ -14,36 +14,39 @@ from tests._synth import synth_shards
 
 TINY = {"d_mp": 16, "decoder": {"d_ff": 16, "mlp_hidden": 16, "motion_hidden": 8}}
 
+# re-pinned at stop 11 for the copy gate (DecoderConfig.copy_gate): every object prediction
+# mixes in the current object. a_{t+1}, o_{t+1} and the horizon of this 20-step run held; a_F,
+# o_F and the motion moved (stage 2 and the motion decoder see the gated predictions).
 PINNED = {
     "mpnn": {
         "a_next": 0.938811,
         "a_next_bal": 0.903951,
-        "a_future": 0.527972,
-        "a_future_bal": 0.1875,
+        "a_future": 0.515734,
+        "a_future_bal": 0.125,
         "a_horizon": 0.876038,
         "a_horizon_bal": 0.805795,
         "o_next": 0.960664,
         "o_next_bal": 0.939643,
-        "o_future": 0.377622,
-        "o_future_bal": 0.342975,
+        "o_future": 0.234266,
+        "o_future_bal": 0.293481,
         "o_horizon": 0.920522,
         "o_horizon_bal": 0.874924,
-        "motion_rmse_m": 0.0572743,
+        "motion_rmse_m": 0.0579111,
     },
     "decoder_only": {
         "a_next": 0.938811,
         "a_next_bal": 0.903951,
-        "a_future": 0.22028,
-        "a_future_bal": 0.156364,
+        "a_future": 0.215035,
+        "a_future_bal": 0.14112,
         "a_horizon": 0.876038,
         "a_horizon_bal": 0.805795,
         "o_next": 0.960664,
         "o_next_bal": 0.939643,
-        "o_future": 0.36014,
-        "o_future_bal": 0.301653,
+        "o_future": 0.234266,
+        "o_future_bal": 0.293481,
         "o_horizon": 0.920522,
         "o_horizon_bal": 0.874924,
-        "motion_rmse_m": 0.0579141,
+        "motion_rmse_m": 0.0576978,
     },
 }
 

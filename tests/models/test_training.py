@@ -20,6 +20,7 @@ from taskgraph_models.models import MODELS, build_model
 from taskgraph_models.training.cv import cross_validate
 from taskgraph_models.training.finetune import finetune
 from taskgraph_models.training.loss import TaskLoss, inverse_frequency
+from taskgraph_models.training.metrics import skill
 from taskgraph_models.training.trainer import TrainConfig, train_run
 from tests._synth import synth_shards
 
@@ -309,3 +310,23 @@ def test_best_validation_epoch_is_final_and_early_stopping_ends_the_run(two_take
     assert val_ids and not val_ids & set(prov["shards"]["take_ids"])
     assert (tmp_path / "r" / "curves.png").stat().st_size > 0
     assert not (tmp_path / "r" / "best").exists()
+
+
+def test_select_on_skill_picks_the_epoch_most_above_the_floors(two_take_shards, tmp_path):
+    st = two_take_shards
+    tr, te, norm = _fold(st)
+    cfg = TrainConfig(epochs=4, batch_size=16, max_steps_per_epoch=3, seed=1, lr=3e-2,
+                      validation="take", patience=None, select_on="skill")  # fmt: skip
+    res = train_run(st, tr, te, "decoder_only", tmp_path / "r", cfg, norm, TINY)
+    m = orjson.loads((tmp_path / "r" / "metrics.json").read_bytes())
+    scores = [skill(h["val"], m["val_floors"]) for h in m["history"]]
+    assert len(scores) == 4 and len(set(scores)) > 1
+    assert res.best_epoch == int(np.argmax(scores)) == m["best_epoch"]
+    prov = Bundle.from_pretrained(tmp_path / "r" / "final").provenance
+    assert prov["train"]["selected_on"] == "skill" and prov["train"]["epoch"] == res.best_epoch
+
+
+def test_cli_refuses_an_unknown_select_on(tiny_shards, tmp_path):
+    r = CliRunner().invoke(app, ["train", "--shards", str(tiny_shards), "--out", str(tmp_path),
+                                 "--select-on", "bogus", "--quiet"])  # fmt: skip
+    assert r.exit_code == 2 and "bogus" in r.output and "skill" in r.output

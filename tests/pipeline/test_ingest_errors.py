@@ -244,3 +244,22 @@ def test_spawned_workers_write_the_tables_of_the_default(tmp_path):
             assert [r.status for r in res.results] == ["ingested"] * 2, res.failed
         spawned, default = (_table_digests(tmp_path / kind / how) for how in ("spawn", "default"))
         assert spawned == default, kind
+
+
+def test_summary_table_lists_failed_takes_first_and_counts_the_rest(tmp_path):
+    src = _dataset_with(tmp_path, "truncated")  # take_0 and take_2 good, take_1 bad
+    r = CliRunner().invoke(app, ["ingest", str(src), "--out", str(tmp_path / "o"), "-j", "1",
+                                 "--rows", "1", "--quiet"])  # fmt: skip
+    assert r.exit_code == 1
+    rows = [ln for ln in r.output.splitlines() if ln.startswith("│ kit/")]
+    assert len(rows) == 1 and "take_1" in rows[0] and "failed" in rows[0]  # the failed one
+    assert "... and 2 more takes" in r.output and "manifest.json" in r.output
+    r = CliRunner().invoke(app, ["ingest", str(src), "--out", str(tmp_path / "o"), "-j", "1",
+                                 "--rows", "2", "--quiet"])  # fmt: skip
+    rows = [ln for ln in r.output.splitlines() if ln.startswith("│ kit/")]
+    assert [ln.split("take_")[1][0] for ln in rows] == ["0", "1"]  # in order, failed kept
+    assert "... and 1 more takes" in r.output
+    r = CliRunner().invoke(app, ["ingest", str(src), "--out", str(tmp_path / "o"), "-j", "1",
+                                 "--rows", "0", "--quiet"])  # fmt: skip
+    assert len([ln for ln in r.output.splitlines() if ln.startswith("│ kit/")]) == 3
+    assert "more takes" not in r.output

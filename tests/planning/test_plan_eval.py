@@ -138,19 +138,19 @@ PINNED_TRIALS = {
 # re-pinned for intended changes: issue 13's models and training (copy skip, residual motion,
 # beta_MSE on metres, validation); the one Standardiser (float32 centres standardised as
 # offline, RMSEs moved in their 8th digit); the planner deciding on the next segment with the
-# rollout's error variance in the ProMP distance and goal-conditioned ProMPs. The seams must
-# not move it.
+# rollout's error variance in the ProMP distance and goal-conditioned ProMPs; the copy gate
+# (stop 11: the motion RMSEs moved, successes and queries did not). The seams must not move it.
 PINNED_MODEL_TRIALS = (
     HEAD
-    + "mpnn,cooking,0,0.0,0.0,0.03492030876770069,32,False,8.0\n"
+    + "mpnn,cooking,0,0.0,0.0,0.0359658923341801,32,False,8.0\n"
     + HEAD
-    + "mpnn,clear_up,0,0.0,0.0,0.030924120762675558,32,False,8.0\n"
+    + "mpnn,clear_up,0,0.0,0.0,0.03531804513928836,32,False,8.0\n"
 )
 PINNED_MODEL_TRIALS_RULE = (
     HEAD
-    + "mpnn,cooking,0,0.0,0.0,0.04158572765407523,19,False,8.0\n"
+    + "mpnn,cooking,0,0.0,0.0,0.04222675533035849,19,False,8.0\n"
     + HEAD
-    + "mpnn,clear_up,0,0.0,0.0,0.04269327913721067,23,False,8.0\n"
+    + "mpnn,clear_up,0,0.0,0.0,0.04495529939356328,23,False,8.0\n"
 )
 
 
