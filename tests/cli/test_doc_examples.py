@@ -74,6 +74,9 @@ NOT_RUN: dict[tuple[str, str], str] = {
     ("docs/results.md", "OMP_NUM_THREADS=1 taskgraph cv --shards runs/shards/opti --out "
                         "runs/cv_opti"):
         "the measured real-data runs of docs/results.md take hours on CPU",
+    ("docs/results.md", "OMP_NUM_THREADS=1 taskgraph cv --shards runs/synth/shards --out "
+                        "runs/cv_synth_clear2"):
+        "the two-seed synthetic clear-up comparison (12 runs) takes 48 minutes",
     ("docs/results.md", "bimacs synth runs/synth/release && bimacs ingest runs/synth/release "
                         "--out runs/synth/dataset"):
         "the measured synthetic run of docs/results.md (default sizes, 8 epochs) takes hours",
