@@ -112,6 +112,13 @@ def listed(items: list, always: list[bool], limit: int) -> tuple[list, int]:
     return [x for x, k in zip(items, keep) if k], len(items) - sum(keep)
 
 
+def _print_hidden(hidden: int, index: Path) -> None:
+    """The line under a summary table that :func:`listed` shortened (nothing when it did not)."""
+    if hidden:
+        console.print(f"... and {hidden} more takes (--rows 0 lists all); every take: {index}",
+                      soft_wrap=True)  # fmt: skip
+
+
 @_command()
 def ingest(
     sources: Annotated[list[Path], typer.Argument(help="folders, release zips, .tar.xz archives")],
@@ -170,9 +177,7 @@ def ingest(
             style=style,
         )
     Console(width=max(Console().width, 140)).print(table)
-    if hidden:
-        console.print(f"... and {hidden} more takes (--rows 0 lists all); every take: "
-                      f"{out / 'manifest.json'}", soft_wrap=True)  # fmt: skip
+    _print_hidden(hidden, out / "manifest.json")
     counts = {
         s: sum(r.status == s for r in result.results) for s in ("ingested", "skipped", "failed")
     }
@@ -300,9 +305,7 @@ def build_graphs_cmd(
             "; ".join(t["history"]),
         )
     Console(width=max(Console().width, 140)).print(table)
-    if hidden:
-        console.print(f"... and {hidden} more takes (--rows 0 lists all); every take: "
-                      f"{out / 'shards.json'}", soft_wrap=True)  # fmt: skip
+    _print_hidden(hidden, out / "shards.json")
     sizes = ", ".join(
         f"{k} {v / 1e6:.2f} MB ({rep['bytes_per_sample'][k]:.0f} B/sample)"
         for k, v in rep["bytes"].items()

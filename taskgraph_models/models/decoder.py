@@ -155,13 +155,14 @@ class MultiStageDecoder(nn.Module):
         out = self.action_decoder(q, enc.g_u, q_mask, enc.hist_mask)[:, -P:]  # (B, P, D)
         act = self.horizon_action(out).view(B, P, 2, self.A).transpose(1, 2)  # (B, 2, P, A)
         obj = self.horizon_object(out).view(B, P, 2, self.O1).transpose(1, 2)  # (B, 2, P, O1)
+        cur_o = one_hot(batch["object"], self.O1)[:, :, None]  # (B, 2, 1, O1)
         if self.cfg.copy_skip:
             g = self.copy_gain[:, 1:, None]  # (2, P, 1): per step
             act = act + g[0] * one_hot(batch["action"], self.A)[:, :, None]  # (B, 2, 1, A)
-            obj = obj + g[1] * one_hot(batch["object"], self.O1)[:, :, None]
+            obj = obj + g[1] * cur_o
         if self.cfg.copy_gate:
             gate = self.horizon_gate(out).transpose(1, 2)  # (B, P, 2) -> (B, 2, P)
-            obj = copy_mixture(obj, gate, one_hot(batch["object"], self.O1)[:, :, None])
+            obj = copy_mixture(obj, gate, cur_o)
         return {"horizon_action": act, "horizon_object": obj}
 
     def motion(self, q: Tensor, q_mask: Tensor, enc: Encoded, batch: dict[str, Tensor]) -> Tensor:
