@@ -131,7 +131,7 @@ def discover(
             hot = frame_folders.get(folder)
             if hot is not None and (f := _FRAME_FILE.match(file)) and "\n" not in file:
                 # the common case, a frame file in a frame folder seen before: as below
-                if name in twice:
+                if twice and name in twice:
                     hot[0].problems.append(f"{name}: the member name occurs twice in its source")
                 hot[1][int(f["frame"])] = (si, name)
                 continue

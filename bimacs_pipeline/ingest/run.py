@@ -1,10 +1,11 @@
 """``bimacs ingest``: sources -> canonical per-take tables and a dataset manifest.
 
 Takes are independent: each is ingested in a worker process, written atomically, and reported.
-A worker gets its sources once, as arguments (so a zip's directory is read once per worker),
-then takes from a queue, each with the bytes of its members that the parent holds in memory
-(those of tar sources, read once by the parent). Nothing is inherited, so any start method works
-(``mp_context``, e.g. ``multiprocessing.get_context("spawn")``). A bad take is recorded and
+A worker gets its sources and the takes to do once, as arguments (so a zip's directory is read
+once, by the parent), then take numbers from a queue, each with the bytes of its members that
+the parent holds in memory (those of tar sources, read once by the parent). Nothing is
+inherited, so any start method works (``mp_context``, e.g.
+``multiprocessing.get_context("spawn")``). A bad take is recorded and
 skipped; ``strict`` stops at the first. A rerun compares each take's input fingerprint (zip
 CRCs, file sizes and mtimes, or the header of a tar member) and options with its ``take.json``
 and skips the take when both are unchanged and its tables still have the sha256 recorded in
@@ -27,10 +28,11 @@ import traceback
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import closing, suppress
 from dataclasses import dataclass, field
-from itertools import islice
+from itertools import groupby, islice
 from multiprocessing.context import BaseContext
 from multiprocessing.process import BaseProcess
 from multiprocessing.queues import Queue
+from operator import itemgetter
 from pathlib import Path
 from queue import Empty
 
@@ -79,7 +81,8 @@ def _run_take(
     options: TakeOptions,
     fingerprint: str | None,
 ) -> TakeResult:
-    """Ingest one take; ``fingerprint`` None: taken here (see :func:`ingest`)."""
+    """Ingest one take; ``fingerprint`` None: taken here, once its members are read (see
+    :func:`ingest`)."""
 
     def read(m: Member) -> bytes:
         return held[m] if m in held else sources[m[0]].read(m[1])
@@ -88,10 +91,15 @@ def _run_take(
         return sources[m[0]].describe(m[1])
 
     try:
-        if fingerprint is None:
-            fingerprint = _fingerprint(tf, sources, options)
         rec = ingest_take(
-            tf, read, describe, [str(s.path) for s in sources], out, options, fingerprint
+            tf,
+            read,
+            describe,
+            [str(s.path) for s in sources],
+            out,
+            options,
+            # taken after the take's members were read (a folder's hints come from those reads)
+            fingerprint if fingerprint is not None else lambda: _fingerprint(tf, sources, options),
         )
     except IngestError as e:
         return TakeResult(tf.take_id, "failed", error=str(e))
@@ -122,14 +130,25 @@ def _tasks_until_orphaned(tasks: Queue, parent: int) -> Iterator[tuple]:
 
 
 def _worker(
-    sources: list[Source], out: Path, options: TakeOptions, tasks: Queue, done: Queue, parent: int
+    sources: list[Source],
+    takes: list[TakeFiles],
+    out: Path,
+    options: TakeOptions,
+    tasks: Queue,
+    done: Queue,
+    parent: int,
 ) -> None:
-    """One worker process: ingest (take, fingerprint or None, held bytes) tasks until a None."""
-    for tf, fp, held in _tasks_until_orphaned(tasks, parent):
-        done.put(_run_take(tf, sources, held, out, options, fp))
+    """One worker process: ingest (take's index in ``takes``, fingerprint or None, held bytes)
+    tasks until a None. ``takes`` comes with the worker's arguments, once (a forked worker
+    shares the parent's pages): a task is a few bytes, not a pickled take of a thousand
+    members, whose pickling in the parent took CPU time from the workers on two cores."""
+    for i, fp, held in _tasks_until_orphaned(tasks, parent):
+        done.put(_run_take(takes[i], sources, held, out, options, fp))
 
 
 def _held(tf: TakeFiles, sources: list[Source]) -> dict[Member, bytes]:
+    if all(type(s).held is Source.held for s in sources):  # no source holds bytes (no tar)
+        return {}
     return {m: b for m in tf.members() if (b := sources[m[0]].held(m[1])) is not None}
 
 
@@ -163,9 +182,10 @@ def _take_results(
     # the longest takes first (by frame files): the last take to finish is a short one, so
     # the workers end together (longest-processing-time-first scheduling)
     todo = sorted(todo, key=lambda item: -len(item[0].objects))
+    takes = [tf for tf, _ in todo]
     tasks, done = ctx.Queue(), ctx.Queue()
     own = [s.for_worker() for s in sources]
-    args = (own, out, options, tasks, done, os.getpid())
+    args = (own, takes, out, options, tasks, done, os.getpid())
     workers = [ctx.Process(target=_worker, args=args, daemon=True) for _ in range(jobs)]
     # what a forked worker inherits (directories, layout: hundreds of thousands of objects) is
     # frozen first, so that its garbage collector never walks, and so never copies, those pages
@@ -175,19 +195,19 @@ def _take_results(
             w.start()
     finally:
         gc.unfreeze()
-    waiting = iter(todo)
+    waiting = iter(enumerate(todo))
     try:
         handed = 0
-        for tf, fp in islice(waiting, 2 * jobs):
-            tasks.put((tf, fp, _held(tf, sources)))
+        for i, (tf, fp) in islice(waiting, 2 * jobs):
+            tasks.put((i, fp, _held(tf, sources)))
             handed += 1
         while handed:
             r = _next_result(done, workers)
             handed -= 1
             yield r  # the caller sees it before deciding whether to stop
             if not stop():
-                for tf, fp in islice(waiting, 1):
-                    tasks.put((tf, fp, _held(tf, sources)))
+                for i, (tf, fp) in islice(waiting, 1):
+                    tasks.put((i, fp, _held(tf, sources)))
                     handed += 1
     finally:
         for _ in workers:
@@ -199,8 +219,12 @@ def _take_results(
 
 def _fingerprint(tf: TakeFiles, sources: list[Source], options: TakeOptions) -> str:
     h = hashlib.sha256(f"{options.key()};{tf.profile.name}".encode())
+    members = tf.members()
+    hints: list[str] = []
+    for si, run in groupby(members, itemgetter(0)):  # a source's members: one call
+        hints += sources[si].digest_hints([n for _, n in run])
     # one update of the joined lines: the same bytes, so the same digest, as one per member
-    h.update("".join(f"{n}\0{sources[si].digest_hint(n)}\n" for si, n in tf.members()).encode())
+    h.update("".join(f"{n}\0{hint}\n" for (_, n), hint in zip(members, hints)).encode())
     return h.hexdigest()
 
 
@@ -311,7 +335,8 @@ def ingest(
     out = Path(out)
     if name is not None:
         check_dataset_name(name)
-    with gc_paused():  # hundreds of thousands of names, tuples and dicts, none cyclic
+    # hundreds of thousands of names, tuples and dicts, none cyclic: never walked by the GC
+    with gc_paused(freeze=True):
         sources, profiles = resolve_sources(paths, source)
         names = [s.names() for s in sources]  # reads tar sources once, in the parent
         datasets = [name or p.name for p in profiles]
@@ -377,4 +402,5 @@ def ingest(
     write_manifest(
         out, {r.take_id: r.error for r in ordered if r.status == "failed"}, cam_norm=cam_norm
     )
+    gc.unfreeze()  # what the layout froze is the GC's again (on an error it stays frozen: harmless)
     return IngestResult(out, ordered, layout.ignored, warnings)

@@ -32,7 +32,7 @@ import tarfile
 import zipfile
 import zlib
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
@@ -47,14 +47,18 @@ TAR_SUFFIXES = (".tar", ".tar.xz", ".txz", ".tar.gz", ".tgz", ".tar.bz2", ".tbz2
 
 
 @contextmanager
-def gc_paused() -> Iterator[None]:
+def gc_paused(freeze: bool = False) -> Iterator[None]:
     """The cyclic GC off while many small, acyclic objects are made (each pass would walk
-    them all)."""
+    them all). ``freeze``: on the way out, what exists is moved to the permanent generation
+    (:func:`gc.freeze`), so the first collection after the pause does not walk what was made
+    in it either (0.11 s after the KIT release's layout; ``gc.unfreeze`` undoes it)."""
     was = gc.isenabled()
     gc.disable()
     try:
         yield
     finally:
+        if freeze:
+            gc.freeze()
         if was:
             gc.enable()
 
@@ -102,13 +106,17 @@ class Source(ABC):
         it: the zip CRC and size, the tar header (size, mtime, checksum), a file's size and
         mtime."""
 
+    def digest_hints(self, names: list[str]) -> list[str]:
+        """:meth:`digest_hint` of each name (one call for a take's members)."""
+        return [self.digest_hint(n) for n in names]
+
     def describe(self, name: str) -> str:
         """``archive.zip:member`` or the file path, for error messages."""
         return f"{self.path}:{name}"
 
     def top_folders(self) -> list[str]:
         """The first path components (and the source's own name) for profile detection."""
-        tops = {n.split("/", 1)[0] for n in self.names()}
+        tops = {n.partition("/")[0] for n in self.names()}
         tops.add(self.path.name)
         return sorted(tops)
 
@@ -127,13 +135,15 @@ class Source(ABC):
     def _read(self, name: str) -> bytes: ...
 
 
-def _read_file(path: str | Path, too_big: Callable[[int], None]) -> bytes:
+def _read_file(path: str | Path, too_big: Callable[[int], None]) -> tuple[bytes, str]:
     """A file's bytes in one read of its size (plus one byte: a file that grew meanwhile is
-    read on, at most one byte past the limit). Not ``read(limit + 1)``, which allocates the
-    64 MiB limit for every few-kB frame file."""
+    read on, at most one byte past the limit), and its :func:`_stat_hint` as of the read (from
+    the open file's ``fstat``). Not ``read(limit + 1)``, which allocates the 64 MiB limit for
+    every few-kB frame file."""
     fd = os.open(path, os.O_RDONLY)
     try:
-        size = os.fstat(fd).st_size
+        st = os.fstat(fd)
+        size, hint = st.st_size, f"stat:{st.st_size}:{st.st_mtime_ns}"
         if size > rules.MAX_MEMBER_BYTES:
             too_big(size)
         data = os.read(fd, size + 1)
@@ -142,7 +152,7 @@ def _read_file(path: str | Path, too_big: Callable[[int], None]) -> bytes:
             if not more:
                 break
             data += more
-        return data
+        return data, hint
     finally:
         os.close(fd)
 
@@ -152,7 +162,30 @@ def _stat_hint(path: str | Path) -> str:
     return f"stat:{st.st_size}:{st.st_mtime_ns}"
 
 
-class FolderSource(Source):
+class _StatHints:
+    """The size and mtime of each file as it was read, kept until the take's fingerprint asks
+    for them (:meth:`Source.digest_hint` pops them): a worker fingerprints a take after reading
+    it, so a member costs one ``fstat`` rather than a ``stat`` more (a tenth of a ZED take's
+    time), and the fingerprint describes the bytes that were read. A member not read (yet) is
+    ``stat``-ed."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path)  # type: ignore[call-arg]
+        self._read_hints: dict[str, str] = {}
+
+    def __getstate__(self) -> dict:
+        return {**super().__getstate__(), "_read_hints": {}}  # type: ignore[misc]
+
+    def _hint(self, name: str, path: str | Path) -> str:
+        hint = self._read_hints.pop(name, None)
+        return hint if hint is not None else _stat_hint(path)
+
+    def _keep(self, name: str, read: tuple[bytes, str]) -> bytes:
+        self._read_hints[name] = read[1]
+        return read[0]
+
+
+class FolderSource(_StatHints, Source):
     """An unpacked folder."""
 
     def _list(self) -> list[str]:
@@ -165,26 +198,27 @@ class FolderSource(Source):
         return out
 
     def _read(self, name: str) -> bytes:
-        return _read_file(f"{self.path}/{name}", lambda size: self._too_big(name, size))
+        path = f"{self.path}/{name}"
+        return self._keep(name, _read_file(path, lambda size: self._too_big(name, size)))
 
     def digest_hint(self, name: str) -> str:
-        return _stat_hint(f"{self.path}/{name}")
+        return self._hint(name, f"{self.path}/{name}")
 
     def describe(self, name: str) -> str:
         return str(self.path / name)
 
 
-class FileSource(Source):
+class FileSource(_StatHints, Source):
     """A single JSON file; its one member is its own name."""
 
     def _list(self) -> list[str]:
         return [self.path.name]
 
     def _read(self, name: str) -> bytes:
-        return _read_file(self.path, lambda size: self._too_big(name, size))
+        return self._keep(name, _read_file(self.path, lambda size: self._too_big(name, size)))
 
     def digest_hint(self, name: str) -> str:
-        return _stat_hint(self.path)
+        return self._hint(name, self.path)
 
     def describe(self, name: str) -> str:
         return str(self.path)
@@ -242,7 +276,7 @@ def _zip64(extra: bytes, csize: int, size: int, offset: int) -> tuple[int, int, 
     raise zipfile.BadZipFile("corrupt Zip64 extra field")
 
 
-def read_zip_directory(path: Path) -> tuple[list[str], dict[str, _ZipEntry]]:
+def read_zip_directory(path: Path) -> tuple[list[str], Mapping[str, _ZipEntry]]:
     """The central directory of a zip in one read: every name in archive order (duplicates
     kept) and, per name, its last record (the one ``zipfile.ZipFile.getinfo`` returns).
 
@@ -294,6 +328,38 @@ def _directory_records(cd: bytes, concat: int) -> tuple[list[str], dict[str, _Zi
     return names, entries  # type: ignore[return-value]
 
 
+class _Entries(Mapping[str, _ZipEntry]):
+    """A zip directory's records by name, kept as columns (one list per field) and made into
+    a record when a member is read: the KIT release's directories hold hundreds of thousands of
+    members, and a tuple each was a third of the parent's directory reading. Only for
+    directories whose names are all plain ASCII (:func:`_directory_vectorised`), so a name's
+    stored bytes are its ASCII encoding."""
+
+    def __init__(self, index: dict[str, int], columns: list[list[int]]) -> None:
+        self._index = index  # name -> the position of its last record
+        self._columns = columns  # offset, csize, size, crc, method, flags
+
+    def __getitem__(self, name: str) -> _ZipEntry:
+        i = self._index[name]
+        offset, csize, size, crc, method, flags = self._columns
+        raw = name.encode("ascii")
+        return (offset[i], csize[i], size[i], crc[i], method[i], flags[i], raw)  # type: ignore[return-value]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._index)
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._index
+
+    def hints(self, names: list[str]) -> list[str]:
+        """:meth:`ZipSource.digest_hint` of each name, without a record per name."""
+        size, crc = self._columns[2], self._columns[3]
+        return [f"crc32:{crc[i]:08x}:{size[i]}" for i in map(self._index.__getitem__, names)]
+
+
 #: the fields of a central-directory record (``_CENTRAL``) as a numpy record
 _CENTRAL_DTYPE = np.dtype(
     {
@@ -306,7 +372,9 @@ _CENTRAL_DTYPE = np.dtype(
 _CENTRAL_SIG = int.from_bytes(zipfile.stringCentralDir, "little")
 
 
-def _directory_vectorised(cd: bytes, concat: int) -> tuple[list[str], dict[str, _ZipEntry]] | None:
+def _directory_vectorised(
+    cd: bytes, concat: int
+) -> tuple[list[str], Mapping[str, _ZipEntry]] | None:
     """:func:`_directory_records`'s answer with numpy instead of a loop per record, or None
     where it cannot be sure of giving the same: every signature in ``cd`` must be a record's,
     the records must follow each other to the end, and every name must be plain ASCII without
@@ -332,27 +400,25 @@ def _directory_vectorised(cd: bytes, concat: int) -> tuple[list[str], dict[str, 
     # (every start is a signature by construction: rec["sig"] needs no check)
     if np.any((rec["csize"] == _ZIP64) | (rec["size"] == _ZIP64) | (rec["offset"] == _ZIP64)):
         return None
+    # every name with the byte after it, that byte made a NUL: the names joined by NULs, cut
+    # out in one selection (records are at least 46 bytes apart, so the spans never overlap)
     name_at = starts + 46
-    raw = [cd[a:b] for a, b in zip(name_at.tolist(), (name_at + n).tolist())]
-    plain = b"".join(raw)
-    if not plain.isascii() or b"\0" in plain:
-        return None
-    names = b"\0".join(raw).decode("ascii").split("\0")
-    entries = dict(
-        zip(
-            names,
-            zip(
-                (rec["offset"].astype(np.int64) + concat).tolist(),
-                rec["csize"].tolist(),
-                rec["size"].tolist(),
-                rec["crc"].tolist(),
-                rec["method"].tolist(),
-                rec["flags"].tolist(),
-                raw,
-            ),
-        )
-    )
-    return names, entries  # type: ignore[return-value]
+    padded = np.concatenate([buf, np.zeros(1, np.uint8)])
+    padded[name_at + n] = 0
+    spans = np.empty(2 * len(n) + 1, np.int64)  # (gap, name + NUL) per record, then the rest
+    spans[0:-1:2] = np.diff(name_at, prepend=0) - np.concatenate([[0], n[:-1] + 1])
+    spans[1::2] = n + 1
+    spans[-1] = len(padded) - (name_at[-1] + n[-1] + 1)
+    inside = np.repeat(np.resize(np.array([False, True]), len(spans)), spans)
+    joined = padded[inside].tobytes()
+    if not joined.isascii() or joined.count(b"\0") != len(starts):
+        return None  # a name that is not plain ASCII, or holds a NUL: the loop decides
+    names = joined[:-1].decode("ascii").split("\0")
+    columns = [
+        (rec["offset"].astype(np.int64) + concat).tolist(),
+        *(rec[f].tolist() for f in ("csize", "size", "crc", "method", "flags")),
+    ]
+    return names, _Entries(dict(zip(names, range(len(names)))), columns)
 
 
 class ZipSource(Source):
@@ -364,7 +430,7 @@ class ZipSource(Source):
 
     def __init__(self, path: Path) -> None:
         super().__init__(path)
-        self._dir: tuple[list[str], dict[str, _ZipEntry]] | None = None
+        self._dir: tuple[list[str], Mapping[str, _ZipEntry]] | None = None
         self._map: mmap.mmap | None = None
         self._zip: zipfile.ZipFile | None = None
 
@@ -372,7 +438,7 @@ class ZipSource(Source):
         # never share a handle or a mapping; the directory travels (read once, by the parent)
         return {**super().__getstate__(), "_map": None, "_zip": None}
 
-    def _directory(self) -> tuple[list[str], dict[str, _ZipEntry]]:
+    def _directory(self) -> tuple[list[str], Mapping[str, _ZipEntry]]:
         if self._dir is None:
             try:
                 self._dir = read_zip_directory(self.path)
@@ -437,6 +503,12 @@ class ZipSource(Source):
     def digest_hint(self, name: str) -> str:
         _, _, size, crc, *_ = self._directory()[1][name]
         return f"crc32:{crc:08x}:{size}"
+
+    def digest_hints(self, names: list[str]) -> list[str]:
+        entries = self._directory()[1]
+        if isinstance(entries, _Entries):
+            return entries.hints(names)
+        return super().digest_hints(names)
 
 
 class TarSource(Source):

@@ -174,9 +174,10 @@ def _ingest_take(
     source_paths: list[str],
     out: Path,
     options: TakeOptions,
-    fingerprint: str,
+    fingerprint: str | Callable[[], str],
 ) -> dict:
-    """Ingest one take; returns its take.json record. Raises :class:`IngestError` on bad input."""
+    """Ingest one take; returns its take.json record. Raises :class:`IngestError` on bad input.
+    ``fingerprint``: the take's input fingerprint, or how to take it once every member is read."""
     profile = tf.profile
     take_where = f"take {tf.take_id}"
     if tf.problems:  # names, conflicts, duplicates found by the layout: nothing is read
@@ -309,7 +310,7 @@ def _ingest_take(
         "conversion": profile.conversion(),
         "past_box": profile.past_box,
         "inputs": [source_paths[si] for si in sorted({si for si, _ in tf.members()})],
-        "input_fingerprint": fingerprint,
+        "input_fingerprint": fingerprint if isinstance(fingerprint, str) else fingerprint(),
         "options": options.key(),
         "files": files,
         "labels": labels_info,

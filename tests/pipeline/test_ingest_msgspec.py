@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import gc
+import hashlib
 import json
 import math
 import zipfile
@@ -337,3 +339,55 @@ def test_the_zip_reader_reads_the_same_with_and_without_libdeflate(
     monkeypatch.setattr(sources, "_libdeflate", None)
     without = {n: ZipSource(path).read(n) for n in members}
     assert with_lib == without == members
+
+
+def _zip_folder(folder: Path, path: Path) -> Path:
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for f in sorted(folder.rglob("*")):
+            if f.is_file():
+                z.write(f, f.relative_to(folder).as_posix())
+    return path
+
+
+@pytest.mark.parametrize("kind", ["zip", "folder"])
+def test_a_take_s_fingerprint_is_the_digest_of_its_members_hints(tmp_path: Path, kind: str) -> None:
+    """The digest a take.json records is, byte for byte, the one of before the hints were taken
+    source by source (so takes ingested before are still skipped): sha256 of the options and
+    profile, then one ``name NUL hint`` line per member in :meth:`TakeFiles.members` order."""
+    src = tmp_path / "src"
+    for take in ("take_0", "take_1"):
+        write_take(src, take=take)
+    path = _zip_folder(src, tmp_path / "a.zip") if kind == "zip" else src
+    srcs, profiles = resolve_sources([path])
+    layout = discover([s.names() for s in srcs], profiles, [p.name for p in profiles])
+    options = TakeOptions()
+    for tf in layout.takes.values():
+        h = hashlib.sha256(f"{options.key()};{tf.profile.name}".encode())
+        for si, n in tf.members():
+            h.update(f"{n}\0{srcs[si].digest_hint(n)}\n".encode())
+        assert _fingerprint(tf, srcs, options) == h.hexdigest()
+
+
+@pytest.mark.filterwarnings("ignore:Duplicate name:UserWarning")
+def test_a_zip_s_hints_in_one_call_equal_the_hints_one_by_one(tmp_path: Path) -> None:
+    """Both directory readers: the columns of an ASCII directory, the records of another."""
+    for names in (["r/a.json", "r/b.json", "r/a.json"], ["r/ünï.json", "r/b.json"]):
+        z = tmp_path / f"{len(names)}.zip"
+        with zipfile.ZipFile(z, "w") as out:
+            for i, n in enumerate(names):
+                out.writestr(n, json.dumps([i]))
+        src = ZipSource(z)
+        wanted = list(dict.fromkeys(src.names()))
+        assert src.digest_hints(wanted) == [src.digest_hint(n) for n in wanted]
+        with zipfile.ZipFile(z) as ref:  # the last record of a twice-written name, as zipfile
+            assert [src.digest_hint(n) for n in wanted] == [
+                f"crc32:{ref.getinfo(n).CRC:08x}:{ref.getinfo(n).file_size}" for n in wanted
+            ]
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_ingest_leaves_the_garbage_collector_as_it_found_it(tmp_path: Path, jobs: int) -> None:
+    write_take(tmp_path / "src")
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    ingest([tmp_path / "src"], tmp_path / "out", jobs=jobs)
+    assert gc.isenabled() and gc.get_freeze_count() == 0
