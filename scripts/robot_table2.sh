@@ -6,7 +6,7 @@
 set -euo pipefail
 OUT=${OUT:-runs/table2}
 EPOCHS=${EPOCHS:-2}
-STEPS=${STEPS:-60}        # steps per epoch cap (empty: full epochs)
+STEPS=${STEPS-60}         # steps per epoch cap (set and empty, STEPS=: full epochs)
 TRIALS=${TRIALS:-10}
 MODELS=${MODELS-"mpnn dreher lagamtzis transformer decoder_only"}  # MODELS="": data and experts only
 BIN=${BIN:-.venv/bin}
