@@ -84,6 +84,8 @@ NOT_RUN: dict[tuple[str, str], str] = {
                         "clear_up cooking; do"):
         "needs the Table II bundles of scripts/robot_table2.sh (hours on CPU); README's "
         "second example runs plan-eval on demo_out",
+    ("docs/results.md", "for m in lagamtzis transformer decoder_only; do"):
+        "the measured real-data runs of docs/results.md take hours on CPU",
     ("docs/sweeps.md", "make demo  # demo_out/shards: 3 subjects, cooking + clear_up"):
         "12 training jobs and a Ray start take minutes here; tests/sweep/test_local.py runs "
         "sweep, --resume and its table on tiny shards",
