@@ -110,6 +110,9 @@ def _run_take(
             "failed",
             error=f"take {tf.take_id}: unexpected {type(e).__name__}: {e}\n{tb}",
         )
+    finally:
+        for src in sources:
+            src.forget_reads()
     return TakeResult(
         tf.take_id, "ingested", rec["n_frames"], len(rec["instances"]), rec["fps"], rec["quirks"]
     )

@@ -110,6 +110,11 @@ class Source(ABC):
         """:meth:`digest_hint` of each name (one call for a take's members)."""
         return [self.digest_hint(n) for n in names]
 
+    def forget_reads(self) -> None:
+        """Drop what reads kept for a fingerprint that was not asked for (a take whose
+        fingerprint came with it, or that failed): :class:`_StatHints`."""
+        return  # nothing kept by default
+
     def describe(self, name: str) -> str:
         """``archive.zip:member`` or the file path, for error messages."""
         return f"{self.path}:{name}"
@@ -183,6 +188,9 @@ class _StatHints:
     def _keep(self, name: str, read: tuple[bytes, str]) -> bytes:
         self._read_hints[name] = read[1]
         return read[0]
+
+    def forget_reads(self) -> None:
+        self._read_hints.clear()
 
 
 class FolderSource(_StatHints, Source):

@@ -391,3 +391,21 @@ def test_ingest_leaves_the_garbage_collector_as_it_found_it(tmp_path: Path, jobs
     assert gc.isenabled() and gc.get_freeze_count() == 0
     ingest([tmp_path / "src"], tmp_path / "out", jobs=jobs)
     assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
+@pytest.mark.parametrize("given", [True, False])
+def test_a_folder_keeps_no_read_hints_after_a_take(tmp_path: Path, given: bool) -> None:
+    """The hints a folder keeps from its reads are asked for by the take's fingerprint, or
+    dropped when the fingerprint came with the take: none stay behind to grow with a run."""
+    from bimacs_pipeline.ingest.run import _run_take
+
+    write_take(tmp_path / "src")
+    srcs, profiles = resolve_sources([tmp_path / "src"])
+    layout = discover([s.names() for s in srcs], profiles, [p.name for p in profiles])
+    (tf,) = layout.takes.values()
+    fp = _fingerprint(tf, srcs, TakeOptions()) if given else None
+    result = _run_take(tf, srcs, {}, tmp_path / "out", TakeOptions(), fp)
+    assert result.status == "ingested"
+    assert srcs[0]._read_hints == {}
+    rec = json.loads((tmp_path / "out" / "takes" / tf.take_id / "take.json").read_text())
+    assert rec["input_fingerprint"] == _fingerprint(tf, srcs, TakeOptions())
