@@ -150,7 +150,7 @@ def _worker(
 
 
 def _held(tf: TakeFiles, sources: list[Source]) -> dict[Member, bytes]:
-    if all(type(s).held is Source.held for s in sources):  # no source holds bytes (no tar)
+    if not any(s.holds_bytes for s in sources):
         return {}
     return {m: b for m in tf.members() if (b := sources[m[0]].held(m[1])) is not None}
 

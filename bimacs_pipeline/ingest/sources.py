@@ -70,6 +70,8 @@ class Source(ABC):
     #: parent (a worker fingerprints its own takes then); not for tar archives, whose hints a
     #: copy would have to decompress the archive again for
     hints_in_worker: bool = True
+    #: whether :meth:`held` can give bytes (a tar archive, decompressed by the parent)
+    holds_bytes: bool = False
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -264,10 +266,8 @@ def _inflate(data: memoryview, size: int) -> bytes:
     return zlib.decompressobj(-15).decompress(data, size)
 
 
-_INLINE_METHODS = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED)
 _CENTRAL = struct.Struct("<4s4xHH4xLLLHHH8xL")  # 46 bytes; see read_zip_directory
 _LOCAL = struct.Struct("<4s22xHH")  # 30 bytes: signature ... name length, extra length
-_LOCAL_UNPACK = _LOCAL.unpack_from
 _ZIP64 = 0xFFFFFFFF
 
 
@@ -474,46 +474,6 @@ class ZipSource(Source):
         return [n for n in self._directory()[0] if n.endswith(_WANTED_SUFFIXES)]
 
     def _read(self, name: str) -> bytes:
-        """The member's bytes: the common case (deflated or stored, unencrypted, within the
-        limits) inline, every other through :meth:`_read_checked`, which says what is wrong.
-        A member costs about 1 us here beside the 8 us of inflating it and its CRC (370,000
-        members in the KIT release: the few us a member of method calls and lookups were a
-        twentieth of a worker's time)."""
-        d = self._dir
-        offset, csize, size, crc, method, flags, raw_name = (
-            d if d is not None else self._directory()
-        )[1][name]
-        if (
-            flags & 0x1
-            or method not in _INLINE_METHODS
-            or size > rules.MAX_MEMBER_BYTES
-            or (size > rules.EXPANSION_MIN_BYTES and size > rules.MAX_EXPANSION * max(csize, 1))
-        ):
-            return self._read_checked(name)
-        m = self._map
-        if m is None:
-            m = self._mapping()
-        sig, n, k = _LOCAL_UNPACK(m, offset)
-        start = offset + 30 + n + k
-        if (
-            sig != zipfile.stringFileHeader
-            or m[offset + 30 : offset + 30 + n] != raw_name
-            or start + csize > len(m)
-        ):
-            return self._read_checked(name)
-        view = memoryview(m)[start : start + csize]
-        try:
-            data = _inflate(view, size) if method == zipfile.ZIP_DEFLATED else bytes(view[:size])
-        except zlib.error as err:
-            raise zipfile.BadZipFile(f"corrupt deflate data ({err})") from None
-        finally:
-            view.release()
-        if zlib.crc32(data) != crc:
-            raise zipfile.BadZipFile(f"Bad CRC-32 for file {name!r}")
-        return data
-
-    def _read_checked(self, name: str) -> bytes:
-        """:meth:`_read` with each check on its own, raising what it finds."""
         offset, csize, size, crc, method, flags, raw_name = self._directory()[1][name]
         if size > rules.MAX_MEMBER_BYTES:
             self._too_big(name, size)
@@ -565,6 +525,7 @@ class TarSource(Source):
     """A tar archive, read in one sequential pass; members (and header hints) held in memory."""
 
     hints_in_worker = False
+    holds_bytes = True
 
     def __init__(self, path: Path) -> None:
         super().__init__(path)
