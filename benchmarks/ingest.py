@@ -196,9 +196,9 @@ def main() -> None:
     finally:
         shutil.rmtree(unpacked)
     Console().print(table)
-    from bimacs_pipeline.ingest import sources
+    from bimacs_pipeline.ingest import zipformat
 
-    inflater = "libdeflate" if sources._libdeflate is not None else "zlib"
+    inflater = "libdeflate" if zipformat._libdeflate is not None else "zlib"
     print(f"ingest's zip reader inflates with {inflater}")
     print(
         f"load average before the run {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}; "

@@ -26,7 +26,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from bimacs_pipeline.errors import IngestError
-from bimacs_pipeline.ingest import parse, sources
+from bimacs_pipeline.ingest import parse, zipformat
 from bimacs_pipeline.ingest.layout import discover
 from bimacs_pipeline.ingest.run import _fingerprint, ingest, resolve_sources
 from bimacs_pipeline.ingest.sources import ZipSource
@@ -254,12 +254,12 @@ def test_the_vectorised_directory_equals_the_loop(
     # (zipfile cuts a name at a NUL when writing: one put in by hand, the same length)
     path.write_bytes(path.read_bytes().replace(b"~NUL~", b"\0~~~~"))
     cd = _directory(path)
-    fast = sources._directory_vectorised(cd, 0)
+    fast = zipformat._directory_vectorised(cd, 0)
     assert (fast is not None) == vectorised
-    loop = sources._directory_records(cd, 0)
+    loop = zipformat._directory_records(cd, 0)
     if fast is not None:
         assert fast[0] == loop[0] and fast[1] == loop[1] and list(fast[1]) == list(loop[1])
-    names_read, entries = sources.read_zip_directory(path)
+    names_read, entries = zipformat.read_zip_directory(path)
     assert names_read == loop[0] and entries == loop[1]
     with zipfile.ZipFile(path) as ref:
         assert names_read == ref.namelist()
@@ -271,11 +271,11 @@ def test_a_cut_or_padded_directory_goes_to_the_loop(tmp_path: Path) -> None:
         for i in range(5):
             z.writestr(f"r/{i}.json", b"[1]")
     cd = _directory(path)
-    assert sources._directory_vectorised(cd, 0) is not None
+    assert zipformat._directory_vectorised(cd, 0) is not None
     for odd in (cd[:-10], cd + b"\0" * 20, cd + b"\0" * 60, cd[:50], cd[:10]):
-        assert sources._directory_vectorised(odd, 0) is None  # the loop decides
+        assert zipformat._directory_vectorised(odd, 0) is None  # the loop decides
     with pytest.raises(zipfile.BadZipFile, match="Truncated"):
-        sources._directory_records(cd + b"\0" * 20, 0)
+        zipformat._directory_records(cd + b"\0" * 20, 0)
 
 
 # --- fingerprints taken by the workers ------------------------------------------------------
@@ -305,7 +305,7 @@ def _zlib_inflate(data: bytes, size: int) -> bytes:
     return zlib.decompressobj(-15).decompress(data, size)
 
 
-@pytest.mark.skipif(sources._libdeflate is None, reason="libdeflate (deflate) not installed")
+@pytest.mark.skipif(zipformat._libdeflate is None, reason="libdeflate (deflate) not installed")
 @pytest.mark.parametrize("n", [0, 1, 100, 10_000])
 def test_libdeflate_inflates_as_zlib_does(n: int) -> None:
     payload = json.dumps([{"x0": i * 0.5, "name": f"bowl_{i}"} for i in range(n)]).encode()
@@ -313,8 +313,8 @@ def test_libdeflate_inflates_as_zlib_does(n: int) -> None:
     stream = c.compress(payload) + c.flush()
     for size in {len(payload), max(len(payload) - 1, 0), len(payload) // 2, len(payload) + 7}:
         # (a directory that says less than the stream holds: the first `size` bytes, as zlib)
-        assert sources._inflate(memoryview(stream), size) == _zlib_inflate(stream, size)
-    assert type(sources._inflate(memoryview(stream), len(payload))) is bytes
+        assert zipformat._inflate(memoryview(stream), size) == _zlib_inflate(stream, size)
+    assert type(zipformat._inflate(memoryview(stream), len(payload))) is bytes
     corrupt = bytes([stream[0] ^ 0xFF]) + stream[1:] if stream else b"\xff"
     try:
         want: bytes | type[zlib.error] = _zlib_inflate(corrupt, len(payload))
@@ -322,9 +322,9 @@ def test_libdeflate_inflates_as_zlib_does(n: int) -> None:
         want = zlib.error
     if want is zlib.error:
         with pytest.raises(zlib.error):
-            sources._inflate(memoryview(corrupt), len(payload))
+            zipformat._inflate(memoryview(corrupt), len(payload))
     else:
-        assert sources._inflate(memoryview(corrupt), len(payload)) == want
+        assert zipformat._inflate(memoryview(corrupt), len(payload)) == want
 
 
 def test_the_zip_reader_reads_the_same_with_and_without_libdeflate(
@@ -336,7 +336,7 @@ def test_the_zip_reader_reads_the_same_with_and_without_libdeflate(
         for name, data in members.items():
             z.writestr(name, data)
     with_lib = {n: ZipSource(path).read(n) for n in members}
-    monkeypatch.setattr(sources, "_libdeflate", None)
+    monkeypatch.setattr(zipformat, "_libdeflate", None)
     without = {n: ZipSource(path).read(n) for n in members}
     assert with_lib == without == members
 
