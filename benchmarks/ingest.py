@@ -31,12 +31,20 @@ repeat r + 1), best of ``--repeat``:
 The ratio is raw seconds / ingest seconds (higher is faster; 1.0 = ingest takes as long as
 merely reading and decoding). The issue's targets: KIT zips >= 1.6 with 2 cores and >= 0.7 with
 one; the unpacked ZED folder's whole process within 2x of its raw time (ratio >= 0.5).
+
+``raw`` runs on one core and ``-j 2`` on two, so a ``-j 2`` ratio also measures how much of a
+second core the host gives. Before each repeat of each input the script times one CPU-bound
+loop alone and two at once in two processes, and prints the range of ``2 x alone / together``
+(2.00: two free cores; on a shared virtual machine it was seen anywhere from 1.1 to 2.0), so that
+a ``-j 2`` figure can be read against the cores the run had.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
+import multiprocessing.pool
 import os
 import shutil
 import subprocess
@@ -124,6 +132,22 @@ def ingest_process(paths: list[Path], jobs: int, bimacs: Path = BIMACS) -> int:
         shutil.rmtree(out)
 
 
+def _spin(n: int = 4_000_000) -> float:
+    t0 = time.perf_counter()
+    x = 0
+    for i in range(n):
+        x += i
+    return time.perf_counter() - t0
+
+
+def two_core_scaling(pool: mp.pool.Pool) -> float:
+    """2 x (one CPU-bound loop alone) / (two at once, one per process): 2.0 on two free cores."""
+    alone = min(pool.apply(_spin) for _ in range(2))
+    t0 = time.perf_counter()
+    pool.map(_spin, [4_000_000] * 2, chunksize=1)
+    return 2 * alone / (time.perf_counter() - t0)
+
+
 def kit_release(folder: Path) -> list[Path]:
     if not (folder / "bimacs_derived_data_3d_objects.zip").exists():
         print(f"writing the KIT-scale synthetic release into {folder} (once, about a minute)")
@@ -166,6 +190,8 @@ def main() -> None:
             with tarfile.open(tar) as t:
                 t.extractall(unpacked / name, filter="data")
     load = os.getloadavg()
+    scaling: list[float] = []
+    pool = mp.get_context("fork").Pool(2)
     table = Table(title=f"ingest vs raw read + decode ({os.cpu_count()} cores)")
     for col in ("input", "what", "seconds", "frames/s", "ratio to raw"):
         table.add_column(col, justify="left" if col in ("input", "what") else "right")
@@ -184,6 +210,7 @@ def main() -> None:
             best = dict.fromkeys(variants, float("inf"))
             frames: dict[str, int] = {}
             for _ in range(args.repeat):
+                scaling.append(two_core_scaling(pool))
                 for what, fn in variants.items():
                     t0 = time.perf_counter()
                     frames[what] = fn()
@@ -194,12 +221,17 @@ def main() -> None:
                 table.add_row(key, what, f"{t:.2f}", f"{n / t:,.0f}", f"{best['raw'] / t:.2f}")
             table.add_section()
     finally:
+        pool.terminate()
         shutil.rmtree(unpacked)
     Console().print(table)
     from bimacs_pipeline.ingest import zipformat
 
     inflater = "libdeflate" if zipformat._libdeflate is not None else "zlib"
     print(f"ingest's zip reader inflates with {inflater}")
+    print(
+        f"two CPU-bound processes ran at {min(scaling):.2f}-{max(scaling):.2f}x one "
+        f"({len(scaling)} checks, one before each repeat of each input; 2.00 = two free cores)"
+    )
     print(
         f"load average before the run {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}; "
         f"after {' '.join(f'{x:.1f}' for x in os.getloadavg())}"

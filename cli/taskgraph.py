@@ -43,6 +43,7 @@ from bimacs_taskgraph_cli.taskgraph_options import (
     SceneDropOpt,
     SelectOnOpt,
     ShardsOpt,
+    SuccessorPriorOpt,
     TranslateOpt,
     Validation,
     ValidationOpt,
@@ -140,6 +141,7 @@ def cv(
     select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
     scene_drop: SceneDropOpt = 0.0,
     decoder_dropout: DecoderDropoutOpt = 0.0,
+    successor_prior: SuccessorPriorOpt = False,
     paper_settings: PaperOpt = False,
     quiet: QuietOpt = False,
     executor: ExecutorOpt = Executor.local,
@@ -153,7 +155,7 @@ def cv(
     names = model_names(model)
     cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
                      paper_settings, translate_m, select_on)  # fmt: skip
-    overrides = decoder_overrides(scene_drop, decoder_dropout)
+    overrides = decoder_overrides(scene_drop, decoder_dropout, successor_prior)
     if executor is not Executor.local:
         return cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
                                overrides, quiet)  # fmt: skip
@@ -232,6 +234,7 @@ def train(
     select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
     scene_drop: SceneDropOpt = 0.0,
     decoder_dropout: DecoderDropoutOpt = 0.0,
+    successor_prior: SuccessorPriorOpt = False,
     paper_settings: PaperOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -260,7 +263,8 @@ def train(
             step_cb(epoch, step, loss)
 
         res = train_run(store, tr, te, name, out, cfg, norm,
-                        decoder_overrides(scene_drop, decoder_dropout), on_step=on_step)
+                        decoder_overrides(scene_drop, decoder_dropout, successor_prior),
+                        on_step=on_step)
         prog.update(bar, completed=cfg.epochs, description=f"{name}: done")  # early stops too
     if res.resumed_from is not None:
         console.print(f"resumed from epoch {res.resumed_from}")

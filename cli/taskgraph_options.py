@@ -119,9 +119,18 @@ DecoderDropoutOpt = Annotated[
 ]
 
 
-def decoder_overrides(scene_drop: float, dropout: float) -> dict | None:
+SuccessorPriorOpt = Annotated[
+    bool, typer.Option(help="decoder: a_F logits start from the fit takes' successor "
+                       "frequencies of the current pair (DecoderConfig.successor_prior)")
+]
+
+
+def decoder_overrides(
+    scene_drop: float, dropout: float, successor_prior: bool = False
+) -> dict | None:
     """Model overrides for the decoder options that differ from the defaults (or None)."""
-    dec = {k: v for k, v in (("scene_drop", scene_drop), ("dropout", dropout)) if v}
+    pairs = (("scene_drop", scene_drop), ("dropout", dropout), ("successor_prior", successor_prior))
+    dec = {k: v for k, v in pairs if v}
     return {"decoder": dec} if dec else None
 
 

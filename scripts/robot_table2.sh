@@ -3,6 +3,8 @@
 # pretrain on human demonstrations (the embedded synthetic dataset), finetune the decoder on
 # scripted robot demonstrations, export, and run planner trials on both tasks.
 #   OUT=runs/table2 EPOCHS=2 STEPS=60 TRIALS=10 bash scripts/robot_table2.sh
+# TRAIN_ARGS: extra options of the pretraining `taskgraph train` (e.g. "--successor-prior");
+# the finetune starts from that checkpoint and keeps its model config.
 set -euo pipefail
 OUT=${OUT:-runs/table2}
 EPOCHS=${EPOCHS:-2}
@@ -10,6 +12,7 @@ STEPS=${STEPS-60}         # steps per epoch cap (set and empty, STEPS=: full epo
 TRIALS=${TRIALS:-10}
 MODELS=${MODELS-"mpnn dreher lagamtzis transformer decoder_only"}  # MODELS="": data and experts only
 BIN=${BIN:-.venv/bin}
+read -r -a train_args <<< "${TRAIN_ARGS-}"
 cap=(); [ -n "$STEPS" ] && cap=(--max-steps "$STEPS")
 
 $BIN/bimacs synth "$OUT/human_release" --subjects 3 --takes 4
@@ -21,7 +24,7 @@ $BIN/bimacs build-graphs "$OUT/robot" --out "$OUT/robot_shards"
 $BIN/taskgraph promps --task cooking,clear_up --demos 15 --seed 1 --out "$OUT/promps.json"
 for m in $MODELS; do
   $BIN/taskgraph train --shards "$OUT/human_shards" --out "$OUT/pre/$m" --model "$m" \
-    --epochs "$EPOCHS" "${cap[@]}"
+    --epochs "$EPOCHS" "${cap[@]}" "${train_args[@]}"
   $BIN/taskgraph finetune --checkpoint "$OUT/pre/$m/final" --shards "$OUT/robot_shards" \
     --out "$OUT/ft/$m" --no-protocol --epochs "$EPOCHS" "${cap[@]}"
   $BIN/taskgraph export --checkpoint "$OUT/ft/$m/final" --out "$OUT/bundles/$m"

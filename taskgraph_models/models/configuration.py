@@ -111,6 +111,13 @@ class DecoderConfig:
     #: scene summary instead of mean_H g_u (drop-path / modality dropout): they must also
     #: predict from the current pair alone, as decoder_only does (0: off)
     scene_drop: Rate = 0.0
+    #: silent: a learnt table of a_F logits over the current pair (a_t, o_t class), added to
+    #: stage 2's a_F logits and started at the log-frequency of each successor in the fold's
+    #: fit takes (the successor floor's counts): "the next segment after lift X is place X" is
+    #: the starting point, not a lookup the stage-2 MLP learns entry by entry (hundreds of
+    #: AdamW steps), and it reads the current pair, which a_F is defined by, where stage 2 reads
+    #: the predicted next one (docs/training.md, "The successor prior"). Off: the paper's stage 2
+    successor_prior: bool = False
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,21 @@ class MultiStageDecoder(nn.Module):
             self.next_gate = MLP(d_pairs + D, hid, 2)
             self.future_gate = MLP(d_pairs + D, hid, 2)
             self.horizon_gate = MLP(D, hid, 2)
+        if cfg.successor_prior:  # a_F logits per current (a_t, o_t class); set by the trainer
+            self.successor_logits = nn.Parameter(torch.zeros(A, O1, A))
+
+    @torch.no_grad()
+    def init_successor_prior(self, log_prior: Tensor) -> None:
+        """Start the successor table at ``log_prior`` (A, O1, A): log p(a_F | a_t, o_t) in the
+        fit takes (``training.floors.successor_log_prior``)."""
+        if not self.cfg.successor_prior:
+            raise ValueError("this decoder has no successor prior (DecoderConfig.successor_prior)")
+        if log_prior.shape != self.successor_logits.shape:
+            raise ValueError(
+                f"successor prior of shape {tuple(log_prior.shape)}, the decoder's vocabulary "
+                f"needs {tuple(self.successor_logits.shape)}"
+            )
+        self.successor_logits.copy_(log_prior)
 
     def _pair(self, a: Tensor, o: Tensor, gt_a: Tensor | None, gt_o: Tensor | None) -> Tensor:
         """Stage-1/2 logits (B, 2, A), (B, 2, O1) -> what the next stage sees (B, 2, A + O1)."""
@@ -120,6 +135,10 @@ class MultiStageDecoder(nn.Module):
         nxt = self._pair(next_a, next_o, batch.get("next_action"), batch.get("next_object"))
         x2 = torch.cat([nxt.flatten(1), g_bar], -1)  # (B, 2 (A + O1) + D)
         fut_a = self.future_action(x2).view(B, 2, A)  # (B, 2, A)
+        if self.cfg.successor_prior:
+            a, o = batch["action"], batch["object"]  # (B, 2) current pair; -1: unlabelled
+            prior = self.successor_logits[a.clamp_min(0), o.clamp_min(0)]  # (B, 2, A)
+            fut_a = fut_a + prior * (a >= 0)[..., None].to(prior.dtype)
         fut_o = self.future_object(x2).view(B, 2, O1)  # (B, 2, O1)
         if self.cfg.copy_gate:
             fut_o = copy_mixture(fut_o, self.future_gate(x2), cur[..., A:])  # (B, 2, O1)

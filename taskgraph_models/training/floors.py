@@ -31,9 +31,10 @@ from taskgraph_models.training.metrics import evaluate
 FLOORS = ("repeat_hold", "successor_velocity")
 
 
-def successor_table(ds: GraphWindows) -> np.ndarray:
-    """The fold's successor map from the training dataset ``ds``: (A, O + 1, 2) int64, the most
-    frequent (a_F, o_F class) after each (action, object class) pair; -1 where never seen."""
+def transition_counts(ds: GraphWindows) -> np.ndarray:
+    """(A, O + 1, A * (O + 1)) int64: how often each (a_F, o_F class) follows each (action,
+    object class) pair in the dataset ``ds`` (the fold's training takes), counted once per
+    segment and hand, real transitions only (not the end of a take, where a_F repeats)."""
     st, n_obj = ds.store, ds.n_objects
     A, O1 = len(st.meta.vocabulary["actions"]), n_obj + 1
     seg = np.unique(st.segment[ds.frames].ravel())  # (G',) every training segment once
@@ -47,11 +48,33 @@ def successor_table(ds: GraphWindows) -> np.ndarray:
     keep = (a >= 0) & (fa >= 0) & ((fa != a) | (fo != o))  # a real transition
     counts = np.zeros((A, O1, A * O1), np.int64)
     np.add.at(counts, (a[keep], o[keep], fa[keep] * O1 + fo[keep]), 1)
+    return counts
+
+
+def successor_table(ds: GraphWindows) -> np.ndarray:
+    """The fold's successor map from the training dataset ``ds``: (A, O + 1, 2) int64, the most
+    frequent (a_F, o_F class) after each (action, object class) pair; -1 where never seen."""
+    counts = transition_counts(ds)
+    O1 = counts.shape[1]
     by_action = counts.sum(1)  # (A, A * O1)
     best = np.where(counts.sum(-1) > 0, counts.argmax(-1), -1)  # (A, O1)
     fallback = np.where(by_action.sum(-1) > 0, by_action.argmax(-1), -1)  # (A,)
     best = np.where(best >= 0, best, fallback[:, None])
     return np.stack([np.where(best >= 0, best // O1, -1), np.where(best >= 0, best % O1, -1)], -1)
+
+
+def successor_log_prior(ds: GraphWindows, alpha: float = 0.5) -> np.ndarray:
+    """(A, O + 1, A) float32: log p(a_F | a_t, o_t class) in the training dataset ``ds``, each
+    count smoothed by ``alpha``; a pair never seen in training backs off to its action's
+    successors, an action never seen to uniform (all equal: no preference). The starting
+    point of the decoder's successor prior (``DecoderConfig.successor_prior``)."""
+    counts = transition_counts(ds)
+    A, O1 = counts.shape[0], counts.shape[1]
+    c = counts.reshape(A, O1, A, O1).sum(-1).astype(np.float64)  # (A, O1, A) over o_F
+    by_action = c.sum(1, keepdims=True)  # (A, 1, A)
+    c = np.where(c.sum(-1, keepdims=True) > 0, c, by_action)  # back off where never seen
+    p = (c + alpha) / (c.sum(-1, keepdims=True) + alpha * A)
+    return np.log(p).astype(np.float32)
 
 
 class Floor(nn.Module):

@@ -42,3 +42,9 @@ def test_the_script_passes_the_steps_cap_it_is_given(
     for call in trainings:
         assert "--epochs 8" in call
         assert (cap in call) if cap else ("--max-steps" not in call), call
+
+
+def test_train_args_reach_the_pretraining_only(tmp_path: Path) -> None:
+    pre, ft = _trainings(_commands(tmp_path, TRAIN_ARGS="--successor-prior --scene-drop 0.5"))
+    assert pre.startswith("taskgraph train") and pre.endswith("--successor-prior --scene-drop 0.5")
+    assert ft.startswith("taskgraph finetune") and "--successor-prior" not in ft

@@ -262,8 +262,8 @@ def test_cli_models_and_cv(tiny_shards, tmp_path):
 
 
 def test_cli_decoder_options_reach_the_checkpoint(tiny_shards, tmp_path):
-    """`--scene-drop` and `--decoder-dropout` on train and cv become the model's decoder
-    config (recorded in the bundle); the defaults leave the paper's decoder."""
+    """`--scene-drop`, `--decoder-dropout` and `--successor-prior` on train and cv become the
+    model's decoder config (recorded in the bundle); the defaults leave the paper's decoder."""
     base = ["--shards", str(tiny_shards), "--model", "decoder_only", "--epochs", "1",
             "--batch", "16", "--max-steps", "1", "-q"]  # fmt: skip
     r = CliRunner().invoke(app, ["train", *base, "--out", str(tmp_path / "t"),
@@ -273,15 +273,18 @@ def test_cli_decoder_options_reach_the_checkpoint(tiny_shards, tmp_path):
     assert dec["model_config"]["decoder"]["scene_drop"] == 0.5
     assert dec["model_config"]["decoder"]["dropout"] == 0.1
     r = CliRunner().invoke(app, ["cv", *base, "--out", str(tmp_path / "c"), "--seeds", "1",
-                                 "--scene-drop", "0.25"])  # fmt: skip
+                                 "--scene-drop", "0.25", "--successor-prior"])  # fmt: skip
     assert r.exit_code == 0, r.output
-    cfgs = sorted((tmp_path / "c").glob("decoder_only/*/seed0/final/config.json"))
+    cfgs = sorted((tmp_path / "c").glob("decoder_only/*/seed0/final"))
     assert cfgs
     for cfg in cfgs:
-        assert orjson.loads(cfg.read_bytes())["model_config"]["decoder"]["scene_drop"] == 0.25
+        dec = orjson.loads((cfg / "config.json").read_bytes())["model_config"]["decoder"]
+        assert dec["scene_drop"] == 0.25 and dec["successor_prior"] is True
+        assert Bundle.from_pretrained(cfg).model.decoder.successor_logits.abs().sum() > 0
     r = CliRunner().invoke(app, ["train", *base, "--out", str(tmp_path / "p")])
     dec = orjson.loads((tmp_path / "p" / "final" / "config.json").read_bytes())
     assert dec["model_config"]["decoder"]["scene_drop"] == 0.0
+    assert dec["model_config"]["decoder"]["successor_prior"] is False
     r = CliRunner().invoke(app, ["train", *base, "--out", str(tmp_path / "x"),
                                  "--scene-drop", "1.5"])  # fmt: skip
     assert r.exit_code == 2
