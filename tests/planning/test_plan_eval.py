@@ -122,7 +122,13 @@ def test_expert_choices_with_promp_motions(library, tmp_path):
 # no robot demonstration byte and no ProMP. Written before the refactoring, on the old code; the
 # library's pin is its values at 10 significant digits since stop 10 (the byte pin broke in the
 # last bits with numpy 2.4.6 while every pinned trial, to 6 digits, still held).
-PINNED_LIBRARY = "234e30a799291f763c381f57a63380ff6ceb302d404dc0821600309eb9e6d1c0"
+# (structure digest, float sums) of _library_fingerprint; re-pinned from a digest of floats
+# rounded to 10 digits, which a new environment's BLAS broke through the near-zero covariances
+PINNED_LIBRARY = (
+    "24104fcf74b89ec29a32b4cbaae4f738d70809085b933d770603d26a3b09b8c4",
+    [5.458704397996023, 216.57971125587528, 284.8619974202286, 1.118493146327571,
+     -2.3347331039470616],
+)
 PINNED_RELEASE = "3a8abe79b821a6b6c92b944d1e5e2cf494cfb58dc86bb8fb9cbe278f4e34642a"
 HEAD = "model,task,trial,success_rate,infeasibility_rate,motion_rmse_m,queries,failed,seconds\n"
 PINNED_TRIALS = {
@@ -159,7 +165,9 @@ def test_pinned_library_and_robot_demos(library, tmp_path):
 
     from tabletop_sim import robot_demonstrations, write_release
 
-    assert _rounded_digest(library) == PINNED_LIBRARY
+    structure, sums = _library_fingerprint(library)
+    assert structure == PINNED_LIBRARY[0]
+    assert sums == pytest.approx(PINNED_LIBRARY[1], rel=1e-9, abs=1e-9)
     rng = np.random.default_rng(0)
     recs = robot_demonstrations("cooking", 2, rng) + robot_demonstrations("clear_up", 2, rng)
     h = hashlib.sha256()
@@ -187,23 +195,33 @@ def test_pinned_model_trial(bundle, library, tmp_path, deadlock_rule):
     assert _digits(got) == _digits(want)
 
 
-def _rounded_digest(path: Path) -> str:
-    """sha256 of a JSON file with every float at 10 significant digits: a least-squares fit's
-    last bits follow the BLAS build (numpy 2.4's moved them), the digits that matter must not."""
+def _library_fingerprint(path: Path) -> tuple[str, list[float]]:
+    """A library file as (sha256 of its structure, every float replaced by 0.0; five sums of
+    its floats). The floats are compared with a tolerance, not hashed: a least-squares fit's
+    last bits follow the BLAS build (numpy 2.4's moved them), and the covariances hold
+    hundreds of entries that are zero up to rounding (1e-24 to 1e-12), whose digits are noise
+    however many are kept. The sums weigh each float by its position too, so a permutation or a
+    sign flip shows."""
     import hashlib
     import json
 
-    def rounded(x: object) -> object:
+    floats: list[float] = []
+
+    def strip(x: object) -> object:
         if isinstance(x, float):
-            return float(f"{x:.10g}")
+            floats.append(x)
+            return 0.0
         if isinstance(x, list):
-            return [rounded(v) for v in x]
+            return [strip(v) for v in x]
         if isinstance(x, dict):
-            return {k: rounded(v) for k, v in x.items()}
+            return {k: strip(v) for k, v in x.items()}
         return x
 
-    text = json.dumps(rounded(json.loads(path.read_text())), sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()
+    text = json.dumps(strip(json.loads(path.read_text())), sort_keys=True)
+    v = np.array(floats)
+    w = np.cos(np.arange(len(v)))  # position weights
+    sums = [v.sum(), np.abs(v).sum(), (v * v).sum(), (w * v).sum(), (w * np.abs(v)).sum()]
+    return hashlib.sha256(text.encode()).hexdigest(), [float(x) for x in sums]
 
 
 def _digits(csv: str) -> list[list[str]]:
