@@ -1,4 +1,5 @@
-"""Shared fixtures: the real recordings (skipped with a reason when absent) and their ingest."""
+"""Shared fixtures: the real recordings (skipped with a reason when absent), their ingest and
+their default graph shards."""
 
 from __future__ import annotations
 
@@ -62,3 +63,13 @@ def real_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     result = ingest(list(REAL_TARS), out, jobs=2)
     assert not result.failed, [r.error for r in result.failed]
     return out
+
+
+@pytest.fixture(scope="session")
+def real_store(real_dataset: Path, tmp_path_factory: pytest.TempPathFactory):
+    """The real recordings' graph shards with the default GraphConfig, read back (a GraphStore)."""
+    from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
+
+    out = tmp_path_factory.mktemp("real_sh")
+    build_graphs(real_dataset, out, GraphConfig())
+    return read_store(out)

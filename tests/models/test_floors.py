@@ -9,19 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
 from taskgraph_models.batch import IGNORE
 from taskgraph_models.data import GraphWindows, loso_takes, validation_takes
 from taskgraph_models.training.floors import Floor, floor_metrics, successor_table
 from taskgraph_models.training.metrics import METRICS, MetricAccumulator, evaluate, skill
 from taskgraph_models.training.schedule import lr_factor
-
-
-@pytest.fixture(scope="module")
-def real_store(real_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("floor_sh")
-    build_graphs(real_dataset, out, GraphConfig())
-    return read_store(out)
 
 
 def _fold(store, subject="zed/subject_3"):

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from bimacs_pipeline.graphs import GraphConfig, build_graphs, read_store
 from taskgraph_models.bundle import Bundle
 from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.models import build_model
@@ -19,13 +18,6 @@ from taskgraph_models.training.trainer import TrainConfig, train_run
 
 TINY = {"d_mp": 16, "decoder": {"d_ff": 16, "mlp_hidden": 16, "motion_hidden": 8}}
 PRIOR = {**TINY, "decoder": {**TINY["decoder"], "successor_prior": True}}
-
-
-@pytest.fixture(scope="module")
-def real_store(real_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("prior_sh")
-    build_graphs(real_dataset, out, GraphConfig())
-    return read_store(out)
 
 
 def _fold(store, subject="zed/subject_3"):

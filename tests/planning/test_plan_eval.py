@@ -119,11 +119,11 @@ def test_expert_choices_with_promp_motions(library, tmp_path):
 
 
 # Pinned results: the refactoring of the simulator into ``tabletop_sim`` changed no trial outcome,
-# no robot demonstration byte and no ProMP. Written before the refactoring, on the old code; the
-# library's pin is its values at 10 significant digits since stop 10 (the byte pin broke in the
-# last bits with numpy 2.4.6 while every pinned trial, to 6 digits, still held).
-# (structure digest, float sums) of _library_fingerprint; re-pinned from a digest of floats
-# rounded to 10 digits, which a new environment's BLAS broke through the near-zero covariances
+# no robot demonstration byte and no ProMP. Written before the refactoring, on the old code. The
+# library's pin was its bytes, then (stop 10, when numpy 2.4.6 moved the last bits while every
+# pinned trial, to 6 digits, still held) its floats at 10 significant digits, which a later
+# fresh install broke through the near-zero covariances; it is now (structure digest, float
+# sums) of _library_fingerprint, the sums compared with a tolerance.
 PINNED_LIBRARY = (
     "24104fcf74b89ec29a32b4cbaae4f738d70809085b933d770603d26a3b09b8c4",
     [5.458704397996023, 216.57971125587528, 284.8619974202286, 1.118493146327571,
