@@ -25,6 +25,9 @@ After each executed primitive, per hand independently (bimanual boundaries are a
    hand side, missing primitive); a rejected candidate is excluded and the planner re-queried;
    ``max_rejections`` (10) rejections in a row fail the query. Hands queried together never
    take one instance: the better-scored keeps it.
+5. never both hands idle at once (``break_idle_deadlock``): a hand may not choose idle while
+   the other hand waits, unless idle is all it has; a hand so forced whose every other
+   candidate is infeasible waits after all, and the other hand acts instead.
 
 docs/planning.md says why each of these departs from the first implementation.
 
@@ -153,6 +156,8 @@ class QueryResult:
     rejected: list[tuple[Candidate, str]] = field(default_factory=list)
     #: decisions given up because a hand queried at the same time took the same instance
     conflicts: list[Candidate] = field(default_factory=list)
+    #: the idle-deadlock rule forced this hand to act, no other pair was feasible: it waits
+    fallback_idle: bool = False
     failed: bool = False
 
 
@@ -360,21 +365,27 @@ class Planner:
         return [Candidate(int(ai), int(oi), self._instance_for(scene, hand, int(oi)),
                           float(joint[ai, oi])) for ai, oi in zip(a, o)]  # fmt: skip
 
-    def _break_idle_deadlock(self, joint: dict[int, np.ndarray]) -> None:
+    def _break_idle_deadlock(self, joint: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
         """Zero idle in ``joint`` (hand -> masked (A, O + 1) pairs) where both hands would
         otherwise wait at once (``PlannerConfig.break_idle_deadlock``); a hand with no other
-        feasible pair keeps idle."""
+        feasible pair keeps idle. Returns the idle rows it zeroed (hand -> the row as it was),
+        for :meth:`query_hands` to give back to a forced hand that turns out unable to act."""
         idle = ACTIONS.index("idle")
+        can_act = [h for h in joint if np.delete(joint[h], idle, axis=0).sum() > 0]
         others_idle = [h for h in (0, 1) if h not in joint and self.history.current(h)[0] == idle]
         if others_idle:
-            forced = list(joint)
+            forced = can_act
         elif len(joint) == 2 and all(self.history.current(h)[0] == idle for h in joint):
-            forced = [min(joint, key=lambda h: joint[h][idle].sum())]
+            # the one with the lower p(idle) of those that have anything else to do (a hand
+            # with nothing left but idle must not take the turn of one that has)
+            forced = [min(can_act, key=lambda h: joint[h][idle].sum())] if can_act else []
         else:
-            return
+            return {}
+        zeroed = {}
         for h in forced:
-            if np.delete(joint[h], idle, axis=0).sum() > 0:
-                joint[h][idle] = 0.0
+            zeroed[h] = joint[h][idle].copy()
+            joint[h][idle] = 0.0
+        return zeroed
 
     def query(self, scene: Scene, hand: int, hand_node: int) -> QueryResult:
         """Choose the next primitive of ``hand`` (see the module docstring)."""
@@ -395,10 +406,42 @@ class Planner:
                 if self.history.segments[h]:
                     a, o, _ = self.history.segments[h][-1]
                     joint[h][a, o if o >= 0 else self.n_objects] = 0.0
-        if self.cfg.break_idle_deadlock:
-            self._break_idle_deadlock(joint)
+        forced = self._break_idle_deadlock(joint) if self.cfg.break_idle_deadlock else {}
         res = {h: QueryResult(h, None) for h, _ in hands}
-        open_ = dict(hands)  # hand -> node, still to decide
+        nodes = dict(hands)
+        self._decide(scene, state, nodes, joint, res)
+        idle = ACTIONS.index("idle")
+        for h, row in forced.items():
+            if res[h].decision is not None or len(res[h].rejected) >= self.cfg.max_rejections:
+                continue
+            # forced off idle, and every other pair failed the feasibility check (an object
+            # only the other arm reaches, say) before max_rejections: this hand waits after
+            # all, and the other hand, if it chose to wait in this query, must act instead; if
+            # it is not in this query it is forced at its next one (this hand is now idle)
+            joint[h][:] = 0.0
+            joint[h][idle] = row
+            res[h].fallback_idle = True
+            self._decide(scene, state, {h: nodes[h]}, joint, res)
+            o = 1 - h
+            d = res[o].decision if o in res else None
+            if (d is not None and d.action == idle and o not in forced
+                    and np.delete(joint[o], idle, axis=0).sum() > 0):  # fmt: skip
+                kept, res[o].decision = d, None
+                joint[o][idle] = 0.0
+                self._decide(scene, state, {o: nodes[o]}, joint, res)
+                if res[o].decision is None:  # it cannot act either: both wait
+                    res[o].decision = kept
+        for r in res.values():
+            r.failed = r.decision is None
+        return [res[h] for h, _ in hands]
+
+    def _decide(self, scene: Scene, state: tuple[dict[str, torch.Tensor], Encoded],
+                open_: dict[int, int], joint: dict[int, np.ndarray],
+                res: dict[int, QueryResult]) -> None:  # fmt: skip
+        """Score and check the candidates of the hands in ``open_`` (hand -> hand node) until
+        each has a feasible decision, runs out of candidates, or ``max_rejections`` rounds
+        pass; decisions and rejections go into ``res``, rejected pairs are zeroed in ``joint``."""
+        open_ = dict(open_)
         for _ in range(self.cfg.max_rejections):
             requests = [(h, node, self._candidates(scene, h, joint[h]))
                         for h, node in open_.items()]  # fmt: skip
@@ -433,6 +476,3 @@ class Planner:
                     joint[h][best.action, best.object_class] = 0.0  # requery without it
             if not open_:
                 break
-        for r in res.values():
-            r.failed = r.decision is None
-        return [res[h] for h, _ in hands]

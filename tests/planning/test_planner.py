@@ -331,6 +331,11 @@ def test_no_two_hands_idle_at_once(library):
     pairs = {1: only_idle.copy()}
     p._break_idle_deadlock(pairs)
     assert pairs[1][idle, none] == 0.5  # nothing else feasible: idle stays
+    p.executed(1, idle, -1)  # both idle; the lower p(idle) has nothing else: the other acts
+    pairs = {0: joint.copy(), 1: only_idle.copy()}
+    pairs[0][idle, none] = 0.9
+    p._break_idle_deadlock(pairs)
+    assert pairs[0][idle].sum() == 0.0 and pairs[1][idle, none] == 0.5
 
     class IdleScene(FakeScene):  # idle (object: none) is feasible too
         def precondition_mask(self, hand):
@@ -346,6 +351,66 @@ def test_no_two_hands_idle_at_once(library):
         _run(q, scene)
         q.executed(0, idle, -1)
         assert q.query(scene, 1, 3).decision.action == want
+
+
+def test_a_forced_hand_that_cannot_act_waits_and_the_other_acts(library):
+    """The idle rule forces a hand off idle; when every other pair then fails the feasibility
+    check (an object only the other arm reaches), the hand waits instead of failing the trial,
+    and the other hand, which chose to wait in the same query, must act instead."""
+    idle, approach, none = ACTION_ID["idle"], ACTION_ID["approach"], 17
+    joint = np.zeros((len(ACTIONS), 18))
+    joint[idle, none], joint[approach, OBJECT_ID["cup"]] = 0.3, 0.1
+    seg = np.stack([joint, joint])
+    seg[0, idle, none] = 0.9  # hand 0 would rather wait: hand 1 (lower p(idle)) is forced
+
+    class Scene(FakeScene):  # idle is feasible; only hand 1 cannot reach the cup
+        def precondition_mask(self, hand):
+            m = super().precondition_mask(hand)
+            m[idle, none] = True
+            return m
+
+        def feasible(self, hand, action, target, trajectory):
+            self.checked.append((hand, action, target))
+            if hand == 1 and action != "idle":
+                return False, "side: crosses into the other arm's side"
+            return True, ""
+
+    def planner(cfg=PlannerConfig()):
+        q = _planner(library, cfg)
+        q.segment_probabilities = lambda state=None: seg.copy()
+        _run(q, Scene())
+        return q
+
+    scene = Scene()
+    q = planner()
+    q.executed(0, idle, -1)  # hand 0 is waiting: hand 1, queried alone, is forced
+    res = q.query(scene, 1, 3)
+    assert not res.failed and res.fallback_idle and res.decision.action == idle
+    assert [why for _, why in res.rejected] == ["side: crosses into the other arm's side"]
+
+    q = planner()  # both hands waiting, queried together
+    q.executed(0, idle, -1)
+    q.executed(1, idle, -1)
+    r0, r1 = q.query_hands(scene, [(0, 2), (1, 3)])
+    assert r1.fallback_idle and r1.decision.action == idle and not r1.failed
+    assert (r0.decision.action, r0.decision.target) == (approach, "cup_1")  # forced instead
+    assert not r0.fallback_idle
+
+    q = planner(PlannerConfig(break_idle_deadlock=False))  # the paper's planner: both wait
+    q.executed(0, idle, -1)
+    q.executed(1, idle, -1)
+    assert [r.decision.action for r in q.query_hands(scene, [(0, 2), (1, 3)])] == [idle, idle]
+
+    class NoOneReaches(Scene):
+        def feasible(self, hand, action, target, trajectory):
+            return (action == "idle", "" if action == "idle" else "out of reach")
+
+    q = planner()
+    q.executed(0, idle, -1)
+    q.executed(1, idle, -1)
+    r0, r1 = q.query_hands(NoOneReaches(), [(0, 2), (1, 3)])
+    assert r0.decision.action == r1.decision.action == idle  # neither can act: both wait
+    assert not (r0.failed or r1.failed)
 
 
 def test_motion_weight_is_the_exponent_of_the_motion_score(library):
