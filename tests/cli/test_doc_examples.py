@@ -84,6 +84,8 @@ NOT_RUN: dict[tuple[str, str], str] = {
                         "clear_up cooking; do"):
         "needs the Table II bundles of scripts/robot_table2.sh (hours on CPU); README's "
         "second example runs plan-eval on demo_out",
+    ("docs/results.md", "for m in mpnn lagamtzis transformer decoder_only; do"):
+        "the Table II bundles take 30-60 min of CPU each (scripts/robot_table2.sh)",
     ("docs/results.md", "for m in lagamtzis transformer decoder_only; do"):
         "the measured real-data runs of docs/results.md take hours on CPU",
     ("docs/sweeps.md", "make demo  # demo_out/shards: 3 subjects, cooking + clear_up"):
