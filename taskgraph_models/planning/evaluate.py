@@ -13,6 +13,12 @@ rejections in a row), or after ``max_seconds``. Columns, as in Table II:
 * motion RMSE (m): the ensembled predicted box centres against the simulated ones, over the
   valid nodes of every frame on the model's S-frame grid.
 
+Every planner query of every trial goes to ``queries.jsonl`` beside ``trials.csv`` (one JSON
+object per query: trial, frame, hand, decision, the candidates with probability, motion score
+and score, the rejected ones with the reason, conflicts, whether the idle rule's fallback
+made the hand wait): what the planner weighed, for finding out why a trial failed
+(``docs/planning.md``, items 5 and 6, were found this way).
+
 ``policy="expert"`` runs the task's scripted expert instead of the planner: a reference row.
 ``policy="expert_promp"`` lets the expert choose the primitives but moves along the conditioned
 ProMP means (a scripted trajectory where the ProMP mean is infeasible, counted in the
@@ -26,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import orjson
 import pandas as pd
 
 from bimacs_pipeline.io import atomic_save_figure, atomic_write_bytes
@@ -34,8 +41,10 @@ from tabletop_sim import TabletopEnv, promp_demos, robot_demonstrations
 from taskgraph_models.bundle import Bundle
 from taskgraph_models.planning.library import ProMPLibrary
 from taskgraph_models.planning.planner import (
+    Candidate,
     Planner,
     PlannerConfig,
+    QueryResult,
     conditioned_promp,
     primitive_trajectory,
 )
@@ -75,6 +84,7 @@ class TrialResult:
     trace_pred: list[np.ndarray] = field(default_factory=list)  # (N, 3) predicted centres
     trace_true: list[np.ndarray] = field(default_factory=list)  # (N, 3) simulated centres
     instances: list[str] = field(default_factory=list)
+    queries_log: list[dict] = field(default_factory=list)  # one record per planner query
 
     @property
     def infeasibility_rate(self) -> float:
@@ -83,6 +93,26 @@ class TrialResult:
     @property
     def motion_rmse_m(self) -> float:
         return float(np.sqrt(self.sq_err / self.n_err)) if self.n_err else float("nan")
+
+
+def _candidate(c: Candidate) -> dict:
+    return {"action": ACTIONS[c.action], "target": c.target, "p": c.probability,
+            "motion": c.motion_score, "score": c.score}  # fmt: skip
+
+
+def query_record(q: QueryResult, frame: int) -> dict:
+    """One planner query as plain JSON values (a line of ``queries.jsonl``)."""
+    d = q.decision
+    return {
+        "frame": frame,
+        "hand": q.hand,
+        "decision": None if d is None else {"action": ACTIONS[d.action], "target": d.target},
+        "failed": q.failed,
+        "fallback_idle": q.fallback_idle,
+        "candidates": [_candidate(c) for c in q.candidates],
+        "rejected": [{**_candidate(c), "why": why} for c, why in q.rejected],
+        "conflicts": [_candidate(c) for c in q.conflicts],
+    }
 
 
 def run_trial(bench: Bench, library: ProMPLibrary, bundle: Bundle | None = None,
@@ -122,6 +152,7 @@ def run_trial(bench: Bench, library: ProMPLibrary, bundle: Bundle | None = None,
                 commands.append((h, action, target, traj))
         elif free:  # every free hand queried independently, in one batched forward
             for q in planner.query_hands(bench.scene, [(h, obs.hand_nodes[h]) for h in free]):
+                res.queries_log.append(query_record(q, obs.frame))
                 res.queries += 1
                 res.infeasible += len(q.rejected)
                 if q.failed or q.decision is None:
@@ -174,11 +205,12 @@ def plan_eval(task_name: str, trials: int, library: ProMPLibrary, out: Path,
         label = policy
     elif label is None:
         label = bundle.name if bundle is not None else "model"
-    rows, first = [], None
+    rows, first, log = [], None, []
     for i in range(trials):
         s = seed if i == 0 else None  # later scenes continue the first trial's generator
         r = run_trial(env, library, bundle, cfg, policy, s, task_id)
         first = first or r
+        log += [orjson.dumps({"trial": i, **q}) for q in r.queries_log]
         if on_trial is not None:
             on_trial(i, r)
         rows.append({"model": label, "task": task.short, "trial": i,
@@ -189,6 +221,8 @@ def plan_eval(task_name: str, trials: int, library: ProMPLibrary, out: Path,
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "trials.csv", df.to_csv(index=False).encode())
     atomic_write_bytes(out / "summary.md", table_two(df).encode())
+    if policy == "model":
+        atomic_write_bytes(out / "queries.jsonl", b"".join(x + b"\n" for x in log))
     if first is not None:
         plot_trial(first, out / "trial0.png", f"{label} | {task.short} | trial 0")
     return df

@@ -193,6 +193,33 @@ def test_pinned_model_trial(bundle, library, tmp_path, deadlock_rule):
     got = (tmp_path / "trials.csv").read_text() + (tmp_path / "c" / "trials.csv").read_text()
     want = PINNED_MODEL_TRIALS_RULE if deadlock_rule else PINNED_MODEL_TRIALS
     assert _digits(got) == _digits(want)
+    _check_query_log(tmp_path)
+    _check_query_log(tmp_path / "c")
+
+
+def _check_query_log(out: Path) -> None:
+    """queries.jsonl: one record per query of trials.csv, each decision among its candidates,
+    each score p x m (w = 1), the rejected ones with their reason."""
+    import json
+
+    import pandas as pd
+
+    recs = [json.loads(x) for x in (out / "queries.jsonl").read_text().splitlines()]
+    trials = pd.read_csv(out / "trials.csv")
+    assert len(recs) == trials["queries"].sum() > 0
+    assert [r["trial"] for r in recs] == sorted(r["trial"] for r in recs)
+    frames = [r["frame"] for r in recs]
+    assert frames == sorted(frames)  # one trial here: in the order they were asked
+    for r in recs:
+        assert r["hand"] in (0, 1) and r["failed"] == (r["decision"] is None)
+        for c in r["candidates"]:
+            assert c["score"] == pytest.approx(c["p"] * c["motion"])
+        if r["decision"] is not None:
+            assert r["decision"] in [{"action": c["action"], "target": c["target"]}
+                                     for c in r["candidates"]]  # fmt: skip
+        assert all(x["why"] for x in r["rejected"])
+    infeasible = sum(len(r["rejected"]) for r in recs)
+    assert infeasible == round((trials["infeasibility_rate"] * trials["queries"]).sum())
 
 
 def _library_fingerprint(path: Path) -> tuple[str, list[float]]:
