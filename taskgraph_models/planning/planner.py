@@ -54,6 +54,11 @@ from taskgraph_models.planning.promp import ProMP
 from taskgraph_models.planning.scene import Scene
 
 
+def _has_other_pair(pairs: np.ndarray) -> bool:
+    """Whether masked (A, O + 1) pair probabilities leave anything but idle."""
+    return bool(np.delete(pairs, ACTIONS.index("idle"), axis=0).sum() > 0)
+
+
 def conditioned_promp(library: ProMPLibrary, scene: Scene, hand: int, action: str,
                       target: str | None, duration_s: float = 1.5, fps: float = 30.0
                       ) -> tuple[ProMP, int]:  # fmt: skip
@@ -371,7 +376,7 @@ class Planner:
         feasible pair keeps idle. Returns the idle rows it zeroed (hand -> the row as it was),
         for :meth:`query_hands` to give back to a forced hand that turns out unable to act."""
         idle = ACTIONS.index("idle")
-        can_act = [h for h in joint if np.delete(joint[h], idle, axis=0).sum() > 0]
+        can_act = [h for h in joint if _has_other_pair(joint[h])]
         others_idle = [h for h in (0, 1) if h not in joint and self.history.current(h)[0] == idle]
         if others_idle:
             forced = can_act
@@ -424,13 +429,13 @@ class Planner:
             self._decide(scene, state, {h: nodes[h]}, joint, res)
             o = 1 - h
             d = res[o].decision if o in res else None
-            if (d is not None and d.action == idle and o not in forced
-                    and np.delete(joint[o], idle, axis=0).sum() > 0):  # fmt: skip
-                kept, res[o].decision = d, None
+            if d is not None and d.action == idle and o not in forced and _has_other_pair(joint[o]):
+                kept = d, res[o].candidates
+                res[o].decision = None
                 joint[o][idle] = 0.0
                 self._decide(scene, state, {o: nodes[o]}, joint, res)
-                if res[o].decision is None:  # it cannot act either: both wait
-                    res[o].decision = kept
+                if res[o].decision is None:  # it cannot act either: both wait, as it chose
+                    res[o].decision, res[o].candidates = kept
         for r in res.values():
             r.failed = r.decision is None
         return [res[h] for h, _ in hands]

@@ -411,6 +411,7 @@ def test_a_forced_hand_that_cannot_act_waits_and_the_other_acts(library):
     r0, r1 = q.query_hands(NoOneReaches(), [(0, 2), (1, 3)])
     assert r0.decision.action == r1.decision.action == idle  # neither can act: both wait
     assert not (r0.failed or r1.failed)
+    assert r0.decision in r0.candidates  # hand 0's own choice, as it was scored, is kept
 
 
 def test_motion_weight_is_the_exponent_of_the_motion_score(library):
