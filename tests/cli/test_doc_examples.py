@@ -88,6 +88,12 @@ NOT_RUN: dict[tuple[str, str], str] = {
         "the Table II bundles take 30-60 min of CPU each (scripts/robot_table2.sh)",
     ("docs/results.md", "for m in lagamtzis transformer decoder_only; do"):
         "the measured real-data runs of docs/results.md take hours on CPU",
+    ("docs/results.md", 'OUT=runs/T2_dreher MODELS="dreher" EPOCHS=8 STEPS= TRIALS=10 '
+                        "OMP_NUM_THREADS=1 bash scripts/robot_table2.sh"):
+        "the Table II bundles take 30-60 min of CPU each (scripts/robot_table2.sh)",
+    ("docs/results.md", "OMP_NUM_THREADS=1 taskgraph cv --shards runs/shards/mixed --out "
+                        "runs/cv_mixed_do2"):
+        "the measured real-data runs of docs/results.md take hours on CPU",
     ("docs/sweeps.md", "make demo  # demo_out/shards: 3 subjects, cooking + clear_up"):
         "12 training jobs and a Ray start take minutes here; tests/sweep/test_local.py runs "
         "sweep, --resume and its table on tiny shards",
