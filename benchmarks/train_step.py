@@ -70,10 +70,10 @@ def step_flops(model, loss_fn, batch) -> float:
     return float(fc.get_total_flops())
 
 
-def make_step(model, loss_fn, variant: str) -> tuple[Callable[[dict], None], float]:
-    """A training step (zero_grad, forward, loss, backward, AdamW) and its set-up seconds."""
+def make_step(model, loss_fn, variant: str) -> Callable[[dict], None]:
+    """A training step: zero_grad, forward and loss (compiled or autocast per ``variant``),
+    backward, AdamW."""
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    t0 = time.perf_counter()
     fwd = torch.compile(model) if variant == "compile" else model
     cast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if variant == "bf16" else (
         contextlib.nullcontext)  # fmt: skip
@@ -85,7 +85,7 @@ def make_step(model, loss_fn, variant: str) -> tuple[Callable[[dict], None], flo
         loss.backward()
         opt.step()
 
-    return step, t0
+    return step
 
 
 def time_steps(step: Callable[[dict], None], batches: list[dict], steps: int) -> float:
@@ -173,8 +173,8 @@ def main() -> None:
     rng = np.random.default_rng(0)
     batches = [ds.batch(rng.choice(len(ds), args.batch, replace=False)) for _ in range(3)]
     loss_fn = TaskLoss.from_dataset(ds)
-    peak = {"eager": matmul_peak(), "compile": 0.0, "bf16": 0.0}
-    peak["compile"] = peak["eager"]
+    fp32 = matmul_peak()
+    peak = {"eager": fp32, "compile": fp32}
     if "bf16" in variants:
         peak["bf16"] = matmul_peak(torch.bfloat16)
     console = Console(width=None if sys.stdout.isatty() else 140)  # a log keeps every column
@@ -191,15 +191,17 @@ def main() -> None:
         shares.add_column(col, justify="right")
     for name in args.models.split(","):
         torch.manual_seed(0)
-        flops = step_flops(build_model(name), loss_fn, batches[0])
+        model = build_model(name)
+        flops = step_flops(model, loss_fn, batches[0])
+        n_params = sum(p.numel() for p in model.parameters())
         steps, setup, best = {}, {}, {}
         for v in variants:
             torch.manual_seed(0)
-            model = build_model(name)
-            steps[v], t0 = make_step(model, loss_fn, v)
+            fresh = build_model(name)
+            t0 = time.perf_counter()
+            steps[v] = make_step(fresh, loss_fn, v)
             steps[v](batches[0])  # warm-up (and, compiled, the compilation)
             setup[v] = time.perf_counter() - t0
-            n_params = sum(p.numel() for p in model.parameters())
         for _ in range(args.repeat):
             for v in variants:
                 dt = time_steps(steps[v], batches, args.steps)
