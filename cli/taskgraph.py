@@ -40,6 +40,7 @@ from bimacs_taskgraph_cli.taskgraph_options import (
     OutOpt,
     PaperOpt,
     PatienceOpt,
+    ScaleOpt,
     SceneDropOpt,
     SelectOnOpt,
     ShardsOpt,
@@ -138,6 +139,7 @@ def cv(
     validation: ValidationOpt = Validation.auto,
     patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
     translate_m: TranslateOpt = DEFAULT_TRAIN.translate_m,
+    scale_sigma: ScaleOpt = DEFAULT_TRAIN.scale_sigma,
     select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
     scene_drop: SceneDropOpt = 0.0,
     decoder_dropout: DecoderDropoutOpt = 0.0,
@@ -154,7 +156,7 @@ def cv(
 
     names = model_names(model)
     cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
-                     paper_settings, translate_m, select_on)  # fmt: skip
+                     paper_settings, translate_m, select_on, scale_sigma)  # fmt: skip
     overrides = decoder_overrides(scene_drop, decoder_dropout, successor_prior)
     if executor is not Executor.local:
         return cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
@@ -231,6 +233,7 @@ def train(
     validation: ValidationOpt = Validation.auto,
     patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
     translate_m: TranslateOpt = DEFAULT_TRAIN.translate_m,
+    scale_sigma: ScaleOpt = DEFAULT_TRAIN.scale_sigma,
     select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
     scene_drop: SceneDropOpt = 0.0,
     decoder_dropout: DecoderDropoutOpt = 0.0,
@@ -253,7 +256,7 @@ def train(
         else store.meta.normalisation["all"]
     )
     cfg = train_cfg(epochs, batch, lr, seed, max_steps, device, validation, patience,
-                     paper_settings, translate_m, select_on)  # fmt: skip
+                     paper_settings, translate_m, select_on, scale_sigma)  # fmt: skip
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task(name, total=cfg.epochs)
         step_cb = EpochNotes(prog, bar, [name], cfg.epochs)

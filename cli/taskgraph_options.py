@@ -109,6 +109,10 @@ SelectOnOpt = Annotated[
 TranslateOpt = Annotated[
     float, typer.Option(help="augmentation: std (m) of a random scene translation per sample")
 ]
+ScaleOpt = Annotated[
+    float, typer.Option(help="augmentation: std of the log of a random scene scale per sample "
+                        "(TrainConfig.scale_sigma; 0: off)", min=0.0)
+]
 SceneDropOpt = Annotated[
     float, typer.Option(help="decoder: per-sample probability that stages 1-2 see no scene "
                         "summary (DecoderConfig.scene_drop; 0: off)", min=0.0, max=1.0)
@@ -156,6 +160,7 @@ def train_cfg(
     paper: bool = False,
     translate_m: float = DEFAULT_TRAIN.translate_m,
     select_on: str = DEFAULT_TRAIN.select_on,
+    scale_sigma: float = DEFAULT_TRAIN.scale_sigma,
 ) -> TrainConfig:
     common = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed,
               "max_steps_per_epoch": max_steps, "device": device.value}  # fmt: skip
@@ -164,7 +169,8 @@ def train_cfg(
     if paper:
         return TrainConfig.paper(**common)
     return TrainConfig(**common, validation=validation.value, patience=patience or None,
-                       translate_m=translate_m, select_on=select_on)  # fmt: skip
+                       translate_m=translate_m, select_on=select_on,
+                       scale_sigma=scale_sigma)  # fmt: skip
 
 
 def model_names(chosen: list[ModelName]) -> list[str]:

@@ -76,6 +76,9 @@ class TrainConfig:
     #: augmentation: std (metres) of a random translation of the whole scene per training
     #: sample, history and targets alike (0: off)
     translate_m: float = 0.0
+    #: augmentation: std of the log of a random scale of the whole scene per training sample,
+    #: about its current centroid, history and targets alike (0: off; docs/training.md)
+    scale_sigma: float = 0.0
     device: str = "cpu"  # cpu | cuda | auto
     threads: int | None = None  # torch CPU threads (None: torch's default)
 
@@ -125,6 +128,26 @@ def translated(batch: dict[str, torch.Tensor], sigma: np.ndarray,
     B = batch["pos"].shape[0]
     d = torch.from_numpy((rng.standard_normal((B, 1, 1, 3)) * sigma).astype(np.float32))
     return batch | {"pos": batch["pos"] + d, "motion": batch["motion"] + d}  # (B, 1, 1, 3)
+
+
+def scaled(batch: dict[str, torch.Tensor], sigma: float,
+           rng: np.random.Generator) -> dict[str, torch.Tensor]:  # fmt: skip
+    """The batch with every sample's scene scaled by one random factor exp(N(0, sigma^2))
+    about the centroid of its nodes detected at the current step: the history positions and the
+    motion targets alike, so displacements scale with the scene (a taller or shorter reach).
+    An isotropic scale commutes with the per-axis standardisation, so it is applied in
+    standardised units. Undetected entries keep their values; the relation masks are not
+    recomputed (the ordering relations, left of, above ..., do not change under a positive
+    scale; contact and the distance thresholds of the dynamic ones shift by the factor)."""
+    pos, motion = batch["pos"], batch["motion"]  # (B, N, H, 3), (B, N, P, 3)
+    B = pos.shape[0]
+    seen = (batch["pos_valid"][:, :, -1] & batch["node_mask"]).to(pos.dtype)[..., None]  # (B, N, 1)
+    c = (pos[:, :, -1] * seen).sum(1) / seen.sum(1).clamp_min(1.0)  # (B, 3)
+    c = c[:, None, None]  # (B, 1, 1, 3)
+    f = torch.from_numpy(np.exp(rng.standard_normal((B, 1, 1, 1)) * sigma).astype(np.float32))
+    pos_s = torch.where(batch["pos_valid"][..., None], c + f * (pos - c), pos)
+    motion_s = torch.where(batch["motion_mask"][..., None], c + f * (motion - c), motion)
+    return batch | {"pos": pos_s, "motion": motion_s}
 
 
 def train_run(
@@ -228,6 +251,8 @@ def train_run(
                 g["lr"] = cfg.lr * lr_factor(
                     epoch * steps_per_epoch + step, total_steps, cfg.schedule, cfg.warmup
                 )
+            if cfg.scale_sigma:
+                batch = scaled(batch, cfg.scale_sigma, rng)
             if cfg.translate_m:
                 batch = translated(batch, cfg.translate_m / train_ds.std, rng)
             batch = to_device(batch, device)

@@ -94,6 +94,8 @@ NOT_RUN: dict[tuple[str, str], str] = {
     ("docs/results.md", "OMP_NUM_THREADS=1 taskgraph cv --shards runs/shards/mixed --out "
                         "runs/cv_mixed_do2"):
         "the measured real-data runs of docs/results.md take hours on CPU",
+    ("docs/results.md", "for F in zed/subject_2 zed/subject_3; do"):
+        "the measured real-data runs of docs/results.md take hours on CPU",
     ("docs/sweeps.md", "make demo  # demo_out/shards: 3 subjects, cooking + clear_up"):
         "12 training jobs and a Ray start take minutes here; tests/sweep/test_local.py runs "
         "sweep, --resume and its table on tiny shards",

@@ -122,6 +122,40 @@ def test_translation_augmentation_keeps_displacements(real_store):
     assert torch.allclose(disp, b["motion"] - b["pos"][:, :, -1:], atol=1e-5)
 
 
+
+def test_scale_augmentation_scales_displacements_about_the_current_centroid(real_store):
+    from taskgraph_models.training.trainer import scaled
+
+    train, _ = _fold(real_store)
+    b = train.batch(np.arange(16))
+    t = scaled(b, 0.2, np.random.default_rng(0))
+    seen = b["pos_valid"][:, :, -1] & b["node_mask"]  # (B, N)
+    assert seen.sum(1).min() >= 2  # a centroid of more than one node in every sample
+    disp_b = b["motion"] - b["pos"][:, :, -1:]  # (B, N, P, 3)
+    disp_t = t["motion"] - t["pos"][:, :, -1:]
+    both = (b["motion_mask"] & seen[..., None])[..., None].expand_as(disp_b)  # (B, N, P, 3)
+    ratio = disp_t[both] / disp_b[both]
+    factors = []
+    for i in range(16):  # one factor per sample, the same for every node, step and axis
+        m = both[i] & (disp_b[i].abs() > 1e-3)
+        f = disp_t[i][m] / disp_b[i][m]
+        assert torch.allclose(f, f[0].expand_as(f), rtol=1e-3)
+        factors.append(float(f[0]))
+    assert len(set(np.round(factors, 4))) == 16 and not np.allclose(factors, 1.0)
+    assert ratio.numel() > 0
+    # the centroid of the nodes seen now stays where it was
+    w = seen.to(torch.float32)[..., None]  # (B, N, 1)
+    c_b = (b["pos"][:, :, -1] * w).sum(1) / w.sum(1)
+    c_t = (t["pos"][:, :, -1] * w).sum(1) / w.sum(1)
+    assert torch.allclose(c_b, c_t, atol=1e-5)
+    # entries that were not detected keep their values
+    assert torch.equal(t["pos"][~b["pos_valid"]], b["pos"][~b["pos_valid"]])
+    assert torch.equal(t["motion"][~b["motion_mask"]], b["motion"][~b["motion_mask"]])
+    # sigma 0 is the identity (to rounding), and the same generator state gives the same batch
+    assert torch.allclose(scaled(b, 0.0, np.random.default_rng(1))["pos"], b["pos"], atol=1e-6)
+    again = scaled(b, 0.2, np.random.default_rng(0))
+    assert torch.equal(again["pos"], t["pos"]) and torch.equal(again["motion"], t["motion"])
+
 def test_device_is_resolved_or_refused_clearly():
     from taskgraph_models.device import resolve_device
 
