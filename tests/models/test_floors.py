@@ -122,7 +122,6 @@ def test_translation_augmentation_keeps_displacements(real_store):
     assert torch.allclose(disp, b["motion"] - b["pos"][:, :, -1:], atol=1e-5)
 
 
-
 def test_scale_augmentation_scales_displacements_about_the_current_centroid(real_store):
     from taskgraph_models.training.trainer import scaled
 
@@ -134,7 +133,7 @@ def test_scale_augmentation_scales_displacements_about_the_current_centroid(real
     disp_b = b["motion"] - b["pos"][:, :, -1:]  # (B, N, P, 3)
     disp_t = t["motion"] - t["pos"][:, :, -1:]
     both = (b["motion_mask"] & seen[..., None])[..., None].expand_as(disp_b)  # (B, N, P, 3)
-    ratio = disp_t[both] / disp_b[both]
+    assert both.any()
     factors = []
     for i in range(16):  # one factor per sample, the same for every node, step and axis
         m = both[i] & (disp_b[i].abs() > 1e-3)
@@ -142,7 +141,6 @@ def test_scale_augmentation_scales_displacements_about_the_current_centroid(real
         assert torch.allclose(f, f[0].expand_as(f), rtol=1e-3)
         factors.append(float(f[0]))
     assert len(set(np.round(factors, 4))) == 16 and not np.allclose(factors, 1.0)
-    assert ratio.numel() > 0
     # the centroid of the nodes seen now stays where it was
     w = seen.to(torch.float32)[..., None]  # (B, N, 1)
     c_b = (b["pos"][:, :, -1] * w).sum(1) / w.sum(1)
@@ -155,6 +153,7 @@ def test_scale_augmentation_scales_displacements_about_the_current_centroid(real
     assert torch.allclose(scaled(b, 0.0, np.random.default_rng(1))["pos"], b["pos"], atol=1e-6)
     again = scaled(b, 0.2, np.random.default_rng(0))
     assert torch.equal(again["pos"], t["pos"]) and torch.equal(again["motion"], t["motion"])
+
 
 def test_device_is_resolved_or_refused_clearly():
     from taskgraph_models.device import resolve_device
