@@ -24,6 +24,10 @@ repeat r + 1), best of ``--repeat``:
 * ``bimacs ingest -j 1`` and ``-j 2``: the whole command as a fresh process (interpreter start,
   imports, listing, parsing, writing, manifest) into a fresh folder.
 
+  The project's own modules are byte-compiled first (:mod:`compileall`, into their
+  ``__pycache__``), as any second run of an installed command finds them: an editable install
+  under ``PYTHONDONTWRITEBYTECODE`` (this sandbox sets it) would otherwise recompile them at
+  every start, about 80 ms of each command;
 * with ``--baseline BIN``: the same two commands with the ``bimacs`` of another checkout's
   environment (``BIN/bimacs``, e.g. the main branch before a change), in the same interleaved
   loop, so that before and after see the same load.
@@ -42,6 +46,7 @@ a ``-j 2`` figure can be read against the cores the run had.
 from __future__ import annotations
 
 import argparse
+import compileall
 import json
 import multiprocessing as mp
 import multiprocessing.pool
@@ -168,6 +173,8 @@ def main() -> None:
     args = ap.parse_args()
     if not all(p.exists() for p in TARS.values()):
         sys.exit(f"real recordings not found in {REAL}")
+    for package in ("bimacs_pipeline", "cli", "taskgraph_models"):
+        compileall.compile_dir(REPO / package, quiet=1)
     unpacked = Path(tempfile.mkdtemp(prefix="bench_unpacked_"))
     inputs: dict[str, tuple[list[Path], dict[str, Callable[[], int]]]] = {}
     for name, tar in TARS.items():

@@ -20,7 +20,6 @@ from itertools import accumulate
 from pathlib import Path
 from typing import Annotated, Any
 
-import click
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -28,6 +27,12 @@ from rich.text import Text
 
 from bimacs_pipeline.errors import BimacsError
 from bimacs_taskgraph_cli.progress import CommandProgress, QuietOpt
+
+#: the base class of the usage errors typer raises: click's own before typer 0.26, the copy of
+#: click that typer vendors since (standalone click need not be installed at all)
+_CLICK_ERROR: type[Exception] = next(
+    c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException"
+)
 
 app = typer.Typer(
     help="KIT Bimanual Actions dataset pipeline.",
@@ -61,13 +66,7 @@ def _command(name: str | None = None) -> Callable[[Callable[..., Any]], Callable
         def run(*args: Any, **kwargs: Any) -> Any:
             try:
                 return fn(*args, **kwargs)
-            except (
-                click.ClickException,
-                click.exceptions.Exit,
-                click.Abort,
-                typer.Exit,
-                typer.Abort,
-            ):
+            except (_CLICK_ERROR, typer.Exit, typer.Abort):
                 raise
             except BimacsError as e:
                 if _debug["on"]:

@@ -14,7 +14,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
-import click
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -62,7 +61,7 @@ from bimacs_taskgraph_cli.taskgraph_sweep import cv_on_executor
 class _Commands(TyperGroup):
     """The command group: maps :data:`USER_ERRORS` of any command to :func:`fail`."""
 
-    def invoke(self, ctx: click.Context) -> Any:
+    def invoke(self, ctx: typer.Context) -> Any:
         try:
             return super().invoke(ctx)
         except USER_ERRORS as e:
