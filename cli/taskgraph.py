@@ -44,6 +44,7 @@ from bimacs_taskgraph_cli.taskgraph_options import (
     SelectOnOpt,
     ShardsOpt,
     SuccessorPriorOpt,
+    TimingPriorOpt,
     TranslateOpt,
     Validation,
     ValidationOpt,
@@ -143,6 +144,7 @@ def cv(
     scene_drop: SceneDropOpt = 0.0,
     decoder_dropout: DecoderDropoutOpt = 0.0,
     successor_prior: SuccessorPriorOpt = False,
+    timing_prior: TimingPriorOpt = False,
     paper_settings: PaperOpt = False,
     quiet: QuietOpt = False,
     executor: ExecutorOpt = Executor.local,
@@ -156,7 +158,7 @@ def cv(
     names = model_names(model)
     cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
                      paper_settings, translate_m, select_on, scale_sigma)  # fmt: skip
-    overrides = decoder_overrides(scene_drop, decoder_dropout, successor_prior)
+    overrides = decoder_overrides(scene_drop, decoder_dropout, successor_prior, timing_prior)
     if executor is not Executor.local:
         return cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
                                overrides, quiet)  # fmt: skip
@@ -237,6 +239,7 @@ def train(
     scene_drop: SceneDropOpt = 0.0,
     decoder_dropout: DecoderDropoutOpt = 0.0,
     successor_prior: SuccessorPriorOpt = False,
+    timing_prior: TimingPriorOpt = False,
     paper_settings: PaperOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -265,7 +268,8 @@ def train(
             step_cb(epoch, step, loss)
 
         res = train_run(store, tr, te, name, out, cfg, norm,
-                        decoder_overrides(scene_drop, decoder_dropout, successor_prior),
+                        decoder_overrides(scene_drop, decoder_dropout, successor_prior,
+                                          timing_prior),
                         on_step=on_step)
         prog.update(bar, completed=cfg.epochs, description=f"{name}: done")  # early stops too
     if res.resumed_from is not None:

@@ -129,11 +129,20 @@ SuccessorPriorOpt = Annotated[
 ]
 
 
+TimingPriorOpt = Annotated[
+    bool, typer.Option(help="decoder: a_{t+1}, o_{t+1} and horizon logits get the timing "
+                       "floor's rule (the current pair until the fit takes' durations say it "
+                       "ended, then its successor) with a learnt gain (DecoderConfig."
+                       "timing_prior)")
+]
+
+
 def decoder_overrides(
-    scene_drop: float, dropout: float, successor_prior: bool = False
+    scene_drop: float, dropout: float, successor_prior: bool = False, timing_prior: bool = False
 ) -> dict | None:
     """Model overrides for the decoder options that differ from the defaults (or None)."""
-    pairs = (("scene_drop", scene_drop), ("dropout", dropout), ("successor_prior", successor_prior))
+    pairs = (("scene_drop", scene_drop), ("dropout", dropout), ("successor_prior", successor_prior),
+             ("timing_prior", timing_prior))  # fmt: skip
     dec = {k: v for k, v in pairs if v}
     return {"decoder": dec} if dec else None
 

@@ -16,7 +16,9 @@ with the gradient stopped (``detach_stages``), and a learned gain on the current
 to the a_{t+1}, o_{t+1} and horizon logits (``copy_skip``), so that repeating the current
 action, the strongest trivial predictor, is one parameter away; and a copy gate (``copy_gate``)
 mixes the current object o_t into every object prediction (o_{t+1}, o_F, each horizon step) with
-an input-dependent probability, as a pointer-generator network copies a source token.
+an input-dependent probability, as a pointer-generator network copies a source token. With
+``timing_prior`` the timing floor's rule (the current pair until the fit takes' durations say
+it has ended, then its successor) is added to the same logits with a learnt gain per step.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from taskgraph_models.models.configuration import DecoderConfig, VocabSizes
 from taskgraph_models.models.features import one_hot, pool_time
 from taskgraph_models.models.mlp import MLP, ConcatLinear, alpha
 from taskgraph_models.models.rope import RotaryEmbedding
+from taskgraph_models.models.timing import elapsed_frames, ended_probability
 
 
 def copy_mixture(logits: Tensor, gate: Tensor, current: Tensor) -> Tensor:
@@ -78,6 +81,10 @@ class MultiStageDecoder(nn.Module):
             self.horizon_gate = MLP(D, hid, 2)
         if cfg.successor_prior:  # a_F logits per current (a_t, o_t class); set by the trainer
             self.successor_logits = nn.Parameter(torch.zeros(A, O1, A))
+        if cfg.timing_prior:  # the fit takes' durations and successors; set by the trainer
+            self.register_buffer("timing_survival", torch.zeros(A, cfg.timing_frames + 2))
+            self.register_buffer("timing_successor", torch.full((A, O1, 2), -1))
+            self.timing_gain = nn.Parameter(torch.full((2, 1 + self.P), cfg.copy_init))
 
     @torch.no_grad()
     def init_successor_prior(self, log_prior: Tensor) -> None:
@@ -91,6 +98,43 @@ class MultiStageDecoder(nn.Module):
                 f"needs {tuple(self.successor_logits.shape)}"
             )
         self.successor_logits.copy_(log_prior)
+
+    @torch.no_grad()
+    def init_timing_prior(self, survival: Tensor, successors: Tensor) -> None:
+        """Set the timing prior's tables from the fit takes: ``survival`` (A, D + 2) segments
+        of each action lasting more than d frames (``training.floors.duration_survival``; cut
+        or padded to ``timing_frames``), ``successors`` (A, O1, 2) the successor pair of each
+        current pair, -1 where none (``training.floors.successor_table``)."""
+        if not self.cfg.timing_prior:
+            raise ValueError("this decoder has no timing prior (DecoderConfig.timing_prior)")
+        A, O1, width = self.A, self.O1, self.timing_survival.shape[1]
+        if survival.shape[0] != A or successors.shape != (A, O1, 2):
+            raise ValueError(
+                f"timing prior tables of shapes {tuple(survival.shape)} and "
+                f"{tuple(successors.shape)}; the decoder's vocabulary needs ({A}, D) and "
+                f"({A}, {O1}, 2)"
+            )
+        table = torch.zeros(A, width)
+        n = min(width - 1, survival.shape[1])  # the last column stays 0: older has ended
+        table[:, :n] = torch.as_tensor(survival[:, :n], dtype=table.dtype)
+        self.timing_survival.copy_(table)
+        self.timing_successor.copy_(torch.as_tensor(successors))
+
+    def timing(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The timing prior per hand and step: (B, 2, P, A) and (B, 2, P, O1), (1 - p_k) on the
+        current pair and p_k on its successor; zeros for an unlabelled hand."""
+        a, o = batch["action"], batch["object"]  # (B, 2)
+        ac, oc = a.clamp_min(0), o.clamp_min(0)
+        succ = self.timing_successor[ac, oc]  # (B, 2, 2)
+        ok = (a >= 0) & (succ[..., 0] >= 0)
+        ahead = torch.arange(1, self.P + 1, device=a.device) * self.stride  # (P,) frames
+        p = ended_probability(self.timing_survival, ac, elapsed_frames(batch), ahead)
+        p = (p * ok[..., None])[..., None]  # (B, 2, P, 1)
+        cur_a, cur_o = one_hot(a, self.A)[:, :, None], one_hot(o, self.O1)[:, :, None]
+        suc_a, suc_o = one_hot(succ[..., 0], self.A), one_hot(succ[..., 1], self.O1)  # (B, 2, C)
+        pa = (1 - p) * cur_a + p * suc_a[:, :, None]  # (B, 2, P, A)
+        po = (1 - p) * cur_o + p * suc_o[:, :, None]  # (B, 2, P, O1)
+        return pa, po
 
     def _pair(self, a: Tensor, o: Tensor, gt_a: Tensor | None, gt_o: Tensor | None) -> Tensor:
         """Stage-1/2 logits (B, 2, A), (B, 2, O1) -> what the next stage sees (B, 2, A + O1)."""
@@ -130,6 +174,10 @@ class MultiStageDecoder(nn.Module):
         if self.cfg.copy_skip:
             next_a = next_a + self.copy_gain[0, 0] * cur[..., :A]
             next_o = next_o + self.copy_gain[1, 0] * cur[..., A:]
+        if self.cfg.timing_prior:
+            pa, po = self.timing(batch)  # (B, 2, P, A), (B, 2, P, O1): step 1 is t + stride
+            next_a = next_a + self.timing_gain[0, 0] * pa[:, :, 0].to(next_a.dtype)
+            next_o = next_o + self.timing_gain[1, 0] * po[:, :, 0].to(next_o.dtype)
         if self.cfg.copy_gate:
             next_o = copy_mixture(next_o, self.next_gate(x1), cur[..., A:])  # (B, 2, O1)
         nxt = self._pair(next_a, next_o, batch.get("next_action"), batch.get("next_object"))
@@ -179,6 +227,11 @@ class MultiStageDecoder(nn.Module):
             g = self.copy_gain[:, 1:, None]  # (2, P, 1): per step
             act = act + g[0] * one_hot(batch["action"], self.A)[:, :, None]  # (B, 2, 1, A)
             obj = obj + g[1] * cur_o
+        if self.cfg.timing_prior:
+            pa, po = self.timing(batch)  # (B, 2, P, A), (B, 2, P, O1)
+            g = self.timing_gain[:, 1:, None]  # (2, P, 1): per step
+            act = act + g[0] * pa.to(act.dtype)
+            obj = obj + g[1] * po.to(obj.dtype)
         if self.cfg.copy_gate:
             gate = self.horizon_gate(out).transpose(1, 2)  # (B, P, 2) -> (B, 2, P)
             obj = copy_mixture(obj, gate, cur_o)

@@ -11,7 +11,17 @@ the same windows and masks as the models:
   per segment and hand; a pair never seen in training falls back to the most frequent successor
   of its action, then to repeating), *repeat current* for a_{t+1} and the horizon, and
   *constant velocity* for motion (the displacement over the last history step, S frames,
-  extrapolated linearly to every prediction step; hold where the previous step is missing).
+  extrapolated linearly to every prediction step; hold where the previous step is missing);
+* ``timing_hold``: *successor on time*: each hand's current segment ends when the training
+  takes' segment durations say it most probably has, and the successor pair follows. For
+  prediction step k (frame t + k * stride) with the current segment e frames old, the chance
+  that it has ended is p_k = P(D <= e + k * stride | D > e) over the training segments of the
+  current action (durations D in frames, counted once per segment and hand; the last segment of
+  a take counts with its cut length), and the successor is predicted where
+  p_k * q > 1 - p_k, q the share of the current pair's transitions that go to its most frequent
+  successor (the label more probable under those statistics). That rule gives a_{t+1}, o_{t+1}
+  (step 1) and every horizon step; a_F, o_F are *successor*, motion *hold position*. A single
+  switch per horizon (the successor's own end is not predicted).
 
 A model that does not beat these on held-out subjects has not learnt the task.
 """
@@ -26,9 +36,10 @@ from bimacs_pipeline.graphs.config import WindowSpec
 from taskgraph_models.batch import object_class
 from taskgraph_models.data import GraphWindows
 from taskgraph_models.models.features import one_hot
+from taskgraph_models.models.timing import elapsed_frames, ended_probability
 from taskgraph_models.training.metrics import evaluate
 
-FLOORS = ("repeat_hold", "successor_velocity")
+FLOORS = ("repeat_hold", "successor_velocity", "timing_hold")
 
 
 def transition_counts(ds: GraphWindows) -> np.ndarray:
@@ -63,6 +74,36 @@ def successor_table(ds: GraphWindows) -> np.ndarray:
     return np.stack([np.where(best >= 0, best // O1, -1), np.where(best >= 0, best % O1, -1)], -1)
 
 
+def successor_share(ds: GraphWindows) -> np.ndarray:
+    """(A, O + 1) float64: the share of each pair's transitions in ``ds`` that go to the pair
+    :func:`successor_table` predicts (its action's share where the pair was never seen, 0 where
+    neither was): how often a switch predicted from that table is right."""
+    counts = transition_counts(ds)
+    by_action = counts.sum(1)  # (A, A * O1)
+    pair = counts.max(-1) / np.maximum(counts.sum(-1), 1)  # (A, O1)
+    action = by_action.max(-1) / np.maximum(by_action.sum(-1), 1)  # (A,)
+    return np.where(counts.sum(-1) > 0, pair, action[:, None])
+
+
+def duration_survival(ds: GraphWindows) -> np.ndarray:
+    """(A, D_max + 2) int64: per action, how many of the training segments of ``ds`` (each
+    once per hand, as in :func:`transition_counts`) last more than d frames, d = 0..D_max + 1
+    (the last column is 0)."""
+    st = ds.store
+    A = len(st.meta.vocabulary["actions"])
+    seg = np.unique(st.segment[ds.frames].ravel())  # (G',) every training segment once
+    G = len(st.seg_start)
+    cols = [st.segment[:, h][st.seg_hand[st.segment[:, h]] == h] for h in (0, 1)]
+    length = np.bincount(np.concatenate(cols), minlength=G)[seg]  # (G',) frames
+    a = st.seg_action[seg]
+    keep = a >= 0
+    d_max = int(length.max()) if len(length) else 0
+    # survival[a, d] = #(length > d): counts of each (action, length), summed from the top
+    hist = np.zeros((A, d_max + 2), np.int64)
+    np.add.at(hist, (a[keep], length[keep]), 1)
+    return hist[:, ::-1].cumsum(1)[:, ::-1] - hist  # (A, D_max + 2)
+
+
 def successor_log_prior(ds: GraphWindows, alpha: float = 0.5) -> np.ndarray:
     """(A, O + 1, A) float32: log p(a_F | a_t, o_t class) in the training dataset ``ds``, each
     count smoothed by ``alpha``; a pair never seen in training backs off to its action's
@@ -81,21 +122,40 @@ class Floor(nn.Module):
     """A trivial predictor with the models' interface (``floor(batch) -> outputs``)."""
 
     def __init__(self, kind: str, n_actions: int, n_objects: int, window: WindowSpec,
-                 successors: np.ndarray | None = None) -> None:  # fmt: skip
+                 successors: np.ndarray | None = None, survival: np.ndarray | None = None,
+                 share: np.ndarray | None = None) -> None:  # fmt: skip
         super().__init__()
         if kind not in FLOORS:
             raise ValueError(f"unknown floor {kind!r}; known: {', '.join(FLOORS)}")
-        if kind == "successor_velocity" and successors is None:
-            raise ValueError("the successor floor needs the training takes' successor table")
+        if kind != "repeat_hold" and successors is None:
+            raise ValueError(f"the {kind} floor needs the training takes' successor table")
+        if kind == "timing_hold" and (survival is None or share is None):
+            raise ValueError("the timing floor needs the training takes' segment durations "
+                             "and successor shares")  # fmt: skip
         self.kind, self.A, self.O1, self.P = kind, n_actions, n_objects + 1, window.P
+        self.stride = window.stride  # frames per prediction step
         self.steps_per_history = window.stride / window.S  # prediction / history step, frames
         self.successors = None if successors is None else torch.as_tensor(successors)
+        self.survival = None if survival is None else torch.as_tensor(survival)
+        self.share = None if share is None else torch.as_tensor(share)
 
     @classmethod
     def for_fold(cls, kind: str, train: GraphWindows) -> Floor:
-        succ = successor_table(train) if kind == "successor_velocity" else None
+        succ = successor_table(train) if kind != "repeat_hold" else None
+        timing = kind == "timing_hold"
         A = len(train.store.meta.vocabulary["actions"])
-        return cls(kind, A, train.n_objects, train.spec, succ)
+        return cls(kind, A, train.n_objects, train.spec, succ,
+                   duration_survival(train) if timing else None,
+                   successor_share(train) if timing else None)  # fmt: skip
+
+    def _switched(self, batch: dict[str, Tensor], known: Tensor) -> Tensor:
+        """(B, 2, P) bool: where the timing rule predicts the current segment has ended by
+        prediction step k (module docstring)."""
+        a, o = batch["action"].clamp_min(0), batch["object"].clamp_min(0)  # (B, 2)
+        ahead = torch.arange(1, self.P + 1) * self.stride  # (P,) frames
+        ended = ended_probability(self.survival, a, elapsed_frames(batch), ahead)  # (B, 2, P)
+        q = self.share[a, o].to(ended.dtype)[..., None]  # (B, 2, 1)
+        return known[..., None] & (ended * q > 1 - ended)
 
     def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         a, o = batch["action"], batch["object"]  # (B, 2)
@@ -106,6 +166,11 @@ class Floor(nn.Module):
             s = self.successors[a.clamp_min(0), o.clamp_min(0)]  # (B, 2, 2)
             ok = known & (s[..., 0] >= 0)
             fa, fo = torch.where(ok, s[..., 0], a), torch.where(ok, s[..., 1], o)
+        ha, ho = a[..., None].expand(-1, -1, P), o[..., None].expand(-1, -1, P)  # (B, 2, P)
+        if self.kind == "timing_hold":
+            sw = self._switched(batch, known & ok)  # (B, 2, P)
+            ha = torch.where(sw, fa[..., None], ha)
+            ho = torch.where(sw, fo[..., None], ho)
         pos, valid = batch["pos"], batch["pos_valid"]  # (B, N, H, 3), (B, N, H)
         now = pos[:, :, -1]  # (B, N, 3)
         k = torch.arange(1, P + 1, dtype=now.dtype)[None, None, :, None]  # (1, 1, P, 1)
@@ -115,12 +180,12 @@ class Floor(nn.Module):
             v = torch.where(both, now - pos[:, :, -2], 0.0)  # (B, N, 3) per history step
             motion = motion + v[:, :, None] * k * self.steps_per_history
         return {
-            "next_action": one_hot(a, A),
-            "next_object": one_hot(o, O1),
+            "next_action": one_hot(ha[..., 0], A),
+            "next_object": one_hot(ho[..., 0], O1),
             "future_action": one_hot(fa, A),
             "future_object": one_hot(fo, O1),
-            "horizon_action": one_hot(a, A)[:, :, None].expand(-1, -1, P, -1),
-            "horizon_object": one_hot(o, O1)[:, :, None].expand(-1, -1, P, -1),
+            "horizon_action": one_hot(ha, A),  # (B, 2, P, A)
+            "horizon_object": one_hot(ho, O1),
             "motion": motion,
         }
 

@@ -36,7 +36,12 @@ from taskgraph_models.bundle import CONFIG, Bundle, load_optimizer_state, read_c
 from taskgraph_models.data import GraphWindows, validation_takes
 from taskgraph_models.device import resolve_device, to_device
 from taskgraph_models.models import build_model
-from taskgraph_models.training.floors import floor_metrics, successor_log_prior
+from taskgraph_models.training.floors import (
+    duration_survival,
+    floor_metrics,
+    successor_log_prior,
+    successor_table,
+)
 from taskgraph_models.training.loss import TaskLoss
 from taskgraph_models.training.metrics import MetricAccumulator, evaluate, skill
 from taskgraph_models.training.schedule import lr_factor
@@ -201,6 +206,9 @@ def train_run(
         model = build_model(model_name, vocab, window=window, **(model_overrides or {}))
         if model.decoder.cfg.successor_prior:  # from the fit takes only, never validation
             model.decoder.init_successor_prior(torch.as_tensor(successor_log_prior(train_ds)))
+        if model.decoder.cfg.timing_prior:  # the same: the fit takes' durations and successors
+            model.decoder.init_timing_prior(torch.as_tensor(duration_survival(train_ds)),
+                                            torch.as_tensor(successor_table(train_ds)))  # fmt: skip
     model.to(device)
     params = trainable(model) if trainable else [p for p in model.parameters()]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)

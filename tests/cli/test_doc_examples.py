@@ -102,6 +102,8 @@ NOT_RUN: dict[tuple[str, str], str] = {
     ("docs/sweeps.md", "taskgraph sweep configs/kit_single_task.toml --executor ray"):
         "needs the KIT shards of configs/kit_single_task.toml",
     ("docs/sweeps.md", "#!/bin/bash"): "needs a SLURM cluster",
+    ("docs/training.md", "taskgraph baselines --shards runs/shards/mixed --out runs/s17/baselines"):
+        "needs the mixed real shards of docs/results.md (runs/shards/mixed)",
 }  # fmt: skip
 #: docs whose blocks are listed in NOT_RUN without a marker yet (edited on another branch)
 MARKS_PENDING: set[str] = set()

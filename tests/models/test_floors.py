@@ -9,9 +9,15 @@ import numpy as np
 import pytest
 import torch
 
+from bimacs_pipeline.graphs.config import WindowSpec
 from taskgraph_models.batch import IGNORE
 from taskgraph_models.data import GraphWindows, loso_takes, validation_takes
-from taskgraph_models.training.floors import Floor, floor_metrics, successor_table
+from taskgraph_models.training.floors import (
+    Floor,
+    duration_survival,
+    floor_metrics,
+    successor_table,
+)
 from taskgraph_models.training.metrics import METRICS, MetricAccumulator, evaluate, skill
 from taskgraph_models.training.schedule import lr_factor
 
@@ -44,6 +50,67 @@ def test_successor_floor_beats_repeating_on_the_future_segment(real_store):
     rep, suc = floors["repeat_hold"], floors["successor_velocity"]
     assert suc["a_future"] > rep["a_future"] + 0.3  # the next different segment is predictable
     assert suc["a_next"] == rep["a_next"]  # a_{t+1} repeats in both
+
+
+def _timing_batch(elapsed: int, t: int = 100) -> dict[str, torch.Tensor]:
+    """One sample, left hand doing action 0 on object 1 for ``elapsed`` frames, right hand
+    unlabelled; no scene (the timing floor reads labels only)."""
+    return {
+        "action": torch.tensor([[0, -1]]), "object": torch.tensor([[1, IGNORE]]),
+        "t": torch.tensor([t]), "past_start": torch.tensor([[[t - elapsed], [0]]]),
+        "pos": torch.zeros(1, 1, 2, 3), "pos_valid": torch.ones(1, 1, 2, dtype=torch.bool),
+    }  # fmt: skip
+
+
+def test_timing_floor_switches_when_the_training_durations_say_the_segment_has_ended():
+    """Action 0 always lasts 30 frames in training and is followed by (1, 0): a segment 5 frames
+    old has ended by step k (5 + 10 k frames) from k = 3 on; with a successor share q the
+    switch needs P(ended) * q > 1 - P(ended), the more probable label."""
+    window = WindowSpec(H=2, S=10, P=5, n_past=1, stride=10)
+    successors = np.full((2, 3, 2), -1)
+    successors[0, 1] = (1, 0)
+    survival = np.zeros((2, 32), np.int64)
+    survival[0, :30] = 4  # four segments of action 0, each 30 frames: 4 last more than d < 30
+
+    def horizon(share: float, elapsed: int, surv: np.ndarray = survival) -> list[int]:
+        q = np.zeros((2, 3))
+        q[0, 1] = share
+        floor = Floor("timing_hold", 2, 2, window, successors, surv, q)
+        return floor(_timing_batch(elapsed))["horizon_action"][0, 0].argmax(-1).tolist()
+
+    assert horizon(1.0, 5) == [0, 0, 1, 1, 1]
+    assert horizon(1.0, 25) == [1, 1, 1, 1, 1]  # 35 frames: past every training duration
+    assert horizon(0.4, 5) == [0, 0, 1, 1, 1]  # ended for certain: any share switches
+    half = survival.copy()
+    half[0, 20:30] = 2  # two of the four end after 20 frames instead
+    # at e = 15 (4 alive), step 1 reaches 25 frames: P(ended) = 1/2
+    assert horizon(1.0, 15, half) == [0, 1, 1, 1, 1]  # 0.5 * 1 > 0.5 is false: repeat at k=1
+    assert horizon(0.9, 5, half) == [0, 0, 1, 1, 1]  # k = 2: 0.5 * 0.9 < 0.5; k = 3: certain
+    out = Floor("timing_hold", 2, 2, window, successors, survival, np.ones((2, 3)))(
+        _timing_batch(25)
+    )
+    assert out["next_action"][0, 0].argmax() == 1  # a_{t+1} is the rule's first step
+    assert out["next_object"][0, 0].argmax() == 0
+    assert not out["horizon_action"][0, 1].any()  # the unlabelled hand predicts nothing
+
+
+def test_timing_floor_counts_segment_durations_and_beats_repeating_on_the_horizon(real_store):
+    train, test = _fold(real_store)
+    surv = duration_survival(train)
+    st = real_store
+    g = np.unique(st.segment[train.frames].ravel())  # the fold's training segments
+    top = np.bincount(st.seg_action[g][st.seg_action[g] >= 0]).argmax()
+    # recounted: survival at d is the number of its segments lasting more than d frames
+    mine = np.zeros_like(surv[top])
+    for i in g[st.seg_action[g] == top]:
+        mine[: (st.segment[:, st.seg_hand[i]] == i).sum()] += 1
+    assert (surv[top] == mine).all() and surv[:, -1].sum() == 0
+    floors = floor_metrics(train, test)
+    rep, tim = floors["repeat_hold"], floors["timing_hold"]
+    assert tim["a_horizon"] > rep["a_horizon"] + 0.03  # timing carries over to a new person
+    assert tim["o_horizon"] > rep["o_horizon"]
+    assert tim["a_future"] == floors["successor_velocity"]["a_future"]
+    assert tim["motion_rmse_m"] == rep["motion_rmse_m"]
 
 
 def test_successor_table_counts_each_segment_once(real_store):

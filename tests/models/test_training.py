@@ -193,8 +193,10 @@ def test_cross_validation_tables_and_plot(store, tmp_path):
     runs = df[~df.model.str.startswith("floor:")]
     assert len(runs) == 4  # 2 models x 2 held-out subjects x 1 seed
     floors = df[df.model.str.startswith("floor:")]
-    assert sorted(floors.model.unique()) == ["floor:repeat_hold", "floor:successor_velocity"]
-    assert len(floors) == 4 and (floors.seed == -1).all()
+    assert sorted(floors.model.unique()) == [
+        "floor:repeat_hold", "floor:successor_velocity", "floor:timing_hold"
+    ]  # fmt: skip
+    assert len(floors) == 6 and (floors.seed == -1).all()  # 3 floors x 2 held-out subjects
     for f in ("results.csv", "results.json", "summary.md", "results.png"):
         assert (tmp_path / "cv" / f).stat().st_size > 0
     md = (tmp_path / "cv" / "summary.md").read_text()
@@ -254,7 +256,7 @@ def test_cli_models_and_cv(tiny_shards, tmp_path):
     assert r.exit_code == 0, r.output
     for s in store_subjects(tiny_shards):
         assert f"floor:repeat_hold @ {s}" in r.output
-    assert (tmp_path / "b" / "results.csv").read_text().count("floor:") == 4
+    assert (tmp_path / "b" / "results.csv").read_text().count("floor:") == 6  # 3 x 2 subjects
     r = CliRunner().invoke(
         app, ["cv", "--shards", str(tiny_shards), "--out", str(tmp_path / "x"), "--model", "nope"]
     )
@@ -273,18 +275,23 @@ def test_cli_decoder_options_reach_the_checkpoint(tiny_shards, tmp_path):
     assert dec["model_config"]["decoder"]["scene_drop"] == 0.5
     assert dec["model_config"]["decoder"]["dropout"] == 0.1
     r = CliRunner().invoke(app, ["cv", *base, "--out", str(tmp_path / "c"), "--seeds", "1",
-                                 "--scene-drop", "0.25", "--successor-prior"])  # fmt: skip
+                                 "--scene-drop", "0.25", "--successor-prior",
+                                 "--timing-prior"])  # fmt: skip
     assert r.exit_code == 0, r.output
     cfgs = sorted((tmp_path / "c").glob("decoder_only/*/seed0/final"))
     assert cfgs
     for cfg in cfgs:
         dec = orjson.loads((cfg / "config.json").read_bytes())["model_config"]["decoder"]
         assert dec["scene_drop"] == 0.25 and dec["successor_prior"] is True
-        assert Bundle.from_pretrained(cfg).model.decoder.successor_logits.abs().sum() > 0
+        assert dec["timing_prior"] is True
+        decoder = Bundle.from_pretrained(cfg).model.decoder
+        assert decoder.successor_logits.abs().sum() > 0
+        assert decoder.timing_survival.sum() > 0
     r = CliRunner().invoke(app, ["train", *base, "--out", str(tmp_path / "p")])
     dec = orjson.loads((tmp_path / "p" / "final" / "config.json").read_bytes())
     assert dec["model_config"]["decoder"]["scene_drop"] == 0.0
     assert dec["model_config"]["decoder"]["successor_prior"] is False
+    assert dec["model_config"]["decoder"]["timing_prior"] is False
     r = CliRunner().invoke(app, ["train", *base, "--out", str(tmp_path / "x"),
                                  "--scene-drop", "1.5"])  # fmt: skip
     assert r.exit_code == 2

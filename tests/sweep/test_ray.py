@@ -90,7 +90,7 @@ def test_killed_worker_is_retried_and_the_aggregate_equals_local(shards, cluster
     assert not run_sweep(local_plan, "local", monitor=Monitor([], live=False)).failed
     a = _results(plan.out / "cooking" / "results.csv")
     b = _results(local_plan.out / "cooking" / "results.csv")
-    assert len(a) == len(b) == 4 + 2  # floors: 2 kinds x 2 folds; runs: 2 folds x 1 seed
+    assert len(a) == len(b) == 6 + 2  # floors: 3 kinds x 2 folds; runs: 2 folds x 1 seed
     pd.testing.assert_frame_equal(a, b, check_exact=True)
     print(f"ray sweep with a killed worker: {took:.1f} s")
 
