@@ -130,10 +130,9 @@ SuccessorPriorOpt = Annotated[
 
 
 TimingPriorOpt = Annotated[
-    bool, typer.Option(help="decoder: a_{t+1}, o_{t+1} and horizon logits get the timing "
-                       "floor's rule (the current pair until the fit takes' durations say it "
-                       "ended, then its successor) with a learnt gain (DecoderConfig."
-                       "timing_prior)")
+    bool, typer.Option(help="decoder: the horizon logits get the timing floor's rule (the "
+                       "current pair until the fit takes' durations say it ended, then its "
+                       "successor) with a learnt gain per step (DecoderConfig.timing_prior)")
 ]
 
 

@@ -118,13 +118,14 @@ class DecoderConfig:
     #: AdamW steps), and it reads the current pair, which a_F is defined by, where stage 2 reads
     #: the predicted next one (docs/training.md, "The successor prior"). Off: the paper's stage 2
     successor_prior: bool = False
-    #: silent: the timing floor's rule as a prior on a_{t+1}, o_{t+1} and each horizon step:
-    #: per hand, (1 - p_k) onehot(current pair) + p_k onehot(its successor), p_k the chance
-    #: that the current segment has ended by step k given how long it has lasted (the fit
-    #: takes' segment durations of its action, ``models.timing``), added to the logits with a
-    #: learnt gain per step started at ``copy_init``. "Lift ends about a second in" is then the
-    #: starting point, not a reading of rotary offsets the action decoder has to learn
-    #: (docs/training.md, "The timing floor"). Off: the paper's decoder
+    #: silent: the timing floor's rule as a prior on each horizon step a_{t+1:t+P},
+    #: o_{t+1:t+P}: per hand, (1 - p_k) onehot(current pair) + p_k onehot(its successor), p_k the
+    #: chance that the current segment has ended by step k given how long it has lasted (the
+    #: fit takes' segment durations of its action, ``models.timing``), added to the logits with
+    #: a learnt gain per step started at ``copy_init``. "Lift ends about a second in" is then the
+    #: starting point, not a reading of rotary offsets the action decoder has to learn. Not on
+    #: stage 1, whose a_{t+1} stage 2 reads (docs/training.md, "The timing floor"). Off: the
+    #: paper's decoder
     timing_prior: bool = False
     #: the longest segment age the prior's duration table resolves, in frames (60 s at 30 fps):
     #: a segment older than that counts as ended

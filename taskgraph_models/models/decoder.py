@@ -18,7 +18,7 @@ action, the strongest trivial predictor, is one parameter away; and a copy gate 
 mixes the current object o_t into every object prediction (o_{t+1}, o_F, each horizon step) with
 an input-dependent probability, as a pointer-generator network copies a source token. With
 ``timing_prior`` the timing floor's rule (the current pair until the fit takes' durations say
-it has ended, then its successor) is added to the same logits with a learnt gain per step.
+it has ended, then its successor) is added to the horizon logits with a learnt gain per step.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ class MultiStageDecoder(nn.Module):
         if cfg.timing_prior:  # the fit takes' durations and successors; set by the trainer
             self.register_buffer("timing_survival", torch.zeros(A, cfg.timing_frames + 2))
             self.register_buffer("timing_successor", torch.full((A, O1, 2), -1))
-            self.timing_gain = nn.Parameter(torch.full((2, 1 + self.P), cfg.copy_init))
+            self.timing_gain = nn.Parameter(torch.full((2, self.P), cfg.copy_init))
 
     @torch.no_grad()
     def init_successor_prior(self, log_prior: Tensor) -> None:
@@ -174,10 +174,6 @@ class MultiStageDecoder(nn.Module):
         if self.cfg.copy_skip:
             next_a = next_a + self.copy_gain[0, 0] * cur[..., :A]
             next_o = next_o + self.copy_gain[1, 0] * cur[..., A:]
-        if self.cfg.timing_prior:
-            pa, po = self.timing(batch)  # (B, 2, P, A), (B, 2, P, O1): step 1 is t + stride
-            next_a = next_a + self.timing_gain[0, 0] * pa[:, :, 0].to(next_a.dtype)
-            next_o = next_o + self.timing_gain[1, 0] * po[:, :, 0].to(next_o.dtype)
         if self.cfg.copy_gate:
             next_o = copy_mixture(next_o, self.next_gate(x1), cur[..., A:])  # (B, 2, O1)
         nxt = self._pair(next_a, next_o, batch.get("next_action"), batch.get("next_object"))
@@ -229,7 +225,7 @@ class MultiStageDecoder(nn.Module):
             obj = obj + g[1] * cur_o
         if self.cfg.timing_prior:
             pa, po = self.timing(batch)  # (B, 2, P, A), (B, 2, P, O1)
-            g = self.timing_gain[:, 1:, None]  # (2, P, 1): per step
+            g = self.timing_gain[:, :, None]  # (2, P, 1): per step
             act = act + g[0] * pa.to(act.dtype)
             obj = obj + g[1] * po.to(obj.dtype)
         if self.cfg.copy_gate:

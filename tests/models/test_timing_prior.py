@@ -1,5 +1,5 @@
-"""The decoder's timing prior: the timing floor's rule on the a_{t+1}, o_{t+1} and horizon
-logits, from the fit takes' segment durations (``DecoderConfig.timing_prior``,
+"""The decoder's timing prior: the timing floor's rule on the horizon logits, from the fit
+takes' segment durations (``DecoderConfig.timing_prior``,
 docs/training.md)."""
 
 from __future__ import annotations
@@ -41,7 +41,14 @@ def test_a_model_dominated_by_the_prior_predicts_the_timing_rule(real_store):
         model.decoder.copy_gain.zero_()
     b = test.batch(np.arange(0, len(test), 7))
     with torch.no_grad():
-        got = model(b)["horizon_action"].argmax(-1)  # (B, 2, P)
+        out = model(b)
+        got = out["horizon_action"].argmax(-1)  # (B, 2, P)
+        model.decoder.timing_gain.zero_()
+        without = model(b)
+    # stage 1 (a_{t+1}, o_{t+1}), which stage 2 reads, does not see the prior
+    for key in ("next_action", "next_object", "future_action"):
+        torch.testing.assert_close(out[key], without[key])
+    assert not torch.equal(out["horizon_action"], without["horizon_action"])
     A = len(real_store.meta.vocabulary["actions"])
     floor = Floor("timing_hold", A, test.n_objects, test.spec, successor_table(train),
                   duration_survival(train), np.ones((A, test.n_objects + 1)))  # fmt: skip
@@ -62,8 +69,8 @@ def test_the_prior_refuses_a_wrong_vocabulary_or_a_decoder_without_it(real_store
     with pytest.raises(ValueError, match="no timing prior"):
         build_model("mpnn", window=train.spec, **TINY).decoder.init_timing_prior(surv, succ)
     # a table longer than timing_frames is cut, and its last column says "ended"
-    short = build_model("mpnn", window=train.spec,
-                        **{**TINY, "decoder": {**PRIOR["decoder"], "timing_frames": 10}})  # fmt: skip
+    cut = {**TINY, "decoder": {**PRIOR["decoder"], "timing_frames": 10}}
+    short = build_model("mpnn", window=train.spec, **cut)
     short.decoder.init_timing_prior(surv, succ)
     table = short.decoder.timing_survival
     assert table.shape[1] == 12 and (table[:, -1] == 0).all()
