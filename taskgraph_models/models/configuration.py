@@ -128,8 +128,8 @@ class DecoderConfig:
     #: paper's decoder
     timing_prior: bool = False
     #: the longest segment age the prior's duration table resolves, in frames (60 s at 30 fps):
-    #: a segment older than that counts as ended
-    timing_frames: Annotated[int, Field(ge=1, le=1_000_000)] = 1800
+    #: a segment older than that counts as ended (bounded: the table is A x (timing_frames + 2))
+    timing_frames: Annotated[int, Field(ge=1, le=100_000)] = 1800
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,9 @@ CONFIG_CASES = {
     ),
     "K huge": (_set("model_config", "K", 10**6), r"model_config\.K: .*256"),
     "dropout 1": (_set("model_config", "decoder", "dropout", 1.0), r"decoder\.dropout"),
+    "timing table huge": (
+        _set("model_config", "decoder", "timing_frames", 10**7), r"decoder\.timing_frames"
+    ),
     "rope_base NaN (null)": (_set("model_config", "rope_base", None), r"rope_base"),
     "vocab sizes inconsistent": (_set("model_config", "vocab", "n_actions", 3), r"model sized"),
     "std 0": (_set("standardiser", "std", [0.0, 1.0, 1.0]), r"standardiser\.std\.0"),
