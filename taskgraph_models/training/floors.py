@@ -92,9 +92,8 @@ def duration_survival(ds: GraphWindows) -> np.ndarray:
     st = ds.store
     A = len(st.meta.vocabulary["actions"])
     seg = np.unique(st.segment[ds.frames].ravel())  # (G',) every training segment once
-    G = len(st.seg_start)
-    cols = [st.segment[:, h][st.seg_hand[st.segment[:, h]] == h] for h in (0, 1)]
-    length = np.bincount(np.concatenate(cols), minlength=G)[seg]  # (G',) frames
+    # each hand's column indexes that hand's segments: a segment's frames are its count
+    length = np.bincount(st.segment.ravel(), minlength=len(st.seg_start))[seg]  # (G',) frames
     a = st.seg_action[seg]
     keep = a >= 0
     d_max = int(length.max()) if len(length) else 0

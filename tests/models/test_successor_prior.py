@@ -10,24 +10,19 @@ import pytest
 import torch
 
 from taskgraph_models.bundle import Bundle
-from taskgraph_models.data import GraphWindows, loso_takes
+from taskgraph_models.data import GraphWindows
 from taskgraph_models.models import build_model
 from taskgraph_models.training.floors import floor_metrics, successor_log_prior, transition_counts
 from taskgraph_models.training.metrics import evaluate
 from taskgraph_models.training.trainer import TrainConfig, train_run
+from tests._folds import fold
+from tests._tiny_bundle import TINY
 
-TINY = {"d_mp": 16, "decoder": {"d_ff": 16, "mlp_hidden": 16, "motion_hidden": 8}}
 PRIOR = {**TINY, "decoder": {**TINY["decoder"], "successor_prior": True}}
 
 
-def _fold(store, subject="zed/subject_3"):
-    tr, te = loso_takes(store, subject)
-    norm = store.meta.normalisation["folds"][subject]
-    return tr, te, norm, GraphWindows(store, tr, norm), GraphWindows(store, te, norm)
-
-
 def test_log_prior_is_a_distribution_that_follows_the_counts(real_store):
-    *_, train, _ = _fold(real_store)
+    *_, train, _ = fold(real_store)
     lp = successor_log_prior(train)
     counts = transition_counts(train)
     A, O1 = counts.shape[:2]
@@ -47,7 +42,7 @@ def test_log_prior_is_a_distribution_that_follows_the_counts(real_store):
 
 
 def test_an_untrained_model_with_the_prior_scores_the_successor_floor(real_store):
-    *_, train, test = _fold(real_store)
+    *_, train, test = fold(real_store)
     torch.manual_seed(0)
     model = build_model("mpnn", window=train.spec, **PRIOR).eval()
     model.decoder.init_successor_prior(torch.as_tensor(successor_log_prior(train)))
@@ -60,7 +55,7 @@ def test_an_untrained_model_with_the_prior_scores_the_successor_floor(real_store
 
 
 def test_the_prior_refuses_a_wrong_vocabulary_or_a_decoder_without_it(real_store):
-    *_, train, _ = _fold(real_store)
+    *_, train, _ = fold(real_store)
     model = build_model("mpnn", window=train.spec, **PRIOR)
     lp = torch.as_tensor(successor_log_prior(train))
     with pytest.raises(ValueError, match="vocabulary needs"):
@@ -70,7 +65,7 @@ def test_the_prior_refuses_a_wrong_vocabulary_or_a_decoder_without_it(real_store
 
 
 def test_training_starts_from_the_fit_takes_prior_and_the_bundle_keeps_it(real_store, tmp_path):
-    tr, te, norm, *_ = _fold(real_store)
+    tr, te, norm, *_ = fold(real_store)
     cfg = TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=2, seed=1, lr=0.0,
                       validation="none")  # fmt: skip
     train_run(real_store, tr, te, "mpnn", tmp_path / "run", cfg, norm, PRIOR)

@@ -1,6 +1,5 @@
 """The decoder's timing prior: the timing floor's rule on the horizon logits, from the fit
-takes' segment durations (``DecoderConfig.timing_prior``,
-docs/training.md)."""
+takes' segment durations (``DecoderConfig.timing_prior``, docs/training.md)."""
 
 from __future__ import annotations
 
@@ -10,19 +9,14 @@ import torch
 
 from taskgraph_models.batch import IGNORE
 from taskgraph_models.bundle import Bundle
-from taskgraph_models.data import GraphWindows, loso_takes
+from taskgraph_models.data import GraphWindows
 from taskgraph_models.models import build_model
 from taskgraph_models.training.floors import Floor, duration_survival, successor_table
 from taskgraph_models.training.trainer import TrainConfig, train_run
+from tests._folds import fold
+from tests._tiny_bundle import TINY
 
-TINY = {"d_mp": 16, "decoder": {"d_ff": 16, "mlp_hidden": 16, "motion_hidden": 8}}
 PRIOR = {**TINY, "decoder": {**TINY["decoder"], "timing_prior": True}}
-
-
-def _fold(store, subject="zed/subject_3"):
-    tr, te = loso_takes(store, subject)
-    norm = store.meta.normalisation["folds"][subject]
-    return tr, te, norm, GraphWindows(store, tr, norm), GraphWindows(store, te, norm)
 
 
 def _tables(train: GraphWindows) -> tuple[torch.Tensor, torch.Tensor]:
@@ -32,7 +26,7 @@ def _tables(train: GraphWindows) -> tuple[torch.Tensor, torch.Tensor]:
 def test_a_model_dominated_by_the_prior_predicts_the_timing_rule(real_store):
     """With the prior's gain far above every other logit, the horizon's actions are the timing
     floor's with a successor share of 1 (switch once P(ended) > 1/2), step by step."""
-    *_, train, test = _fold(real_store)
+    *_, train, test = fold(real_store)
     torch.manual_seed(0)
     model = build_model("mpnn", window=train.spec, **PRIOR).eval()
     model.decoder.init_timing_prior(*_tables(train))
@@ -61,7 +55,7 @@ def test_a_model_dominated_by_the_prior_predicts_the_timing_rule(real_store):
 
 
 def test_the_prior_refuses_a_wrong_vocabulary_or_a_decoder_without_it(real_store):
-    *_, train, _ = _fold(real_store)
+    *_, train, _ = fold(real_store)
     surv, succ = _tables(train)
     model = build_model("mpnn", window=train.spec, **PRIOR)
     with pytest.raises(ValueError, match="vocabulary needs"):
@@ -80,7 +74,7 @@ def test_the_prior_refuses_a_wrong_vocabulary_or_a_decoder_without_it(real_store
 def test_training_starts_from_the_fit_takes_tables_and_the_bundle_keeps_them(
     real_store, tmp_path
 ):
-    tr, te, norm, *_ = _fold(real_store)
+    tr, te, norm, *_ = fold(real_store)
     cfg = TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=2, seed=1, validation="none")
     train_run(real_store, tr, te, "mpnn", tmp_path / "run", cfg, norm, PRIOR)
     saved = Bundle.from_pretrained(tmp_path / "run" / "final").model.decoder
