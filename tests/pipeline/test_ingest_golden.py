@@ -5,15 +5,25 @@ reader, the folder-at-a-time layout, the one-parse NaN decoding, the streamed pa
 Arrow tables built from buffers): every take's ``take.json`` without its input paths and
 fingerprint, which holds each table's row count, size and sha256. Equal records therefore mean
 byte-identical Parquet tables and identical reports.
+
+The Parquet bytes depend on the writer's version too (pyarrow 27 writes other bytes for the same
+tables than 26 did), so each golden has a companion ``<name>.content.json``: the pyarrow version
+the goldens were written with and, per table, a digest of its decoded content
+(:func:`content_digest`). The content is compared always; the sizes and sha256 of the bytes
+where the installed pyarrow is the goldens' own.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import orjson
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from bimacs_pipeline.ingest.run import ingest
@@ -24,8 +34,21 @@ GOLDEN = Path(__file__).parent / "golden"
 REAL = ZED_TAR.parent
 
 
+#: what of a table record depends on the Parquet writer's version, not on the content
+_BYTES = ("bytes", "sha256")
+
+
+def content_digest(path: Path) -> str:
+    """sha256 of a Parquet table's decoded content: its schema and every column's values as
+    JSON (dictionary columns decoded), whatever bytes the writer chose for them."""
+    t = pq.read_table(path)
+    doc = {"schema": [f"{f.name}:{f.type}" for f in t.schema], "columns": t.to_pydict()}
+    return hashlib.sha256(orjson.dumps(doc, option=orjson.OPT_SERIALIZE_NUMPY)).hexdigest()
+
+
 def records(out: Path) -> dict[str, dict]:
-    """Every take record under ``out``, without what depends on where the inputs lie."""
+    """Every take record under ``out``, without what depends on where the inputs lie, each
+    table's record with its ``content`` digest."""
     got = {}
     for p in sorted((out / "takes").glob("*/*/*/*/take.json")):
         rec = json.loads(p.read_text())
@@ -35,15 +58,29 @@ def records(out: Path) -> dict[str, dict]:
         lab["files"] = [f.rsplit(":", 1)[-1] for f in lab["files"]]
         if "used" in lab:
             lab["used"] = lab["used"].rsplit(":", 1)[-1]
+        for f in rec["files"].values():
+            f["content"] = content_digest(p.parent / f["path"])
         got[rec["take_id"]] = rec
     return got
 
 
-def _compare(got: dict, want: dict) -> None:
+def _compare(got: dict, name: str) -> None:
+    """``got`` against the golden ``name`` and its content companion."""
+    want = json.loads((GOLDEN / f"{name}.json").read_text())
+    content = json.loads((GOLDEN / f"{name}.content.json").read_text())
+    same_writer = pa.__version__ == content["pyarrow"]
     assert sorted(got) == sorted(want)
     for take_id, rec in want.items():
         for key in rec:
-            assert got[take_id][key] == rec[key], (take_id, key)
+            if key != "files":
+                assert got[take_id][key] == rec[key], (take_id, key)
+                continue
+            assert sorted(got[take_id]["files"]) == sorted(rec["files"]), take_id
+            for table, f in rec["files"].items():
+                g = got[take_id]["files"][table]
+                assert g["content"] == content["takes"][take_id][table], (take_id, table)
+                keys = [k for k in f if same_writer or k not in _BYTES]
+                assert {k: g[k] for k in keys} == {k: f[k] for k in keys}, (take_id, table)
 
 
 @pytest.mark.parametrize("jobs", [1, 2])
@@ -52,7 +89,7 @@ def test_synthetic_release_matches_the_golden(tmp_path: Path, jobs: int) -> None
     generate(tmp_path / "rel", SynthConfig(subjects=2, takes=2, nan_rate=0.02, seed=3))
     res = ingest([tmp_path / "rel"], tmp_path / "out", jobs=jobs)
     assert not res.failed
-    _compare(records(tmp_path / "out"), json.loads((GOLDEN / "ingest_synth.json").read_text()))
+    _compare(records(tmp_path / "out"), "ingest_synth")
 
 
 @pytest.mark.real
@@ -63,7 +100,7 @@ def test_real_recordings_match_the_golden(tmp_path: Path) -> None:
         pytest.skip(f"real recordings absent under {REAL}")
     res = ingest(tars, tmp_path / "out", jobs=2)
     assert not res.failed
-    _compare(records(tmp_path / "out"), json.loads((GOLDEN / "ingest_real.json").read_text()))
+    _compare(records(tmp_path / "out"), "ingest_real")
 
 
 def test_cli_and_ingest_leave_pandas_unimported(tmp_path: Path) -> None:
