@@ -33,6 +33,7 @@ from bimacs_taskgraph_cli.taskgraph_options import (
     EpochsOpt,
     Executor,
     ExecutorOpt,
+    HuberOpt,
     LrOpt,
     MaxStepsOpt,
     ModelName,
@@ -140,6 +141,7 @@ def cv(
     patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
     translate_m: TranslateOpt = DEFAULT_TRAIN.translate_m,
     scale_sigma: ScaleOpt = DEFAULT_TRAIN.scale_sigma,
+    motion_huber: HuberOpt = DEFAULT_TRAIN.motion_huber,
     select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
     scene_drop: SceneDropOpt = 0.0,
     decoder_dropout: DecoderDropoutOpt = 0.0,
@@ -157,7 +159,7 @@ def cv(
 
     names = model_names(model)
     cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
-                     paper_settings, translate_m, select_on, scale_sigma)  # fmt: skip
+                     paper_settings, translate_m, select_on, scale_sigma, motion_huber)  # fmt: skip
     overrides = decoder_overrides(scene_drop, decoder_dropout, successor_prior, timing_prior)
     if executor is not Executor.local:
         return cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
@@ -220,6 +222,37 @@ def baselines(
 
 
 @app.command()
+def evaluate(
+    shards: ShardsOpt,
+    bundle: Annotated[
+        list[Path], typer.Option(help="bundle folder (e.g. RUN/final); repeat for an ensemble")
+    ],
+    test_subject: Annotated[str, typer.Option(help="the subject the bundles held out")],
+    out: Annotated[Path | None, typer.Option(help="write results.csv/json, summary.md")] = None,
+    batch: BatchOpt = 256,
+    device: DeviceOpt = Device.cpu,
+) -> None:
+    """Score trained bundles on the subject they held out, each alone and, given several (the
+    seeds of one fold), as their seed ensemble (mean probabilities and motion), beside the
+    fold's trivial floors."""
+    import pandas as pd
+
+    from bimacs_pipeline.graphs import read_store
+    from taskgraph_models.training.bundle_eval import evaluate_bundles
+    from taskgraph_models.training.report import markdown, summarise, write_results
+
+    store = read_store(shards)
+    df = pd.DataFrame(evaluate_bundles(store, bundle, test_subject, batch, device.value))
+    if out is not None:
+        write_results(df, out, f"Bundles on {test_subject}")
+    label = df["model"].where(df["seed"] < 0, df["model"] + " seed " + df["seed"].astype(str))
+    console.print(markdown(summarise(df.assign(row=label), by="row")), soft_wrap=True,
+                  markup=False)  # fmt: skip
+    if out is not None:
+        console.print(f"tables: {out}/results.csv, results.json, summary.md")
+
+
+@app.command()
 def train(
     shards: ShardsOpt,
     out: OutOpt,
@@ -235,6 +268,7 @@ def train(
     patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
     translate_m: TranslateOpt = DEFAULT_TRAIN.translate_m,
     scale_sigma: ScaleOpt = DEFAULT_TRAIN.scale_sigma,
+    motion_huber: HuberOpt = DEFAULT_TRAIN.motion_huber,
     select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
     scene_drop: SceneDropOpt = 0.0,
     decoder_dropout: DecoderDropoutOpt = 0.0,
@@ -258,7 +292,7 @@ def train(
         else store.meta.normalisation["all"]
     )
     cfg = train_cfg(epochs, batch, lr, seed, max_steps, device, validation, patience,
-                     paper_settings, translate_m, select_on, scale_sigma)  # fmt: skip
+                     paper_settings, translate_m, select_on, scale_sigma, motion_huber)  # fmt: skip
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task(name, total=cfg.epochs)
         step_cb = EpochNotes(prog, bar, [name], cfg.epochs)

@@ -113,6 +113,11 @@ ScaleOpt = Annotated[
     float, typer.Option(help="augmentation: std of the log of a random scene scale per sample "
                         "(TrainConfig.scale_sigma; 0: off)", min=0.0)
 ]
+HuberOpt = Annotated[
+    float, typer.Option(help="motion loss: squared error up to this Euclidean error (m), linear "
+                        "beyond (TrainConfig.motion_huber; 0: the paper's squared error)",
+                        min=0.0)
+]
 SceneDropOpt = Annotated[
     float, typer.Option(help="decoder: per-sample probability that stages 1-2 see no scene "
                         "summary (DecoderConfig.scene_drop; 0: off)", min=0.0, max=1.0)
@@ -169,6 +174,7 @@ def train_cfg(
     translate_m: float = DEFAULT_TRAIN.translate_m,
     select_on: str = DEFAULT_TRAIN.select_on,
     scale_sigma: float = DEFAULT_TRAIN.scale_sigma,
+    motion_huber: float = DEFAULT_TRAIN.motion_huber,
 ) -> TrainConfig:
     common = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed,
               "max_steps_per_epoch": max_steps, "device": device.value}  # fmt: skip
@@ -178,7 +184,7 @@ def train_cfg(
         return TrainConfig.paper(**common)
     return TrainConfig(**common, validation=validation.value, patience=patience or None,
                        translate_m=translate_m, select_on=select_on,
-                       scale_sigma=scale_sigma)  # fmt: skip
+                       scale_sigma=scale_sigma, motion_huber=motion_huber)  # fmt: skip
 
 
 def model_names(chosen: list[ModelName]) -> list[str]:

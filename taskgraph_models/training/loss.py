@@ -10,6 +10,13 @@ class frequencies of the training split's labels (all frames, both hands), norma
 switches the weighting off). MSE is the mean over the valid (node, step) entries and the three
 axes, of standardised coordinates or, given the standardisation ``scale`` (3,), of metres: the
 unit beta_MSE weighs is not stated in the paper (docs/training.md measures both).
+
+With ``huber`` > 0 (``TrainConfig.motion_huber``, in the unit of the MSE: metres by default) an
+entry's squared Euclidean error e^2 is replaced past ``huber`` by 2 huber e - huber^2 (the
+same value and slope at e = huber, linear beyond): the loss is the paper's MSE wherever an
+entry is off by less than ``huber``, and a box that jumps (a detector artefact in the target)
+pulls with a bounded gradient instead of one growing with the jump (docs/training.md, "A
+robust motion loss").
 """
 
 from __future__ import annotations
@@ -50,8 +57,11 @@ class TaskLoss(torch.nn.Module):
     """Weighted CE on every action/object objective plus beta_MSE times the motion MSE."""
 
     def __init__(self, action_weight: Tensor, object_weight: Tensor, beta_mse: float = 1000.0,
-                 scale: np.ndarray | None = None) -> None:  # fmt: skip
+                 scale: np.ndarray | None = None, huber: float = 0.0) -> None:  # fmt: skip
         super().__init__()
+        if not huber >= 0.0:
+            raise ValueError(f"huber must be >= 0 (0: squared error), got {huber}")
+        self.huber = float(huber)
         self.register_buffer("action_weight", action_weight)
         self.register_buffer("object_weight", object_weight)
         self.register_buffer(
@@ -61,7 +71,8 @@ class TaskLoss(torch.nn.Module):
 
     @classmethod
     def from_dataset(
-        cls, ds: GraphWindows, beta_mse: float = 1000.0, scale: np.ndarray | None = None
+        cls, ds: GraphWindows, beta_mse: float = 1000.0, scale: np.ndarray | None = None,
+        huber: float = 0.0,
     ) -> TaskLoss:
         """Class weights from the labels of the dataset's frames (the training split)."""
         st = ds.store
@@ -73,14 +84,16 @@ class TaskLoss(torch.nn.Module):
             inverse_frequency(obj.ravel(), ds.n_objects + 1),
             beta_mse,
             scale,
+            huber,
         )
 
     @classmethod
     def uniform(
-        cls, ds: GraphWindows, beta_mse: float = 1000.0, scale: np.ndarray | None = None
+        cls, ds: GraphWindows, beta_mse: float = 1000.0, scale: np.ndarray | None = None,
+        huber: float = 0.0,
     ) -> TaskLoss:
         n_act = len(ds.store.meta.vocabulary["actions"])
-        return cls(torch.ones(n_act), torch.ones(ds.n_objects + 1), beta_mse, scale)
+        return cls(torch.ones(n_act), torch.ones(ds.n_objects + 1), beta_mse, scale, huber)
 
     def _ce(self, logits: Tensor, target: Tensor, weight: Tensor) -> Tensor:
         C = logits.shape[-1]
@@ -99,6 +112,10 @@ class TaskLoss(torch.nn.Module):
             terms[name] = self._ce(out[name], batch[name], self.object_weight)
         m = batch["motion_mask"]  # (B, N, P)
         err = ((out["motion"].float() - batch["motion"]) * self.scale).pow(2).sum(-1)  # (B, N, P)
+        if self.huber:
+            d = self.huber
+            r = err.clamp_min(1e-12).sqrt()  # (B, N, P) Euclidean error (the clamp: sqrt's slope)
+            err = torch.where(r <= d, err, 2 * d * r - d * d)
         terms["motion_mse"] = (err * m).sum() / (3 * m.sum()).clamp_min(1)
         total = sum(v for k, v in terms.items() if k != "motion_mse")
         total = total + self.beta_mse * terms["motion_mse"]

@@ -67,6 +67,9 @@ class TrainConfig:
     beta_mse: float = 1000.0  # paper
     #: the unit of the MSE that beta_MSE weighs: "metres" (m^2) or "standardised" coordinates
     mse_space: str = "metres"
+    #: the motion loss: squared error (0, the paper's) or squared up to this Euclidean error and
+    #: linear beyond (a Huber loss, in the unit of mse_space; training/loss.py)
+    motion_huber: float = 0.0
     grad_clip: float = 1.0
     seed: int = 0
     max_steps_per_epoch: int | None = None  # tests and smoke runs
@@ -216,7 +219,7 @@ def train_run(
         opt.load_state_dict(state)
     weighted = TaskLoss.from_dataset if cfg.class_weights else TaskLoss.uniform
     scale = train_ds.std if cfg.mse_space == "metres" else None
-    loss_fn = weighted(train_ds, cfg.beta_mse, scale).to(device)
+    loss_fn = weighted(train_ds, cfg.beta_mse, scale, cfg.motion_huber).to(device)
     steps_per_epoch = -(-len(train_ds) // cfg.batch_size)
     if cfg.max_steps_per_epoch:
         steps_per_epoch = min(steps_per_epoch, cfg.max_steps_per_epoch)

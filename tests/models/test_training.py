@@ -340,3 +340,44 @@ def test_cli_refuses_an_unknown_select_on(tiny_shards, tmp_path):
     r = CliRunner().invoke(app, ["train", "--shards", str(tiny_shards), "--out", str(tmp_path),
                                  "--select-on", "bogus", "--quiet"])  # fmt: skip
     assert r.exit_code == 2 and "bogus" in r.output and "skill" in r.output
+
+
+def test_huber_motion_loss_is_the_mse_below_delta_and_linear_beyond(store):
+    """``TrainConfig.motion_huber``: entries off by less than delta (metres) cost what the MSE
+    charges; a jump of J metres costs 2 delta J - delta^2 and pulls with a gradient bounded by
+    delta, where the MSE's grows with J."""
+    tr, _, norm = _fold(store)
+    ds = GraphWindows(store, tr, norm)
+    b = ds.batch(np.arange(8))
+    model = build_model("mpnn", window=ds.spec, **TINY)
+    out = {k: v.detach() for k, v in model(b).items()}
+    assert b["motion_mask"].any()
+    mse, hub = TaskLoss.uniform(ds, 1.0, ds.std), TaskLoss.uniform(ds, 1.0, ds.std, huber=0.1)
+    near = out | {"motion": b["motion"] + 0.01 / torch.as_tensor(ds.std)}  # 1 cm per axis
+    assert float(hub(near, b).terms["motion_mse"]) == pytest.approx(
+        float(mse(near, b).terms["motion_mse"]), rel=1e-5)  # fmt: skip
+    J = 2.0  # metres along x on every valid entry
+    jump = torch.zeros_like(b["motion"])
+    jump[..., 0] = J / float(ds.std[0])
+    pred = (b["motion"] + jump).requires_grad_(True)
+    far = out | {"motion": pred}
+    got = hub(far, b).terms["motion_mse"]
+    assert got.item() == pytest.approx((2 * 0.1 * J - 0.1**2) / 3, rel=1e-4)  # mean over axes
+    (g_h,) = torch.autograd.grad(got, pred)
+    (g_m,) = torch.autograd.grad(mse(far, b).terms["motion_mse"], pred)
+    assert float(g_m.abs().max()) / float(g_h.abs().max()) == pytest.approx(J / 0.1, rel=1e-3)
+    assert torch.isfinite(hub(out | {"motion": b["motion"]}, b).total)  # zero error
+    with pytest.raises(ValueError, match="huber"):
+        TaskLoss.uniform(ds, 1.0, ds.std, huber=-1.0)
+
+
+def test_cli_motion_huber_reaches_the_run_config(tiny_shards, tmp_path):
+    r = CliRunner().invoke(app, ["train", "--shards", str(tiny_shards), "--out",
+                                 str(tmp_path / "h"), "--epochs", "1", "--batch", "16",
+                                 "--max-steps", "1", "-q", "--motion-huber", "0.1"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    prov = orjson.loads((tmp_path / "h" / "final" / "config.json").read_bytes())["provenance"]
+    assert prov["train"]["config"]["motion_huber"] == 0.1
+    r = CliRunner().invoke(app, ["train", "--shards", str(tiny_shards), "--out",
+                                 str(tmp_path / "x"), "--motion-huber", "-1"])  # fmt: skip
+    assert r.exit_code == 2

@@ -1,0 +1,80 @@
+"""Score trained bundles, alone and as a seed ensemble, on one held-out subject.
+
+``taskgraph evaluate`` calls :func:`evaluate_bundles`: each bundle's test metrics, the
+ensemble's (:mod:`taskgraph_models.ensemble`) where there are several, and the fold's trivial
+floors, all through the same :class:`~.metrics.MetricAccumulator` on the same windows, as one
+table of rows like those of ``taskgraph cv``. A bundle that saw any of the test takes in its
+fit or validation split is refused: its score would not be a new person's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from bimacs_pipeline.graphs.store import GraphStore
+from bimacs_pipeline.vocab import Vocabulary
+from taskgraph_models.bundle import Bundle, BundleError
+from taskgraph_models.data import GraphWindows, loso_takes
+from taskgraph_models.device import resolve_device
+from taskgraph_models.ensemble import load_ensemble
+from taskgraph_models.training.floors import floor_metrics
+from taskgraph_models.training.metrics import evaluate
+from taskgraph_models.training.report import FLOOR_PREFIX
+
+#: the model name of the ensemble's row: ``<member model>:ensemble`` (``mixed:ensemble`` when
+#: the members are different models)
+ENSEMBLE_SUFFIX = ":ensemble"
+
+
+def check_unseen(store: GraphStore, paths: Sequence[Path], bundles: Sequence[Bundle],
+                 test: np.ndarray, subject: str) -> None:  # fmt: skip
+    """Refuse a bundle whose fit or validation takes include any of the ``test`` takes."""
+    test_ids = {store.meta.takes[k]["take_id"] for k in test}
+    for p, b in zip(paths, bundles, strict=True):
+        shards = b.provenance.get("shards", {})
+        seen = test_ids & set(shards.get("take_ids", []) + shards.get("validation_take_ids", []))
+        if seen:
+            raise BundleError(f"{p}: trained or validated on {len(seen)} of the {len(test_ids)} "
+                              f"test takes of {subject} (e.g. {sorted(seen)[0]}); evaluate it on "
+                              "the subject it held out")  # fmt: skip
+
+
+def ensemble_name(bundles: Sequence[Bundle]) -> str:
+    names = {b.name for b in bundles}
+    return (names.pop() if len(names) == 1 else "mixed") + ENSEMBLE_SUFFIX
+
+
+def evaluate_bundles(
+    store: GraphStore,
+    paths: Sequence[Path],
+    subject: str,
+    batch_size: int = 256,
+    device: str = "cpu",
+) -> list[dict]:
+    """Rows (model, subject, seed, bundle, the metrics): every bundle, their ensemble when
+    there are two or more (seed -1), then the floors fitted on the fold's training takes."""
+    vocab, window = Vocabulary.from_dict(store.meta.vocabulary), store.meta.window
+    ensemble, bundles = load_ensemble(paths, vocab, window)
+    train, test = loso_takes(store, subject)
+    if not len(test):
+        raise ValueError(f"{subject}: the shards hold no test takes of this subject")
+    check_unseen(store, paths, bundles, test, subject)
+    norm = bundles[0].standardiser.to_dict()
+    test_ds = GraphWindows(store, test, norm)
+    dev = resolve_device(device)
+    rows = []
+    for p, b in zip(paths, bundles, strict=True):
+        seed = b.provenance.get("train", {}).get("config", {}).get("seed", -1)
+        m = evaluate(b.model.to(dev), test_ds, batch_size, dev)
+        rows.append({"model": b.name, "subject": subject, "seed": seed, "bundle": str(p), **m})
+    if len(bundles) > 1:
+        m = evaluate(ensemble.to(dev), test_ds, batch_size, dev)
+        rows.append({"model": ensemble_name(bundles), "subject": subject, "seed": -1,
+                     "bundle": ";".join(map(str, paths)), **m})  # fmt: skip
+    floors = floor_metrics(GraphWindows(store, train, norm), test_ds)
+    rows += [{"model": f"{FLOOR_PREFIX}{k}", "subject": subject, "seed": -1, "bundle": "", **v}
+             for k, v in floors.items()]  # fmt: skip
+    return rows

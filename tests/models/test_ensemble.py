@@ -1,0 +1,166 @@
+"""The seed ensemble (taskgraph_models.ensemble) and ``taskgraph evaluate``: the mean of the
+members' probabilities and motion, the refusals, and the rows scored beside the floors."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from bimacs_pipeline.graphs import read_store
+from bimacs_taskgraph_cli.taskgraph import app
+from taskgraph_models.bundle import Bundle, BundleError
+from taskgraph_models.data import GraphWindows, loso_takes
+from taskgraph_models.ensemble import MOTION, SeedEnsemble, load_ensemble
+from taskgraph_models.training.bundle_eval import evaluate_bundles
+from taskgraph_models.training.cv import floor_rows
+from taskgraph_models.training.metrics import METRICS, evaluate
+from taskgraph_models.training.trainer import TrainConfig, train_run
+from tests._synth import synth_shards
+from tests._tiny_bundle import TINY
+
+CFG = TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=3)
+
+
+def _two_seeds(store, root: Path, subject: str, max_steps: int = 3) -> list[Path]:
+    tr, te = loso_takes(store, subject)
+    norm = store.meta.normalisation["folds"][subject]
+    runs = []
+    for seed in (0, 1):
+        cfg = TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=max_steps, seed=seed)
+        train_run(store, tr, te, "mpnn", root / f"s{seed}", cfg, norm, TINY)
+        runs.append(root / f"s{seed}" / "final")
+    return runs
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, list[Path]]:
+    root = tmp_path_factory.mktemp("ens")
+    shards = synth_shards(root, 2, 1, 5)
+    store = read_store(shards)
+    subject = store.meta.split["subjects"][0]
+    return shards, subject, _two_seeds(store, root, subject)
+
+
+def _batch(shards: Path, subject: str, n: int = 12) -> dict[str, torch.Tensor]:
+    store = read_store(shards)
+    _, te = loso_takes(store, subject)
+    ds = GraphWindows(store, te, store.meta.normalisation["folds"][subject])
+    return ds.batch(np.arange(min(n, len(ds))))
+
+
+def test_ensemble_is_the_mean_probability_and_the_mean_motion(synth):
+    shards, subject, paths = synth
+    ens, bundles = load_ensemble(paths)
+    b = _batch(shards, subject)
+    outs = [m.model(b) for m in bundles]
+    got = ens(b)
+    assert set(got) == set(outs[0])
+    for k, v in got.items():
+        if k == MOTION:
+            torch.testing.assert_close(v, (outs[0][k] + outs[1][k]) / 2)
+        else:
+            mean_p = (outs[0][k].softmax(-1) + outs[1][k].softmax(-1)) / 2
+            torch.testing.assert_close(v.exp(), mean_p)
+    # the members differ (else the test above would prove nothing)
+    assert not torch.allclose(outs[0][MOTION], outs[1][MOTION])
+
+
+def test_an_ensemble_of_one_scores_as_its_member(synth):
+    shards, subject, paths = synth
+    ens, (bundle,) = load_ensemble(paths[:1])
+    store = read_store(shards)
+    _, te = loso_takes(store, subject)
+    ds = GraphWindows(store, te, bundle.standardiser.to_dict())
+    assert evaluate(ens, ds) == pytest.approx(evaluate(bundle.model, ds))
+
+
+def test_an_ensemble_cannot_be_put_in_training_mode(synth):
+    ens, _ = load_ensemble(synth[2])
+    with pytest.raises(RuntimeError, match="for evaluation"):
+        ens.train()
+    assert not ens.training and not any(m.training for m in ens.members)
+    with pytest.raises(ValueError, match="at least one member"):
+        SeedEnsemble([])
+
+
+def test_members_of_another_fold_are_refused_naming_both(synth, tmp_path):
+    _, _, paths = synth
+    other = shutil.copytree(paths[1], tmp_path / "other")
+    cfg = json.loads((other / "config.json").read_text())
+    cfg["standardiser"]["mean"][0] += 0.25  # another fold's statistics
+    (other / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(BundleError, match="different folds") as e:
+        load_ensemble([paths[0], other])
+    assert str(other) in str(e.value) and str(paths[0]) in str(e.value)
+
+
+def test_a_bundle_that_saw_the_test_subject_is_refused(synth):
+    shards, subject, paths = synth
+    store = read_store(shards)
+    trained_on = next(s for s in store.meta.split["subjects"] if s != subject)
+    with pytest.raises(BundleError, match="trained or validated on") as e:
+        evaluate_bundles(store, paths, trained_on)
+    assert str(paths[0]) in str(e.value)
+
+
+def test_evaluate_rows_match_the_trainer_and_the_floors(synth):
+    shards, subject, paths = synth
+    store = read_store(shards)
+    rows = pd.DataFrame(evaluate_bundles(store, paths, subject))
+    assert list(rows["model"]) == ["mpnn", "mpnn", "mpnn:ensemble", *(
+        r["model"] for r in floor_rows(store, subjects=[subject]))]  # fmt: skip
+    assert list(rows["seed"][:3]) == [0, 1, -1]
+    for i, p in enumerate(paths):  # the trainer's own test metrics, from the same metric code
+        trained = Bundle.from_pretrained(p).metrics
+        assert {m: rows.loc[i, m] for m in METRICS} == pytest.approx(
+            {m: trained[m] for m in METRICS}, nan_ok=True
+        )
+    floors = pd.DataFrame(floor_rows(store, subjects=[subject])).set_index("model")
+    got = rows.set_index("model").loc[floors.index]
+    for m in METRICS:
+        np.testing.assert_allclose(got[m], floors[m], rtol=1e-6)
+
+
+def test_cli_evaluate_writes_the_table(synth, tmp_path):
+    shards, subject, paths = synth
+    args = ["evaluate", "--shards", str(shards), "--test-subject", subject, "--out",
+            str(tmp_path / "ev")]  # fmt: skip
+    for p in paths:
+        args += ["--bundle", str(p)]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert "mpnn seed 0" in r.output and "mpnn:ensemble" in r.output
+    df = pd.read_csv(tmp_path / "ev" / "results.csv")
+    assert len(df) == 3 + len(floor_rows(read_store(shards), subjects=[subject]))
+    assert (tmp_path / "ev" / "summary.md").exists()
+
+
+def test_cli_evaluate_names_a_missing_bundle(synth, tmp_path):
+    shards, subject, _ = synth
+    r = CliRunner().invoke(app, ["evaluate", "--shards", str(shards), "--test-subject", subject,
+                                 "--bundle", str(tmp_path / "nowhere")])  # fmt: skip
+    assert r.exit_code == 2
+    assert "nowhere" in r.output
+
+
+def test_ensemble_of_two_real_seeds_beside_the_floors(real_store, tmp_path):
+    """On the real recordings (zed/subject_3 held out): the members' rows are the trainer's
+    own test metrics, and the ensemble's motion error is at most the members' mean (the
+    squared error of a mean is at most the mean of the squared errors, Jensen)."""
+    subject = "zed/subject_3"
+    paths = _two_seeds(real_store, tmp_path, subject, max_steps=2)
+    rows = pd.DataFrame(evaluate_bundles(real_store, paths, subject)).set_index("model")
+    members, ens = rows.loc["mpnn"], rows.loc["mpnn:ensemble"]
+    for (_, r), p in zip(members.iterrows(), paths, strict=True):
+        assert r["motion_rmse_m"] == pytest.approx(Bundle.from_pretrained(p).metrics[
+            "motion_rmse_m"])  # fmt: skip
+    assert ens["motion_rmse_m"] ** 2 <= (members["motion_rmse_m"] ** 2).mean() + 1e-9
+    assert math.isfinite(rows.loc["floor:repeat_hold", "motion_rmse_m"])
