@@ -26,9 +26,6 @@ from taskgraph_models.training.trainer import TrainConfig, train_run
 from tests._synth import synth_shards
 from tests._tiny_bundle import TINY
 
-CFG = TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=3)
-
-
 def _two_seeds(store, root: Path, subject: str, max_steps: int = 3) -> list[Path]:
     tr, te = loso_takes(store, subject)
     norm = store.meta.normalisation["folds"][subject]

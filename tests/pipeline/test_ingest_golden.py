@@ -39,10 +39,12 @@ _BYTES = ("bytes", "sha256")
 
 
 def content_digest(path: Path) -> str:
-    """sha256 of a Parquet table's decoded content: its schema and every column's values as
-    JSON (dictionary columns decoded), whatever bytes the writer chose for them."""
+    """sha256 of a Parquet table's decoded content: its schema, every column's values as
+    JSON (dictionary columns decoded) and where each column is null (JSON writes a null and a
+    NaN alike), whatever bytes the writer chose for them."""
     t = pq.read_table(path)
-    doc = {"schema": [f"{f.name}:{f.type}" for f in t.schema], "columns": t.to_pydict()}
+    doc = {"schema": [f"{f.name}:{f.type}" for f in t.schema], "columns": t.to_pydict(),
+           "null": {n: t[n].is_null().to_pylist() for n in t.column_names}}  # fmt: skip
     return hashlib.sha256(orjson.dumps(doc, option=orjson.OPT_SERIALIZE_NUMPY)).hexdigest()
 
 
