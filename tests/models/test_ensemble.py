@@ -26,6 +26,7 @@ from taskgraph_models.training.trainer import TrainConfig, train_run
 from tests._synth import synth_shards
 from tests._tiny_bundle import TINY
 
+
 def _two_seeds(store, root: Path, subject: str, max_steps: int = 3) -> list[Path]:
     tr, te = loso_takes(store, subject)
     norm = store.meta.normalisation["folds"][subject]
