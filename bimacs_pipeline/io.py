@@ -100,7 +100,8 @@ def atomic_write_json(path: Path, obj: object) -> None:
 
 def atomic_write_parquet(path: Path, table: pa.Table, **kwargs: object) -> tuple[int, str]:
     """Write ``table`` to ``path`` atomically; returns the file's size and sha256, taken from
-    the bytes written (the table is encoded in memory, then written in one go)."""
+    the bytes written (the table is encoded in memory, then written in one go). ``kwargs``
+    go to :func:`pyarrow.parquet.write_table` (zstd unless ``compression`` says otherwise)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     # dictionary pages only for dictionary (string) columns: plain float pages are both
     # smaller and faster to write here; statistics on the frame column for range pruning

@@ -88,6 +88,8 @@ def _command(name: str | None = None) -> Callable[[Callable[..., Any]], Callable
 
 Profile = StrEnum("Profile", ["auto", "kit", "zed", "optitrack"])
 Duplicates = StrEnum("Duplicates", ["last", "first", "mean"])
+#: ingest.take.COMPRESSIONS (not imported here: the CLI starts without pyarrow; a test checks)
+Compression = StrEnum("Compression", ["lz4", "zstd", "snappy", "none"])
 ReleaseFormat = StrEnum("ReleaseFormat", ["zip", "dir"])
 Relations = StrEnum("Relations", ["files", "recompute"])
 
@@ -130,6 +132,9 @@ def ingest(
         bool, typer.Option(help="ingest takes without ground truth")
     ] = False,
     jobs: Annotated[int, typer.Option("--jobs", "-j", help="worker processes (0: all cores)")] = 0,
+    compression: Annotated[
+        Compression, typer.Option(help="the tables' Parquet codec (a finished take keeps its own)")
+    ] = Compression.lz4,
     rows: RowsOpt = TABLE_ROWS,
     quiet: QuietOpt = False,
 ) -> None:
@@ -151,6 +156,7 @@ def ingest(
             options=TakeOptions(
                 duplicates=duplicates.value,  # type: ignore[arg-type]
                 allow_missing_labels=allow_missing_labels,
+                compression=compression.value,
             ),
             strict=strict,
             jobs=jobs or None,

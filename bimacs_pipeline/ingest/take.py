@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow as pa
 
 from bimacs_pipeline import input_rules as rules
-from bimacs_pipeline.errors import IngestError
+from bimacs_pipeline.errors import BimacsError, IngestError
 from bimacs_pipeline.ingest import arrow
 from bimacs_pipeline.ingest.canonical import (
     DuplicatePolicy,
@@ -35,10 +35,25 @@ from bimacs_pipeline.vocab import HANDS, OBJECTS, RELATION_ID
 TABLE_FILES = ("objects", "detections", "relations", "labels")
 
 
+#: Parquet codecs a take's tables may be written with (``TakeOptions.compression``)
+COMPRESSIONS = ("lz4", "zstd", "snappy", "none")
+
+
 @dataclass(frozen=True)
 class TakeOptions:
     duplicates: DuplicatePolicy = "last"
     allow_missing_labels: bool = False
+    #: the tables' Parquet codec. lz4 by default: these tables are build-graphs' input, and
+    #: zstd took 30 % of a take's writing for files 26 % smaller (docs/performance.md, stop 19).
+    #: Not part of :meth:`key`: it changes the bytes, not what they hold, so a finished take
+    #: is not rewritten for another codec
+    compression: str = "lz4"
+
+    def __post_init__(self) -> None:
+        if self.compression not in COMPRESSIONS:
+            raise BimacsError(
+                f"unknown Parquet compression {self.compression!r}; known: {list(COMPRESSIONS)}"
+            )
 
     def key(self) -> str:
         return f"v{INGEST_FORMAT_VERSION};dup={self.duplicates};nolab={self.allow_missing_labels}"
@@ -291,7 +306,7 @@ def _ingest_take(
         ("labels", labels),
     ):
         path = folder / f"{name}.parquet"
-        size, sha256 = atomic_write_parquet(path, table)
+        size, sha256 = atomic_write_parquet(path, table, compression=options.compression)
         files[name] = {"path": f"{name}.parquet", "rows": table.num_rows, "bytes": size,
                        "sha256": sha256}  # fmt: skip
     record = {

@@ -37,11 +37,13 @@ class ZipEntry(NamedTuple):
     raw_name: bytes  # as stored, to check against the local header
 
 
-try:  # libdeflate (optional, the `fast` extra): about 1.7x zlib's inflate
+try:  # libdeflate (optional, the `fast` extra): about 1.7x zlib's inflate, 4x its CRC-32
     from deflate import DeflateError as _DeflateError
+    from deflate import crc32 as _crc32
     from deflate import deflate_decompress as _libdeflate
 except ImportError:  # pragma: no cover - without the extra
     _libdeflate = None
+    _crc32 = zlib.crc32
 
 
 def _inflate(data: memoryview, size: int) -> bytes:
@@ -246,6 +248,6 @@ def read_member(m: mmap.mmap, entry: ZipEntry, name: str) -> bytes:
         raise zipfile.BadZipFile(f"corrupt deflate data ({err})") from None
     finally:
         view.release()
-    if zlib.crc32(data) != crc:
+    if _crc32(data) != crc:  # libdeflate's where installed (the same CRC-32, 4x zlib's speed)
         raise zipfile.BadZipFile(f"Bad CRC-32 for file {name!r}")
     return data

@@ -11,6 +11,12 @@ tables than 26 did), so each golden has a companion ``<name>.content.json``: the
 the goldens were written with and, per table, a digest of its decoded content
 (:func:`content_digest`). The content is compared always; the sizes and sha256 of the bytes
 where the installed pyarrow is the goldens' own.
+
+The content digests were computed under pyarrow 26.0.1 from an ingest whose bytes equalled the
+e7e3cb9 goldens. At stop 19 the tables' default codec became lz4 (it was zstd): the sizes and
+sha256 were then rewritten from an lz4 ingest under pyarrow 27.0.0, after checking that every
+table's content digest was unchanged, so the bytes are pinned for that writer and codec and the
+content still for the e7e3cb9 ingest.
 """
 
 from __future__ import annotations

@@ -327,6 +327,18 @@ def test_libdeflate_inflates_as_zlib_does(n: int) -> None:
         assert zipformat._inflate(memoryview(corrupt), len(payload)) == want
 
 
+@pytest.mark.skipif(zipformat._libdeflate is None, reason="libdeflate (deflate) not installed")
+def test_the_member_crc_is_zlib_s_crc32() -> None:
+    """The reader checks members with libdeflate's CRC-32 where installed: the same value as
+    :func:`zlib.crc32` (which :mod:`zipfile` checks) for every length and content."""
+    rng = np.random.default_rng(0)
+    for n in (0, 1, 3, 15, 16, 17, 63, 64, 65, 1000, 70_001):
+        data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert zipformat._crc32(data) == zlib.crc32(data)
+        assert zipformat._crc32(memoryview(data)) == zlib.crc32(data)
+    assert zipformat._crc32(bytearray(b"x" * 100)) == zlib.crc32(b"x" * 100)
+
+
 def test_the_zip_reader_reads_the_same_with_and_without_libdeflate(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
