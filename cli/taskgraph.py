@@ -148,6 +148,9 @@ def cv(
     successor_prior: SuccessorPriorOpt = False,
     timing_prior: TimingPriorOpt = False,
     paper_settings: PaperOpt = False,
+    ensemble: Annotated[
+        bool, typer.Option(help="also score each fold's seed ensemble (rows <model>:ensemble)")
+    ] = False,
     quiet: QuietOpt = False,
     executor: ExecutorOpt = Executor.local,
     address: AddressOpt = None,
@@ -162,6 +165,9 @@ def cv(
                      paper_settings, translate_m, select_on, scale_sigma, motion_huber)  # fmt: skip
     overrides = decoder_overrides(scene_drop, decoder_dropout, successor_prior, timing_prior)
     if executor is not Executor.local:
+        if ensemble:
+            fail("--ensemble runs with the local executor; score a sweep's seeds with "
+                 "`taskgraph evaluate --bundle RUN/final ...`")  # fmt: skip
         return cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
                                overrides, quiet)  # fmt: skip
     store = read_store(shards)
@@ -189,6 +195,7 @@ def cv(
             model_overrides=overrides,
             on_run=on_run,
             on_step=on_step,
+            ensemble=ensemble,
         )
     if not len(df):
         fail("no fold has both training and test takes")

@@ -47,6 +47,18 @@ def ensemble_name(bundles: Sequence[Bundle]) -> str:
     return (names.pop() if len(names) == 1 else "mixed") + ENSEMBLE_SUFFIX
 
 
+def ensemble_metrics(store: GraphStore, paths: Sequence[Path], test: np.ndarray, subject: str,
+                     batch_size: int = 256, device: str = "cpu") -> dict[str, float]:  # fmt: skip
+    """The metrics of the seed ensemble of the bundles at ``paths`` on the ``test`` takes of
+    ``subject`` (refused where a bundle saw one of them: :func:`check_unseen`)."""
+    vocab, window = Vocabulary.from_dict(store.meta.vocabulary), store.meta.window
+    ensemble, bundles = load_ensemble(paths, vocab, window)
+    check_unseen(store, paths, bundles, test, subject)
+    test_ds = GraphWindows(store, test, bundles[0].standardiser.to_dict())
+    dev = resolve_device(device)
+    return evaluate(ensemble.to(dev), test_ds, batch_size, dev)
+
+
 def evaluate_bundles(
     store: GraphStore,
     paths: Sequence[Path],

@@ -5,7 +5,9 @@ finished runs are skipped on a rerun and unfinished ones resume from their last 
 uses the other subjects' takes with their augmented copies and the fold's normalisation
 statistics; testing uses the held-out subject's recordings only. Every fold also scores the
 trivial floors (:mod:`.floors`) on the same test windows: rows ``floor:<kind>`` of the tables,
-with seed -1 (they do not depend on a seed). ``tasks`` restricts both sides
+with seed -1 (they do not depend on a seed). With ``ensemble`` every fold with two or more
+finished seeds of a model also scores their seed ensemble (:mod:`taskgraph_models.ensemble`):
+rows ``<model>:ensemble``, seed -1. ``tasks`` restricts both sides
 to those tasks (single-task); by default every task in the shards is used (multi-task; shards
 built from several datasets give the mixed setting).
 """
@@ -23,6 +25,7 @@ import pandas as pd
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.vocab import resolve_task
 from taskgraph_models.data import GraphWindows, loso_takes
+from taskgraph_models.training.bundle_eval import ENSEMBLE_SUFFIX, ensemble_metrics
 from taskgraph_models.training.floors import floor_metrics
 from taskgraph_models.training.report import FLOOR_PREFIX, write_results
 from taskgraph_models.training.trainer import TrainConfig, finished, train_run
@@ -122,6 +125,29 @@ def cv_title(tasks: Sequence[str] | None, n_subjects: int, n_seeds: int) -> str:
     )
 
 
+def ensemble_rows(
+    store: GraphStore,
+    runs: Sequence[CVRun],
+    out: Path,
+    tasks: Sequence[str] | None = None,
+    device: str = "cpu",
+) -> list[dict]:
+    """One row per (model, held-out subject) with two or more finished ``runs``: the seed
+    ensemble of their ``final/`` bundles on the fold's test takes (seed -1)."""
+    groups: dict[tuple[str, str], list[CVRun]] = {}
+    for r in runs:
+        groups.setdefault((r.model, r.subject), []).append(r)
+    rows = []
+    for (model, subject), members in groups.items():
+        if len(members) < 2:
+            continue
+        _, test = fold_takes(store, subject, tasks)
+        paths = [run_dir(out, r) / "final" for r in sorted(members, key=lambda r: r.seed)]
+        m = ensemble_metrics(store, paths, test, subject, device=device)
+        rows.append({"model": model + ENSEMBLE_SUFFIX, "subject": subject, "seed": -1, **m})
+    return rows
+
+
 def aggregate(
     store: GraphStore,
     results: Sequence[tuple[CVRun, dict[str, float]]],
@@ -130,11 +156,16 @@ def aggregate(
     subjects: Sequence[str],
     n_seeds: int,
     missing: Sequence[str] = (),
+    ensemble: bool = False,
+    device: str = "cpu",
 ) -> pd.DataFrame:
-    """The floors of every fold, then one row per finished run; writes the tables and the plot
-    (``missing``: runs without a result, listed in the summary)."""
+    """The floors of every fold, then one row per finished run (and, with ``ensemble``, per
+    fold's seed ensemble: :func:`ensemble_rows`); writes the tables and the plot (``missing``:
+    runs without a result, listed in the summary)."""
     rows = floor_rows(store, tasks, subjects)
     rows += [{"model": r.model, "subject": r.subject, "seed": r.seed, **m} for r, m in results]
+    if ensemble:
+        rows += ensemble_rows(store, [r for r, _ in results], out, tasks, device)
     df = pd.DataFrame(rows)
     if len(df):
         write_results(df, Path(out), cv_title(tasks, len(subjects), n_seeds), missing)
@@ -163,9 +194,11 @@ def cross_validate(
     model_overrides: dict | None = None,
     on_run: Callable[[str, str, int, str], None] | None = None,
     on_step: Callable[[int, int, float], None] | None = None,
+    ensemble: bool = False,
 ) -> pd.DataFrame:
     """Run (or resume) every fold and seed of every model, one after another in this process;
-    write the tables and the plot (``taskgraph sweep`` runs the same grid on an executor)."""
+    write the tables and the plot (``taskgraph sweep`` runs the same grid on an executor).
+    ``ensemble``: add each fold's seed ensemble (:func:`ensemble_rows`)."""
     out = Path(out)
     subjects = check_subjects(store, subjects)
     results = []
@@ -177,4 +210,5 @@ def cross_validate(
         if on_run:
             on_run(*run, "done")
         results.append((run, metrics))
-    return aggregate(store, results, out, tasks, subjects, len(seeds))
+    return aggregate(store, results, out, tasks, subjects, len(seeds), ensemble=ensemble,
+                     device=cfg.device)  # fmt: skip

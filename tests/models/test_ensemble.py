@@ -19,8 +19,8 @@ from bimacs_taskgraph_cli.taskgraph import app
 from taskgraph_models.bundle import Bundle, BundleError
 from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.ensemble import MOTION, SeedEnsemble, load_ensemble
-from taskgraph_models.training.bundle_eval import evaluate_bundles
-from taskgraph_models.training.cv import floor_rows
+from taskgraph_models.training.bundle_eval import ensemble_metrics, evaluate_bundles
+from taskgraph_models.training.cv import cross_validate, floor_rows
 from taskgraph_models.training.metrics import METRICS, evaluate
 from taskgraph_models.training.trainer import TrainConfig, train_run
 from tests._synth import synth_shards
@@ -162,3 +162,45 @@ def test_ensemble_of_two_real_seeds_beside_the_floors(real_store, tmp_path):
             "motion_rmse_m"])  # fmt: skip
     assert ens["motion_rmse_m"] ** 2 <= (members["motion_rmse_m"] ** 2).mean() + 1e-9
     assert math.isfinite(rows.loc["floor:repeat_hold", "motion_rmse_m"])
+
+
+# --- taskgraph cv --ensemble -----------------------------------------------------------------
+
+
+def test_cv_ensemble_rows_are_each_fold_s_seed_ensemble(tmp_path):
+    """``taskgraph cv --ensemble``: one ``<model>:ensemble`` row per held-out subject, equal to
+    the ensemble of that fold's seeds scored directly, in the tables and the summary; a fold
+    with one seed has none."""
+    shards = synth_shards(tmp_path, 2, 1, 5)
+    out = tmp_path / "cv"
+    args = ["cv", "--shards", str(shards), "--out", str(out), "--model", "decoder_only",
+            "--seeds", "2", "--epochs", "1", "--max-steps", "2", "--batch", "16", "-q",
+            "--ensemble"]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    df = pd.read_csv(out / "results.csv")
+    store = read_store(shards)
+    subjects = store.meta.split["subjects"]
+    ens = df[df["model"] == "decoder_only:ensemble"].set_index("subject")
+    assert sorted(ens.index) == sorted(subjects) and (ens["seed"] == -1).all()
+    for subject in subjects:
+        _, test = loso_takes(store, subject)
+        folder = out / "decoder_only" / subject.replace("/", "_")
+        want = ensemble_metrics(store, [folder / "seed0" / "final", folder / "seed1" / "final"],
+                                test, subject)  # fmt: skip
+        for m in METRICS:
+            assert ens.loc[subject, m] == pytest.approx(want[m]), (subject, m)
+        # the ensemble is not simply one of its members
+        members = df[(df["model"] == "decoder_only") & (df["subject"] == subject)]
+        assert len(members) == 2
+        assert not np.isclose(members["motion_rmse_m"], ens.loc[subject, "motion_rmse_m"]).any()
+    assert "decoder_only:ensemble" in (out / "summary.md").read_text()
+    cfg = TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=2)
+    one = cross_validate(store, ["decoder_only"], out, seeds=(0,), ensemble=True, cfg=cfg)
+    assert not one["model"].str.endswith(":ensemble").any()  # one finished seed per fold
+
+
+def test_cv_ensemble_on_another_executor_is_refused(tmp_path):
+    r = CliRunner().invoke(app, ["cv", "--shards", str(tmp_path), "--out", str(tmp_path / "o"),
+                                 "--ensemble", "--executor", "ray"])  # fmt: skip
+    assert r.exit_code == 2 and "--ensemble runs with the local executor" in r.output
