@@ -95,7 +95,9 @@ EpochsOpt = Annotated[
 BatchOpt = Annotated[int, typer.Option(help="batch size")]
 LrOpt = Annotated[float, typer.Option(help="AdamW peak learning rate")]
 MaxStepsOpt = Annotated[int | None, typer.Option(help="cap steps per epoch (smoke runs)")]
-DeviceOpt = Annotated[Device, typer.Option(help="where to train: auto picks cuda when present")]
+DeviceOpt = Annotated[
+    Device, typer.Option(help="where to run (train, score, plan): auto picks cuda when present")
+]
 ValidationOpt = Annotated[
     Validation, typer.Option(help="validation split from the training subjects (model selection)")
 ]
