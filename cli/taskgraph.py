@@ -238,6 +238,11 @@ def evaluate(
     out: Annotated[Path | None, typer.Option(help="write results.csv/json, summary.md")] = None,
     batch: BatchOpt = 256,
     device: DeviceOpt = Device.cpu,
+    switches: Annotated[
+        bool,
+        typer.Option(help="also split a_{t+1} and o_{t+1} into what comes next and when "
+                     "(switches.csv, switches.md)"),
+    ] = False,
 ) -> None:
     """Score trained bundles on the subject they held out, each alone and, given several (the
     seeds of one fold), as their seed ensemble (mean probabilities and motion), beside the
@@ -245,18 +250,30 @@ def evaluate(
     import pandas as pd
 
     from bimacs_pipeline.graphs import read_store
-    from taskgraph_models.training.bundle_eval import evaluate_bundles
-    from taskgraph_models.training.report import markdown, summarise, write_results
+    from taskgraph_models.training.bundle_eval import evaluate_bundles, switch_rows
+    from taskgraph_models.training.report import (
+        markdown,
+        row_labels,
+        summarise,
+        switch_markdown,
+        write_results,
+        write_switches,
+    )
 
     store = read_store(shards)
     df = pd.DataFrame(evaluate_bundles(store, bundle, test_subject, batch, device.value))
     if out is not None:
         write_results(df, out, f"Bundles on {test_subject}")
-    label = df["model"].where(df["seed"] < 0, df["model"] + " seed " + df["seed"].astype(str))
-    console.print(markdown(summarise(df.assign(row=label), by="row")), soft_wrap=True,
+    console.print(markdown(summarise(df.assign(row=row_labels(df)), by="row")), soft_wrap=True,
                   markup=False)  # fmt: skip
+    if switches:
+        sw = pd.DataFrame(switch_rows(store, bundle, test_subject, batch, device.value))
+        if out is not None:
+            write_switches(sw, out, f"Next-step switches on {test_subject}")
+        console.print(switch_markdown(sw), soft_wrap=True, markup=False)
     if out is not None:
-        console.print(f"tables: {out}/results.csv, results.json, summary.md")
+        more = ", switches.csv, switches.md" if switches else ""
+        console.print(f"tables: {out}/results.csv, results.json, summary.md{more}")
 
 
 @app.command()

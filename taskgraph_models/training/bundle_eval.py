@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.vocab import Vocabulary
@@ -20,9 +21,10 @@ from taskgraph_models.bundle import Bundle, BundleError
 from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.device import resolve_device
 from taskgraph_models.ensemble import load_ensemble
-from taskgraph_models.training.floors import floor_metrics
+from taskgraph_models.training.floors import FLOORS, Floor
 from taskgraph_models.training.metrics import evaluate
 from taskgraph_models.training.report import FLOOR_PREFIX
+from taskgraph_models.training.switches import switch_report
 
 #: the model name of the ensemble's row: ``<member model>:ensemble`` (``mixed:ensemble`` when
 #: the members are different models)
@@ -59,6 +61,34 @@ def ensemble_metrics(store: GraphStore, paths: Sequence[Path], test: np.ndarray,
     return evaluate(ensemble.to(dev), test_ds, batch_size, dev)
 
 
+def _contenders(
+    store: GraphStore, paths: Sequence[Path], subject: str
+) -> tuple[list[tuple[dict, torch.nn.Module]], GraphWindows]:
+    """What :func:`evaluate_bundles` scores, as (row identity, model) pairs: every bundle, their
+    ensemble when there are two or more (seed -1), the floors fitted on the fold's training
+    takes; and the test windows."""
+    vocab, window = Vocabulary.from_dict(store.meta.vocabulary), store.meta.window
+    ensemble, bundles = load_ensemble(paths, vocab, window)
+    train, test = loso_takes(store, subject)
+    if not len(test):
+        raise ValueError(f"{subject}: the shards hold no test takes of this subject")
+    check_unseen(store, paths, bundles, test, subject)
+    norm = bundles[0].standardiser.to_dict()
+    test_ds = GraphWindows(store, test, norm)
+    out: list[tuple[dict, torch.nn.Module]] = []
+    for p, b in zip(paths, bundles, strict=True):
+        seed = b.provenance.get("train", {}).get("config", {}).get("seed", -1)
+        out.append(({"model": b.name, "subject": subject, "seed": seed, "bundle": str(p)},
+                    b.model))  # fmt: skip
+    if len(bundles) > 1:
+        out.append(({"model": ensemble_name(bundles), "subject": subject, "seed": -1,
+                     "bundle": ";".join(map(str, paths))}, ensemble))  # fmt: skip
+    train_ds = GraphWindows(store, train, norm)
+    out += [({"model": f"{FLOOR_PREFIX}{k}", "subject": subject, "seed": -1, "bundle": ""},
+             Floor.for_fold(k, train_ds)) for k in FLOORS]  # fmt: skip
+    return out, test_ds
+
+
 def evaluate_bundles(
     store: GraphStore,
     paths: Sequence[Path],
@@ -68,25 +98,24 @@ def evaluate_bundles(
 ) -> list[dict]:
     """Rows (model, subject, seed, bundle, the metrics): every bundle, their ensemble when
     there are two or more (seed -1), then the floors fitted on the fold's training takes."""
-    vocab, window = Vocabulary.from_dict(store.meta.vocabulary), store.meta.window
-    ensemble, bundles = load_ensemble(paths, vocab, window)
-    train, test = loso_takes(store, subject)
-    if not len(test):
-        raise ValueError(f"{subject}: the shards hold no test takes of this subject")
-    check_unseen(store, paths, bundles, test, subject)
-    norm = bundles[0].standardiser.to_dict()
-    test_ds = GraphWindows(store, test, norm)
+    contenders, test_ds = _contenders(store, paths, subject)
+    dev = resolve_device(device)
+    return [{**row, **evaluate(m.to(dev), test_ds, batch_size, dev)} for row, m in contenders]
+
+
+def switch_rows(
+    store: GraphStore,
+    paths: Sequence[Path],
+    subject: str,
+    batch_size: int = 256,
+    device: str = "cpu",
+) -> list[dict]:
+    """The :func:`~.switches.switch_report` of everything :func:`evaluate_bundles` scores, one
+    row per (model, next-step metric)."""
+    contenders, test_ds = _contenders(store, paths, subject)
     dev = resolve_device(device)
     rows = []
-    for p, b in zip(paths, bundles, strict=True):
-        seed = b.provenance.get("train", {}).get("config", {}).get("seed", -1)
-        m = evaluate(b.model.to(dev), test_ds, batch_size, dev)
-        rows.append({"model": b.name, "subject": subject, "seed": seed, "bundle": str(p), **m})
-    if len(bundles) > 1:
-        m = evaluate(ensemble.to(dev), test_ds, batch_size, dev)
-        rows.append({"model": ensemble_name(bundles), "subject": subject, "seed": -1,
-                     "bundle": ";".join(map(str, paths)), **m})  # fmt: skip
-    floors = floor_metrics(GraphWindows(store, train, norm), test_ds)
-    rows += [{"model": f"{FLOOR_PREFIX}{k}", "subject": subject, "seed": -1, "bundle": "", **v}
-             for k, v in floors.items()]  # fmt: skip
+    for row, m in contenders:
+        for metric, rep in switch_report(m.to(dev), test_ds, batch_size, dev).items():
+            rows.append({**row, "metric": metric, **rep})
     return rows

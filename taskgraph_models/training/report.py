@@ -181,3 +181,41 @@ def write_results(
     atomic_write_bytes(paths["markdown"], md.encode())
     bar_chart(summary, paths["png"], title)
     return paths
+
+
+def row_labels(rows: pd.DataFrame) -> pd.Series:
+    """``model`` for the rows without a seed (floors, ensembles), ``model seed k`` for runs."""
+    return rows["model"].where(
+        rows["seed"] < 0, rows["model"] + " seed " + rows["seed"].astype(str)
+    )
+
+
+#: the columns of the switch table (:mod:`.switches`), with their headers
+_SWITCH_COLS = {"switch_rate": "switch rate", "accuracy": "accuracy", "repeat": "repeat",
+                "told_when": "told when", "auc": "AUC P(switch)", "switch_recall": "recall",
+                "switch_precision": "precision", "best_threshold": "best threshold"}  # fmt: skip
+
+
+def switch_markdown(rows: pd.DataFrame) -> str:
+    """The switch reports (:func:`~.switches.switch_report` rows) as a markdown table, one
+    line per model and next-step metric (fractions in %, the AUC as a fraction)."""
+    label = row_labels(rows)
+    head = "| model | metric | entries | " + " | ".join(_SWITCH_COLS.values()) + " |"
+    lines = [head, "|---" * (len(_SWITCH_COLS) + 3) + "|"]
+    for name, (_, r) in zip(label, rows.iterrows()):
+        cells = [f"{r[c]:.3f}" if c == "auc" else f"{100 * r[c]:.1f}" for c in _SWITCH_COLS]
+        lines.append(f"| {name} | {LABELS[r['metric']]} | {int(r['entries'])} | "
+                     + " | ".join(cells) + " |")  # fmt: skip
+    note = (
+        "(told when: the accuracy given where the label changes; best threshold: changing "
+        "wherever P(switch) is above the threshold best on these entries, an upper bound of "
+        "any rule on that probability; taskgraph_models/training/switches.py)"
+    )
+    return "\n".join(lines) + "\n\n" + note
+
+
+def write_switches(rows: pd.DataFrame, out: Path, title: str) -> None:
+    """``switches.csv`` and ``switches.md`` in ``out`` (atomically)."""
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "switches.csv", rows.to_csv(index=False).encode())
+    atomic_write_bytes(out / "switches.md", f"# {title}\n\n{switch_markdown(rows)}\n".encode())

@@ -21,7 +21,9 @@ from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.ensemble import MOTION, SeedEnsemble, load_ensemble
 from taskgraph_models.training.bundle_eval import ensemble_metrics, evaluate_bundles
 from taskgraph_models.training.cv import cross_validate, floor_rows
+from taskgraph_models.training.floors import Floor
 from taskgraph_models.training.metrics import METRICS, evaluate
+from taskgraph_models.training.switches import report_from, switch_report
 from taskgraph_models.training.trainer import TrainConfig, train_run
 from tests._synth import synth_shards
 from tests._tiny_bundle import TINY
@@ -204,3 +206,77 @@ def test_cv_ensemble_on_another_executor_is_refused(tmp_path):
     r = CliRunner().invoke(app, ["cv", "--shards", str(tmp_path), "--out", str(tmp_path / "o"),
                                  "--ensemble", "--executor", "ray"])  # fmt: skip
     assert r.exit_code == 2 and "--ensemble runs with the local executor" in r.output
+
+
+# --- the next-step switch report (taskgraph_models/training/switches.py) ----------------------
+
+
+def test_switch_report_by_hand():
+    """Six entries, three classes: the current label, the target and the probabilities."""
+    current = np.array([0, 0, 1, 1, 2, 2])
+    target = np.array([0, 1, 1, 2, 2, 0])  # changes at entries 1, 3, 5
+    prob = np.array([
+        [0.9, 0.05, 0.05],  # stays, the model stays: P(change) 0.1
+        [0.3, 0.6, 0.1],  # changes to 1, the model says 1: P(change) 0.7
+        [0.2, 0.7, 0.1],  # stays: P(change) 0.3
+        [0.5, 0.4, 0.1],  # changes to 2, the model says 0 (its best other is 0): P(change) 0.6
+        [0.1, 0.1, 0.8],  # stays: P(change) 0.2
+        [0.45, 0.1, 0.45],  # changes to 0; argmax ties to 0, the change: P(change) 0.55
+    ])  # fmt: skip
+    r = report_from(current, target, prob)
+    assert r["entries"] == 6 and r["switch_rate"] == 0.5 and r["repeat"] == 0.5
+    assert r["accuracy"] == pytest.approx(5 / 6)  # all but entry 3 (the model says 0)
+    assert r["told_when"] == pytest.approx(5 / 6)  # only entry 3's best other (0) is wrong
+    # P(change) of the changes 0.7, 0.6, 0.55 against 0.1, 0.3, 0.2: every pair ranked right
+    assert r["auc"] == 1.0
+    assert r["switch_recall"] == 1.0  # a change predicted at 1, 3 and 5 (3 to the wrong label)
+    assert r["switch_precision"] == 1.0  # and nowhere else
+    # changing on the top 1 (entry 1, +1), top 2 (+ entry 3, wrong: +0), top 3 (+ entry 5, +1)
+    assert r["best_threshold"] == pytest.approx(0.5 + 2 / 6)
+
+
+def test_switch_report_agrees_with_the_metrics_and_bounds_every_threshold(synth):
+    """The report's accuracy is the metric's and its repeat the repeat floor's; no threshold
+    on P(change) beats its best_threshold."""
+    shards, subject, paths = synth
+    store = read_store(shards)
+    train, test = loso_takes(store, subject)
+    _, (bundle,) = load_ensemble(paths[:1])
+    norm = bundle.standardiser.to_dict()
+    ds = GraphWindows(store, test, norm)
+    rep = switch_report(bundle.model, ds)
+    metrics = evaluate(bundle.model, ds)
+    repeat = evaluate(Floor.for_fold("repeat_hold", GraphWindows(store, train, norm)), ds)
+    for m in ("a_next", "o_next"):
+        assert rep[m]["accuracy"] == pytest.approx(metrics[m])
+        assert rep[m]["repeat"] == pytest.approx(repeat[m])
+        assert rep[m]["best_threshold"] >= rep[m]["repeat"]
+        assert 0 <= rep[m]["switch_rate"] <= 1 and rep[m]["told_when"] >= rep[m]["repeat"]
+    # the bound against explicit thresholds, on random entries
+    rng = np.random.default_rng(0)
+    cur, tgt = rng.integers(0, 4, 300), rng.integers(0, 4, 300)
+    prob = rng.dirichlet(np.ones(4), 300)
+    r = report_from(cur, tgt, prob)
+    other = prob.copy()
+    other[np.arange(300), cur] = -1
+    p_change = 1 - prob[np.arange(300), cur]
+    for thr in np.linspace(0, 1, 41):
+        pred = np.where(p_change > thr, other.argmax(1), cur)
+        assert np.mean(pred == tgt) <= r["best_threshold"] + 1e-12
+
+
+def test_cli_evaluate_switches_writes_the_table(synth, tmp_path):
+    shards, subject, paths = synth
+    bundles = [x for p in paths for x in ("--bundle", str(p))]
+    args = ["evaluate", "--shards", str(shards), "--test-subject", subject, "--out",
+            str(tmp_path / "ev"), "--switches", *bundles]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    sw = pd.read_csv(tmp_path / "ev" / "switches.csv")
+    # two bundles, their ensemble and three floors, each for a_{t+1} and o_{t+1}
+    assert len(sw) == 2 * 6 and set(sw["metric"]) == {"a_next", "o_next"}
+    res = pd.read_csv(tmp_path / "ev" / "results.csv")
+    for _, row in sw.iterrows():
+        match = res[(res["model"] == row["model"]) & (res["seed"] == row["seed"])]
+        assert row["accuracy"] == pytest.approx(float(match[row["metric"]].iloc[0]))
+    assert "told when" in (tmp_path / "ev" / "switches.md").read_text()
