@@ -44,7 +44,8 @@ class TakeOptions:
     duplicates: DuplicatePolicy = "last"
     allow_missing_labels: bool = False
     #: the tables' Parquet codec. lz4 by default: these tables are build-graphs' input, and
-    #: zstd took 30 % of a take's writing for files 26 % smaller (docs/performance.md, stop 19).
+    #: lz4 encodes them in 30 % less time than zstd, for files 36 % larger (docs/performance.md,
+    #: stop 19).
     #: Not part of :meth:`key`: it changes the bytes, not what they hold, so a finished take
     #: is not rewritten for another codec
     compression: str = "lz4"
