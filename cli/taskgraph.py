@@ -250,7 +250,7 @@ def evaluate(
     import pandas as pd
 
     from bimacs_pipeline.graphs import read_store
-    from taskgraph_models.training.bundle_eval import evaluate_bundles, switch_rows
+    from taskgraph_models.training.bundle_eval import score_bundles
     from taskgraph_models.training.report import (
         markdown,
         row_labels,
@@ -261,13 +261,14 @@ def evaluate(
     )
 
     store = read_store(shards)
-    df = pd.DataFrame(evaluate_bundles(store, bundle, test_subject, batch, device.value))
+    rows, switch_rows = score_bundles(store, bundle, test_subject, batch, device.value, switches)
+    df = pd.DataFrame(rows)
     if out is not None:
         write_results(df, out, f"Bundles on {test_subject}")
     console.print(markdown(summarise(df.assign(row=row_labels(df)), by="row")), soft_wrap=True,
                   markup=False)  # fmt: skip
     if switches:
-        sw = pd.DataFrame(switch_rows(store, bundle, test_subject, batch, device.value))
+        sw = pd.DataFrame(switch_rows)
         if out is not None:
             write_switches(sw, out, f"Next-step switches on {test_subject}")
         console.print(switch_markdown(sw), soft_wrap=True, markup=False)

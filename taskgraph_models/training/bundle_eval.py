@@ -1,6 +1,6 @@
 """Score trained bundles, alone and as a seed ensemble, on one held-out subject.
 
-``taskgraph evaluate`` calls :func:`evaluate_bundles`: each bundle's test metrics, the
+``taskgraph evaluate`` calls :func:`score_bundles`: each bundle's test metrics, the
 ensemble's (:mod:`taskgraph_models.ensemble`) where there are several, and the fold's trivial
 floors, all through the same :class:`~.metrics.MetricAccumulator` on the same windows, as one
 table of rows like those of ``taskgraph cv``. A bundle that saw any of the test takes in its
@@ -89,6 +89,31 @@ def _contenders(
     return out, test_ds
 
 
+def score_bundles(
+    store: GraphStore,
+    paths: Sequence[Path],
+    subject: str,
+    batch_size: int = 256,
+    device: str = "cpu",
+    switches: bool = False,
+) -> tuple[list[dict], list[dict]]:
+    """Rows (model, subject, seed, bundle, the metrics) of every bundle, their ensemble when
+    there are two or more (seed -1) and the floors fitted on the fold's training takes; and,
+    with ``switches``, the :func:`~.switches.switch_report` of each of them, one row per
+    (model, next-step metric), else no rows. The bundles are loaded and the windows built once
+    for both."""
+    contenders, test_ds = _contenders(store, paths, subject)
+    dev = resolve_device(device)
+    rows, switch_rows = [], []
+    for row, m in contenders:
+        m = m.to(dev)
+        rows.append({**row, **evaluate(m, test_ds, batch_size, dev)})
+        if switches:
+            for metric, rep in switch_report(m, test_ds, batch_size, dev).items():
+                switch_rows.append({**row, "metric": metric, **rep})
+    return rows, switch_rows
+
+
 def evaluate_bundles(
     store: GraphStore,
     paths: Sequence[Path],
@@ -96,26 +121,5 @@ def evaluate_bundles(
     batch_size: int = 256,
     device: str = "cpu",
 ) -> list[dict]:
-    """Rows (model, subject, seed, bundle, the metrics): every bundle, their ensemble when
-    there are two or more (seed -1), then the floors fitted on the fold's training takes."""
-    contenders, test_ds = _contenders(store, paths, subject)
-    dev = resolve_device(device)
-    return [{**row, **evaluate(m.to(dev), test_ds, batch_size, dev)} for row, m in contenders]
-
-
-def switch_rows(
-    store: GraphStore,
-    paths: Sequence[Path],
-    subject: str,
-    batch_size: int = 256,
-    device: str = "cpu",
-) -> list[dict]:
-    """The :func:`~.switches.switch_report` of everything :func:`evaluate_bundles` scores, one
-    row per (model, next-step metric)."""
-    contenders, test_ds = _contenders(store, paths, subject)
-    dev = resolve_device(device)
-    rows = []
-    for row, m in contenders:
-        for metric, rep in switch_report(m.to(dev), test_ds, batch_size, dev).items():
-            rows.append({**row, "metric": metric, **rep})
-    return rows
+    """The metric rows of :func:`score_bundles`."""
+    return score_bundles(store, paths, subject, batch_size, device)[0]
