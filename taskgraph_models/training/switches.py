@@ -38,7 +38,7 @@ FIELDS = ("entries", "switch_rate", "accuracy", "repeat", "told_when", "auc", "s
           "switch_precision", "best_threshold")  # fmt: skip
 
 
-def _auc(positive: np.ndarray, score: np.ndarray) -> float:
+def auc(positive: np.ndarray, score: np.ndarray) -> float:
     """Area under the ROC curve of ``score`` for ``positive`` (ties count a half)."""
     n1 = int(positive.sum())
     n0 = len(positive) - n1
@@ -46,6 +46,21 @@ def _auc(positive: np.ndarray, score: np.ndarray) -> float:
         return float("nan")
     r = rankdata(score)
     return float((r[positive].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def best_threshold(switch: np.ndarray, right: np.ndarray, p_change: np.ndarray) -> float:
+    """The best accuracy of "change the label where ``p_change`` (E,) is above a threshold",
+    over every threshold, chosen on these entries: ``switch`` (E,) where the label does change,
+    ``right`` (E,) where the label changed to would be the right one. Changing at the k entries
+    most likely to change gains 1 where that is right and loses 1 where the label stays
+    (repeating was right there); the best k that a threshold can cut (not inside a run of equal
+    probabilities) bounds any rule on that probability. At least repeat-current (k = 0)."""
+    order = np.argsort(-p_change, kind="stable")
+    gain = np.cumsum(np.where(switch, right.astype(float), -1.0)[order])
+    ranked = p_change[order]
+    cuts = np.append(ranked[1:] != ranked[:-1], True)  # after entry i a threshold can cut
+    best = max(float(gain[cuts].max()), 0.0) if len(gain) else 0.0
+    return float(np.mean(~switch)) + best / max(len(switch), 1)
 
 
 def report_from(current: np.ndarray, target: np.ndarray, prob: np.ndarray) -> dict[str, float]:
@@ -62,14 +77,6 @@ def report_from(current: np.ndarray, target: np.ndarray, prob: np.ndarray) -> di
     best_other = other.argmax(1)  # (E,) the most probable label that is not the current one
     p_change = 1.0 - prob[rows, current]
     predicted = pred != current
-    # changing at the k entries most likely to change: + 1 where that is right, - 1 where the
-    # label stays (repeating was right there); the best k that a threshold can cut (not inside
-    # a run of equal probabilities), on these entries, bounds any rule on that probability
-    order = np.argsort(-p_change, kind="stable")
-    gain = np.cumsum(np.where(switch, (best_other == target).astype(float), -1.0)[order])
-    ranked = p_change[order]
-    cuts = np.append(ranked[1:] != ranked[:-1], True)  # after entry i a threshold can cut
-    best = max(float(gain[cuts].max()), 0.0)
     repeat = float(np.mean(~switch))
     return {
         "entries": float(E),
@@ -77,10 +84,10 @@ def report_from(current: np.ndarray, target: np.ndarray, prob: np.ndarray) -> di
         "accuracy": float(np.mean(pred == target)),
         "repeat": repeat,
         "told_when": float(np.mean(np.where(switch, best_other == target, True))),
-        "auc": _auc(switch, p_change),
+        "auc": auc(switch, p_change),
         "switch_recall": float(predicted[switch].mean()) if switch.any() else float("nan"),
         "switch_precision": float(switch[predicted].mean()) if predicted.any() else float("nan"),
-        "best_threshold": repeat + best / E,
+        "best_threshold": best_threshold(switch, best_other == target, p_change),
     }
 
 

@@ -280,3 +280,17 @@ def test_cli_evaluate_switches_writes_the_table(synth, tmp_path):
         match = res[(res["model"] == row["model"]) & (res["seed"] == row["seed"])]
         assert row["accuracy"] == pytest.approx(float(match[row["metric"]].iloc[0]))
     assert "told when" in (tmp_path / "ev" / "switches.md").read_text()
+
+
+def test_best_threshold_never_cuts_inside_a_tie():
+    """The bound a threshold rule can reach: a perfect ranking of the switches reaches 1 with
+    the right labels; a score equal everywhere leaves repeat-current (no threshold separates
+    entries of one score); wrong labels at the switches make changing worth nothing."""
+    from taskgraph_models.training.switches import best_threshold
+
+    switch = np.array([True, False, False, True, False, False, False, False])
+    assert best_threshold(switch, switch, switch.astype(float)) == 1.0
+    assert best_threshold(switch, switch, np.full(8, 0.3)) == 0.75
+    assert best_threshold(switch, np.zeros(8, bool), switch.astype(float)) == 0.75
+    score = np.array([0.9, 0.8, 0.1, 0.7, 0.2, 0.1, 0.1, 0.1])  # one stay between the switches
+    assert best_threshold(switch, switch, score) == 0.875  # change at the top three: +2 - 1
