@@ -40,6 +40,7 @@ from bimacs_taskgraph_cli.taskgraph_options import (
     OutOpt,
     PaperOpt,
     PatienceOpt,
+    RotateOpt,
     ScaleOpt,
     SceneDropOpt,
     SelectOnOpt,
@@ -138,6 +139,7 @@ def cv(
     subject: Annotated[list[str] | None, typer.Option(help="only these held-out subjects")] = None,
     device: DeviceOpt = Device.cpu,
     validation: ValidationOpt = Validation.auto,
+    validation_rotate: RotateOpt = False,
     patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
     translate_m: TranslateOpt = DEFAULT_TRAIN.translate_m,
     scale_sigma: ScaleOpt = DEFAULT_TRAIN.scale_sigma,
@@ -162,7 +164,8 @@ def cv(
 
     names = model_names(model)
     cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
-                     paper_settings, translate_m, select_on, scale_sigma, motion_huber)  # fmt: skip
+                     paper_settings, translate_m, select_on, scale_sigma, motion_huber,
+                     validation_rotate)  # fmt: skip
     overrides = decoder_overrides(scene_drop, decoder_dropout, successor_prior, timing_prior)
     if executor is not Executor.local:
         if ensemble:
@@ -290,6 +293,7 @@ def train(
     max_steps: MaxStepsOpt = None,
     device: DeviceOpt = Device.cpu,
     validation: ValidationOpt = Validation.auto,
+    validation_rotate: RotateOpt = False,
     patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
     translate_m: TranslateOpt = DEFAULT_TRAIN.translate_m,
     scale_sigma: ScaleOpt = DEFAULT_TRAIN.scale_sigma,
@@ -317,7 +321,8 @@ def train(
         else store.meta.normalisation["all"]
     )
     cfg = train_cfg(epochs, batch, lr, seed, max_steps, device, validation, patience,
-                     paper_settings, translate_m, select_on, scale_sigma, motion_huber)  # fmt: skip
+                     paper_settings, translate_m, select_on, scale_sigma, motion_huber,
+                     validation_rotate)  # fmt: skip
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task(name, total=cfg.epochs)
         step_cb = EpochNotes(prog, bar, [name], cfg.epochs)
@@ -373,6 +378,7 @@ def finetune(
     max_steps: MaxStepsOpt = None,
     device: DeviceOpt = Device.cpu,
     validation: ValidationOpt = Validation.auto,
+    validation_rotate: RotateOpt = False,
     patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
     quiet: QuietOpt = False,
 ) -> None:
@@ -382,7 +388,8 @@ def finetune(
     from taskgraph_models.training.finetune import finetune as run_finetune
     from taskgraph_models.training.finetune import table_one, target_split
 
-    cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience)
+    cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
+                    validation_rotate=validation_rotate)  # fmt: skip
     store = read_store(shards)
     with CommandProgress(console, quiet) as prog:
         runs = 2 * seeds if protocol else 1  # Table I: target only and finetuned, per seed

@@ -101,6 +101,14 @@ DeviceOpt = Annotated[
 ValidationOpt = Annotated[
     Validation, typer.Option(help="validation split from the training subjects (model selection)")
 ]
+RotateOpt = Annotated[
+    bool,
+    typer.Option(
+        "--validation-rotate",
+        help="nested LOSO: seed k validates on the k-th subject (mod n) of the largest training "
+        "dataset, not its last, so a fold's seeds fit on different people",
+    ),
+]
 PatienceOpt = Annotated[
     int, typer.Option(help="early stopping: epochs without validation improvement (0: never)")
 ]
@@ -177,6 +185,7 @@ def train_cfg(
     select_on: str = DEFAULT_TRAIN.select_on,
     scale_sigma: float = DEFAULT_TRAIN.scale_sigma,
     motion_huber: float = DEFAULT_TRAIN.motion_huber,
+    validation_rotate: bool = DEFAULT_TRAIN.validation_rotate,
 ) -> TrainConfig:
     common = {"epochs": epochs, "batch_size": batch, "lr": lr, "seed": seed,
               "max_steps_per_epoch": max_steps, "device": device.value}  # fmt: skip
@@ -186,7 +195,8 @@ def train_cfg(
         return TrainConfig.paper(**common)
     return TrainConfig(**common, validation=validation.value, patience=patience or None,
                        translate_m=translate_m, select_on=select_on,
-                       scale_sigma=scale_sigma, motion_huber=motion_huber)  # fmt: skip
+                       scale_sigma=scale_sigma, motion_huber=motion_huber,
+                       validation_rotate=validation_rotate)  # fmt: skip
 
 
 def model_names(chosen: list[ModelName]) -> list[str]:

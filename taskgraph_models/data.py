@@ -42,7 +42,7 @@ def loso_takes(store: GraphStore, test_subject: str | None) -> tuple[np.ndarray,
 
 
 def validation_takes(
-    store: GraphStore, train_takes: np.ndarray, mode: str = "auto"
+    store: GraphStore, train_takes: np.ndarray, mode: str = "auto", rotate: int | None = None
 ) -> tuple[np.ndarray, np.ndarray, str]:
     """Split a fold's training takes into (fit takes, validation recordings, description).
 
@@ -52,7 +52,9 @@ def validation_takes(
       removed from the fit takes; needs two subjects left to fit on. It is the last (sorted
       keys) of the dataset with the most training subjects, so that every dataset keeps a person
       to fit on where it can (a mixed ZED + OptiTrack fold holding out a ZED subject validates on
-      an OptiTrack one and still fits on the other ZED subject);
+      an OptiTrack one and still fits on the other ZED subject). With ``rotate`` = k it is
+      the (k mod n)-th of that dataset's n subjects instead (sorted keys), so that runs with
+      different k (seeds) validate on, and so do not fit on, different people;
     * ``take``: per training subject its last recording (sorted ids) is held out, with that
       recording's augmented copies removed from the fit takes;
     * ``auto``: ``subject`` where at least two subjects would remain, else ``take`` where every
@@ -83,7 +85,8 @@ def validation_takes(
         for s in subjects:
             by_dataset.setdefault(s.split("/")[0], []).append(s)
         largest = max(sorted(by_dataset), key=lambda d: len(by_dataset[d]))
-        val_subject = by_dataset[largest][-1]
+        pool = by_dataset[largest]
+        val_subject = pool[-1] if rotate is None else pool[rotate % len(pool)]
         held = keys == val_subject
         how = f"validation subject {val_subject}"
     else:

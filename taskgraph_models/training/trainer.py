@@ -77,6 +77,10 @@ class TrainConfig:
     schedule: str = "cosine"  # linear warm-up then cosine decay; "constant" for none
     warmup: float = 0.05  # fraction of all steps
     validation: str = "auto"  # auto | subject | take | none (data.validation_takes)
+    #: nested LOSO: validate on the (seed mod n)-th subject of the largest training dataset
+    #: instead of its last, so that a fold's seeds fit on different people (an ensemble of them
+    #: has seen every training person; docs/training.md, "Rotating the validation person")
+    validation_rotate: bool = False
     #: validation quantity that picks the best epoch: "loss", a metric, or "skill" (the mean
     #: skill against the validation floors over the 7 metrics, :func:`skill`)
     select_on: str = "loss"
@@ -114,6 +118,10 @@ def _seed_all(seed: int) -> None:
 
 
 def _same_run(a: dict, b: dict) -> bool:
+    """Whether two training configs (dicts) describe the same run; a field that one of them
+    lacks (a checkpoint written before the field existed) counts at its default."""
+    default = to_dict(TrainConfig())
+    a, b = default | a, default | b
     return {k: v for k, v in a.items() if k not in EXECUTION_FIELDS} == {
         k: v for k, v in b.items() if k not in EXECUTION_FIELDS
     }
@@ -184,7 +192,9 @@ def train_run(
         torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device)
     norm = normalisation or store.meta.normalisation["all"]
-    fit_takes, val_takes, val_how = validation_takes(store, train_takes, cfg.validation)
+    fit_takes, val_takes, val_how = validation_takes(
+        store, train_takes, cfg.validation, cfg.seed if cfg.validation_rotate else None
+    )
     train_ds = GraphWindows(store, fit_takes, norm)
     val_ds = GraphWindows(store, val_takes, norm) if len(val_takes) else None
     test_ds = GraphWindows(store, test_takes, norm) if len(test_takes) else None

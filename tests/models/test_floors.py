@@ -165,6 +165,30 @@ def test_validation_split_holds_out_a_person_never_the_test_one(real_store):
         validation_takes(st, tr, "bogus")
 
 
+def test_rotated_validation_person_follows_the_seed(real_store):
+    st = real_store
+    tr, _te = loso_takes(st, "zed/subject_3")
+    takes = st.meta.takes
+
+    def person(rotate):
+        fit, val, how = validation_takes(st, tr, "auto", rotate)
+        (who,) = {takes[k]["subject_key"] for k in val}
+        assert who in how and who not in {takes[k]["subject_key"] for k in fit}
+        return who
+
+    # the largest training dataset is OptiTrack (two people); the default is its last
+    assert person(None) == "optitrack/subject_1"
+    assert [person(k) for k in range(4)] == ["optitrack/subject_0", "optitrack/subject_1"] * 2
+
+
+def test_a_checkpoint_without_a_newer_field_resumes_at_its_default():
+    from taskgraph_models.training.trainer import TrainConfig, _same_run, to_dict
+
+    old = {k: v for k, v in to_dict(TrainConfig()).items() if k != "validation_rotate"}
+    assert _same_run(old, to_dict(TrainConfig()))
+    assert not _same_run(old, to_dict(TrainConfig(validation_rotate=True)))
+
+
 def test_lr_schedule_warms_up_then_decays_to_the_floor():
     total = 100
     f = [lr_factor(s, total, "cosine", 0.1, 0.05) for s in range(total)]

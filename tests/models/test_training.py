@@ -381,3 +381,20 @@ def test_cli_motion_huber_reaches_the_run_config(tiny_shards, tmp_path):
     r = CliRunner().invoke(app, ["train", "--shards", str(tiny_shards), "--out",
                                  str(tmp_path / "x"), "--motion-huber", "-1"])  # fmt: skip
     assert r.exit_code == 2
+
+
+def test_cli_validation_rotate_reaches_the_split(real_shards, tmp_path):
+    """`--validation-rotate`: seed 0 of a fold holding out zed/subject_3 validates on the first
+    OptiTrack person, where the default validates on the last; the bundle records the split."""
+    base = ["train", "--shards", str(real_shards), "--test-subject", "zed/subject_3",
+            "--model", "decoder_only", "--epochs", "1", "--batch", "16", "--max-steps", "1",
+            "-q"]  # fmt: skip
+    seen = {}
+    for name, extra in (("rot", ["--validation-rotate"]), ("last", [])):
+        r = CliRunner().invoke(app, [*base, "--out", str(tmp_path / name), *extra])
+        assert r.exit_code == 0, r.output
+        seen[name] = orjson.loads((tmp_path / name / "metrics.json").read_bytes())["validation"]
+        prov = orjson.loads((tmp_path / name / "final" / "config.json").read_bytes())
+        assert prov["provenance"]["train"]["config"]["validation_rotate"] is bool(extra)
+    assert seen == {"rot": "validation subject optitrack/subject_0",
+                    "last": "validation subject optitrack/subject_1"}  # fmt: skip
