@@ -105,6 +105,9 @@ NOT_RUN: dict[tuple[str, str], str] = {
     ("docs/sweeps.md", "taskgraph sweep configs/kit_single_task.toml --executor ray"):
         "needs the KIT shards of configs/kit_single_task.toml",
     ("docs/sweeps.md", "#!/bin/bash"): "needs a SLURM cluster",
+    ("docs/results.md", "OMP_NUM_THREADS=1 taskgraph train --shards runs/shards/mixed --out "
+                        "runs/s20/rot_s6 --model mpnn"):
+        "the measured real-data runs of docs/results.md take hours on CPU",
     ("docs/training.md", "taskgraph baselines --shards runs/shards/mixed --out runs/s17/baselines"):
         "needs the mixed real shards of docs/results.md (runs/shards/mixed)",
 }  # fmt: skip
