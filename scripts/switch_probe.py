@@ -99,6 +99,11 @@ def main() -> None:
     store = read_store(args.shards)
     target = "object" if args.object else "action"
     takes = [t for t in store.meta.takes if not t["augmentation"]]
+    kinds = {tuple(sorted(store.object_ids[t["take_idx"]][store.object_ids[t["take_idx"]] >= 0]))
+             for t in takes}  # fmt: skip
+    if len(kinds) != 1:  # the cue columns are per object id: one object set for every take
+        raise SystemExit(f"{args.shards}: the takes hold {len(kinds)} different object sets; "
+                         "the probe needs one (shards of one task)")  # fmt: skip
     per = {}
     for t in takes:
         X, y, m = cues(store, t["take_idx"], not args.coarse, target)
