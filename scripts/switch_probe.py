@@ -99,8 +99,8 @@ def main() -> None:
     store = read_store(args.shards)
     target = "object" if args.object else "action"
     takes = [t for t in store.meta.takes if not t["augmentation"]]
-    kinds = {tuple(sorted(store.object_ids[t["take_idx"]][store.object_ids[t["take_idx"]] >= 0]))
-             for t in takes}  # fmt: skip
+    ids = [store.object_ids[t["take_idx"]] for t in takes]
+    kinds = {tuple(sorted(i[i >= 0])) for i in ids}
     if len(kinds) != 1:  # the cue columns are per object id: one object set for every take
         raise SystemExit(f"{args.shards}: the takes hold {len(kinds)} different object sets; "
                          "the probe needs one (shards of one task)")  # fmt: skip
@@ -118,25 +118,21 @@ def main() -> None:
     )
     print("| held out | entries | switch rate | repeat | AUC | best threshold (oracle label) |")
     print("|---|---:|---:|---:|---:|---:|")
+
+    def fit_predict(parts: list[tuple[np.ndarray, np.ndarray]], X: np.ndarray) -> np.ndarray:
+        """P(switch) of the entries ``X`` by a classifier fitted on ``parts``' (X, y) pairs."""
+        clf = HistGradientBoostingClassifier(**clf_args)
+        clf.fit(np.concatenate([x for x, _ in parts]), np.concatenate([y for _, y in parts]))
+        return clf.predict_proba(X)[:, 1]
+
     for s in sorted(data):
+        yte = data[s][1]  # the person's takes in order, as per[s]
         if args.within:  # leave one take out within the person: the scores of every take
-            p, yte = [], []
-            for i, (Xte, y) in enumerate(per[s]):
-                Xtr = np.concatenate([x for j, (x, _) in enumerate(per[s]) if j != i])
-                ytr = np.concatenate([y_ for j, (_, y_) in enumerate(per[s]) if j != i])
-                p.append(
-                    HistGradientBoostingClassifier(**clf_args)
-                    .fit(Xtr, ytr)
-                    .predict_proba(Xte)[:, 1]
-                )
-                yte.append(y)
-            p, yte = np.concatenate(p), np.concatenate(yte)
-        else:
-            Xtr = np.concatenate([data[o][0] for o in data if o != s])
-            ytr = np.concatenate([data[o][1] for o in data if o != s])
-            clf = HistGradientBoostingClassifier(**clf_args).fit(Xtr, ytr)
-            Xte, yte = data[s]
-            p = clf.predict_proba(Xte)[:, 1]
+            takes_s = per[s]
+            p = np.concatenate([fit_predict(takes_s[:i] + takes_s[i + 1 :], x)
+                                for i, (x, _) in enumerate(takes_s)])  # fmt: skip
+        else:  # leave one person out
+            p = fit_predict([data[o] for o in data if o != s], data[s][0])
         print(
             f"| {s} | {len(yte):,} | {yte.mean() * 100:.1f} | {(1 - yte.mean()) * 100:.1f} | "
             f"{auc(yte, p):.3f} | {best_threshold(yte, yte, p) * 100:.1f} |"

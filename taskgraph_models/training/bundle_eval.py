@@ -64,7 +64,7 @@ def ensemble_metrics(store: GraphStore, paths: Sequence[Path], test: np.ndarray,
 def _contenders(
     store: GraphStore, paths: Sequence[Path], subject: str
 ) -> tuple[list[tuple[dict, torch.nn.Module]], GraphWindows]:
-    """What :func:`evaluate_bundles` scores, as (row identity, model) pairs: every bundle, their
+    """What :func:`score_bundles` scores, as (row identity, model) pairs: every bundle, their
     ensemble when there are two or more (seed -1), the floors fitted on the fold's training
     takes; and the test windows."""
     vocab, window = Vocabulary.from_dict(store.meta.vocabulary), store.meta.window
