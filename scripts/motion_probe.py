@@ -90,6 +90,7 @@ def cues(store, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # the metric's entries (future frame in the take, node tracked there), and tracked at t
     mask = (tf < T)[:, None, :] & valid[fut].transpose(0, 2, 1) & valid[t][:, :, None]
     cv = (now - past(S))[:, :, None, :] * (np.arange(1, sp.P + 1) * sp.stride / S)[:, None]
+    cv = np.where((t >= S)[:, None, None, None], cv, 0.0)  # hold where t - S is before the take
     D = X.shape[-1]
     return (
         X.reshape(M * N, D),

@@ -46,8 +46,8 @@ def test_hold_and_constant_velocity_match_the_floors_on_the_real_shards(real_sto
     hold, vel = _rmse(mod, real_store, test)
     floors = {k: evaluate(Floor.for_fold(k, train_ds), test_ds)["motion_rmse_m"]
               for k in ("repeat_hold", "successor_velocity")}  # fmt: skip
-    assert hold == pytest.approx(floors["repeat_hold"], rel=1e-5)
-    assert vel == pytest.approx(floors["successor_velocity"], rel=1e-5)
+    assert hold == pytest.approx(floors["repeat_hold"], rel=1e-6)
+    assert vel == pytest.approx(floors["successor_velocity"], rel=1e-6)
     assert vel > hold  # a different predictor: the comparison could fail
     X, _, mask = mod.cues(real_store, int(test[0]))
     assert X.shape[0] == mask.shape[0] and np.isfinite(X).all()
