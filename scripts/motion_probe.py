@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from bimacs_pipeline.graphs import read_store
+from bimacs_pipeline.vocab import RELATIONS
 
 
 def cues(store, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -79,8 +80,8 @@ def cues(store, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         (now[:, None, :, :] - now[:, :, None, :]).reshape(M, N, N * 3),  # (M, N, N*3) m - n
         now,
     ]
-    for h in hand:  # relation bits node -> hand h at t: (M, N, 16) each
-        f.append((edges[t][:, :, h].astype(np.int64)[..., None] >> np.arange(16)) & 1)
+    for h in hand:  # relation bits node -> hand h at t: (M, N, R) each
+        f.append((edges[t][:, :, h].astype(np.int64)[..., None] >> np.arange(len(RELATIONS))) & 1)
     X = np.concatenate([np.asarray(x, np.float64) for x in f], axis=-1)  # (M, N, D)
     tf = t[:, None] + sp.stride * np.arange(1, sp.P + 1)  # (M, P)
     valid = store.valid[a:b][:, order]  # (T, N)
@@ -148,16 +149,15 @@ def main() -> None:
         raise SystemExit(f"{args.shards}: the takes hold {len(ids)} different object sets; "
                          "the probe needs one (shards of one task)")  # fmt: skip
     P = store.meta.window.P
-    per: dict[str, list[tuple]] = {}  # subject -> [(original take, its mirrored copies)]
+    # subject -> [(original take index, its cues, its mirrored copies' cues)], one per recording
+    per: dict[str, list[tuple[int, tuple, list[tuple]]]] = {}
     by_source = {}
-    takes_of: dict[str, list[int]] = {}  # subject -> its original takes, as ``per``
     for t in store.meta.takes:
         by_source.setdefault((t["subject_key"], t["source_take"]), []).append(t)
     for (subj, _), group in sorted(by_source.items()):
-        orig = [cues(store, t["take_idx"]) for t in group if not t["augmentation"]]
+        (k,) = [t["take_idx"] for t in group if not t["augmentation"]]
         aug = [cues(store, t["take_idx"]) for t in group if t["augmentation"]]
-        per.setdefault(subj, []).append((orig, aug))
-        takes_of.setdefault(subj, []).extend(t["take_idx"] for t in group if not t["augmentation"])
+        per.setdefault(subj, []).append((k, cues(store, k), aug))
 
     def fit_predict(parts: list[tuple], X: np.ndarray) -> np.ndarray:
         """(len(X), P, 3) displacements by 3P regressors fitted on ``parts``' cue triples."""
@@ -182,9 +182,9 @@ def main() -> None:
         """The cue triples of a person's takes (but take ``skip``), with their mirrored copies
         unless ``--no-mirror``."""
         out = []
-        for i, (orig, aug) in enumerate(per[subj]):
+        for i, (_, orig, aug) in enumerate(per[subj]):
             if i != skip:
-                out += orig + ([] if args.no_mirror else aug)
+                out += [orig] + ([] if args.no_mirror else aug)
         return out
 
     print(f"fit on {'the same person, other takes' if args.within else 'the other people'}"
@@ -197,20 +197,19 @@ def main() -> None:
     for s in sorted(per):
         if args.subject and s not in args.subject:
             continue
-        tests = [orig[0] for orig, _ in per[s]]
-        if args.within:
-            pred = [fit_predict(parts_of(s, skip=i), x[0]) for i, x in enumerate(tests)]
+        tests = [orig for _, orig, _ in per[s]]
+        if args.within:  # leave one take out: each take's rows by the other takes' fit
+            pr = np.concatenate([fit_predict(parts_of(s, skip=i), x[0])
+                                 for i, x in enumerate(tests)])  # fmt: skip
         else:
             train = [p for o in per if o != s for p in parts_of(o)]
-            X = np.concatenate([x[0] for x in tests])
-            pred = np.split(fit_predict(train, X), np.cumsum([len(x[0]) for x in tests])[:-1])
+            pr = fit_predict(train, np.concatenate([x[0] for x in tests]))
         y = np.concatenate([x[1][0] for x in tests])  # (R, P, 3)
         cv = np.concatenate([x[1][1] for x in tests])
         m = np.concatenate([x[2] for x in tests])  # (R, P)
-        pr = np.concatenate(pred)
         preds = [cv, pr]
         if args.bundle:
-            ens = model_displacement(store, args.bundle, takes_of[s])
+            ens = model_displacement(store, args.bundle, [k for k, _, _ in per[s]])
             preds += [ens, (ens + pr) / 2]
         hold, *errs = (
             float(np.sqrt((d**2).sum(-1)[m].mean())) for d in [y, *[y - q for q in preds]]

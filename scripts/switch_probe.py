@@ -30,6 +30,7 @@ import argparse
 import numpy as np
 
 from bimacs_pipeline.graphs import read_store
+from bimacs_pipeline.vocab import RELATIONS
 from taskgraph_models.training.switches import auc, best_threshold
 
 
@@ -75,8 +76,8 @@ def cues(store, k: int, fine: bool, target: str) -> tuple[np.ndarray, np.ndarray
             f.append(d[:, None])
             for s in spans:
                 f.append((d - d[np.maximum(t - s, 0)])[:, None] / s)
-            bits = (store.edges[a:b, hn, n].astype(np.int64)[:, None] >> np.arange(16)) & 1
-            f.append(bits)  # (T, 16) relation bits hand -> object at t
+            bits = store.edges[a:b, hn, n].astype(np.int64)[:, None] >> np.arange(len(RELATIONS))
+            f.append(bits & 1)  # (T, R) relation bits hand -> object at t
         rows.append(np.concatenate(f, axis=1))
     X = np.concatenate(rows, axis=0)  # (2T, D): hand 0's frames, then hand 1's
     return X, switch.T.reshape(-1), labelled.T.reshape(-1)
