@@ -380,33 +380,43 @@ def finetune(
     validation: ValidationOpt = Validation.auto,
     validation_rotate: RotateOpt = False,
     patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
+    subject: Annotated[
+        str | None,
+        typer.Option(help="personalise: finetune on this subject's first --fit-takes recordings "
+                     "and test on its others (the checkpoint must have held it out)"),
+    ] = None,
+    fit_takes: Annotated[
+        int | None, typer.Option(help="with --subject: how many of its recordings finetune")
+    ] = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Decoder-only finetuning (encoder frozen) on a small target dataset; with --protocol the
-    paper's Table I: target only / pretrained not finetuned / finetuned."""
+    paper's Table I: target only / pretrained not finetuned / finetuned. With --subject and
+    --fit-takes the same three rows personalise a model to a new person."""
     from bimacs_pipeline.graphs import read_store
-    from taskgraph_models.training.finetune import finetune as run_finetune
-    from taskgraph_models.training.finetune import table_one, target_split
+    from taskgraph_models.training.finetune import TargetSplit, run_arm, table_one
 
     cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
                     validation_rotate=validation_rotate)  # fmt: skip
+    split = TargetSplit(subject=subject, fit_takes=fit_takes)
     store = read_store(shards)
     with CommandProgress(console, quiet) as prog:
         runs = 2 * seeds if protocol else 1  # Table I: target only and finetuned, per seed
         bar = prog.add_task("finetune", total=runs * cfg.epochs)  # epochs (early stops end sooner)
         on_step = EpochNotes(prog, bar, ["finetune"], cfg.epochs, count_epochs=True)
         if protocol:
-            table_one(checkpoint, store, out, cfg, seeds=tuple(range(seeds)), on_step=on_step)
+            table_one(checkpoint, store, out, cfg, seeds=tuple(range(seeds)), split=split,
+                      on_step=on_step)  # fmt: skip
         else:
-            tr, te, how = target_split(store)
-            res = run_finetune(checkpoint, store, tr, te, out, replace(cfg, seed=0),
-                               on_step=on_step)  # fmt: skip
+            how = split.takes(store)[2]
+            metrics = run_arm(checkpoint, store, "finetuned", out, replace(cfg, seed=0), split,
+                              on_step)  # fmt: skip
         prog.update(bar, completed=runs * cfg.epochs, description="finetune: done")
     if protocol:
         print_summary(out / "summary.md")
     else:
         console.print(
-            f"{how}; finetuned checkpoint: {out}/final; metrics {res.metrics}", soft_wrap=True
+            f"{how}; finetuned checkpoint: {out}/final; metrics {metrics}", soft_wrap=True
         )
 
 

@@ -36,7 +36,7 @@ import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from bimacs_pipeline.errors import BimacsError
-from bimacs_pipeline.graphs.config import GraphConfig
+from bimacs_pipeline.graphs.config import GraphConfig, as_recorded
 from bimacs_pipeline.preprocess.standardise import MIN_STD
 from bimacs_pipeline.vocab import Vocabulary
 from taskgraph_models.models.registry import MODELS, get_spec
@@ -157,6 +157,9 @@ def validate_config(path: Path) -> BundleFileBase:
     if not isinstance(d.get("model"), str) or d["model"] not in MODELS:
         raise BundleError(f"{p}: model: unknown model {_short(d.get('model'))}; "
                           f"known: {', '.join(MODELS)}")  # fmt: skip
+    gc = d.get("graph_config")
+    if isinstance(gc, dict) and (filled := as_recorded(gc)) != gc:  # written before a key existed
+        raw = orjson.dumps({**d, "graph_config": filled})
     try:
         return bundle_file_schema(d["model"]).model_validate_json(raw)
     except ValidationError as e:

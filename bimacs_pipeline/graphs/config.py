@@ -11,8 +11,9 @@ its bundle and the shards it is evaluated on are compared as one value.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from bimacs_pipeline.config_io import from_dict, to_dict
 from bimacs_pipeline.preprocess import PreprocessConfig
@@ -105,3 +106,23 @@ class GraphConfig:
     @classmethod
     def from_dict(cls, d: dict) -> GraphConfig:
         return from_dict(cls, d)
+
+
+#: keys a GraphConfig recorded before the key existed lacks (``shards.json``, a bundle's
+#: ``config.json``), with the value that describes what that build did: before
+#: ``preprocess.by_profile`` every source was preprocessed alike
+LEGACY_VALUES: dict[tuple[str, ...], Any] = {("preprocess", "by_profile"): {}}
+
+
+def as_recorded(d: dict[str, Any]) -> dict[str, Any]:
+    """A recorded GraphConfig dict with :data:`LEGACY_VALUES` filled in where it lacks them (a
+    partial dict from a user's config file keeps the defaults instead: read it with
+    :meth:`GraphConfig.from_dict`)."""
+    out = copy.deepcopy(d)
+    for path, value in LEGACY_VALUES.items():
+        node = out
+        for key in path[:-1]:
+            node = node.setdefault(key, {}) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.setdefault(path[-1], copy.deepcopy(value))
+    return out

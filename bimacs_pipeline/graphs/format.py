@@ -28,7 +28,7 @@ import orjson
 import pyarrow as pa
 
 from bimacs_pipeline.errors import FormatVersionError
-from bimacs_pipeline.graphs.config import GraphConfig, WindowSpec
+from bimacs_pipeline.graphs.config import GraphConfig, WindowSpec, as_recorded
 from bimacs_pipeline.io import atomic_write_bytes
 from bimacs_pipeline.schema import schema_json
 
@@ -226,7 +226,7 @@ class ShardMeta:
 
     @property
     def graph_config(self) -> GraphConfig:
-        return GraphConfig.from_dict(self.config)
+        return GraphConfig.from_dict(as_recorded(self.config))
 
     @property
     def window(self) -> WindowSpec:

@@ -9,8 +9,9 @@ Outliers become invalid (NaN box), so the gap stage that follows interpolates th
 Geometry changes, so the file relations are dropped for the take unless
 ``keep_file_relations`` (the outlier frames' file relations are wrong anyway).
 
-This stage is off by default (``PreprocessConfig.enabled``) in this release: the published
-results in ``docs/results.md`` were made without it. Enable it for camera-derived data.
+It runs by default on ZED takes only, with ``window_s = 2.0``
+(``PreprocessConfig.by_profile``, :data:`~bimacs_pipeline.preprocess.pipeline.DEFAULT_BY_PROFILE`;
+docs/preprocessing.md, "Per-source defaults"). Enable it for other camera-derived sources.
 """
 
 from __future__ import annotations

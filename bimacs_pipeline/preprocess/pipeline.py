@@ -1,6 +1,8 @@
 """The preprocessing pipeline: the configured stages in order, and the augmentations.
 
-Default order (why: ``docs/preprocessing.md``): background -> gaps -> smooth -> resample.
+Default order (why: ``docs/preprocessing.md``): background -> gaps -> smooth -> resample, and
+for ZED takes background -> outliers (2 s median) -> gaps -> smooth -> resample
+(:data:`DEFAULT_BY_PROFILE`; :meth:`PreprocessConfig.for_profile`).
 Augmentation (:func:`augment`: mirroring, speed) is applied afterwards and to training takes
 only; standardisation (:class:`~bimacs_pipeline.preprocess.standardise.Standardiser`) is fitted
 on the preprocessed training takes by the caller.
@@ -8,8 +10,9 @@ on the preprocessed training takes by the caller.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from bimacs_pipeline.ingest.takearrays import TakeArrays
@@ -22,8 +25,18 @@ from bimacs_pipeline.preprocess.smooth import SmoothConfig, smooth
 
 #: Stage names, in the default order.
 STAGES: tuple[str, ...] = ("background", "outliers", "gaps", "smooth", "resample")
-#: Enabled by default: every stage but ``outliers`` (opt-in in this release, see its module).
+#: Enabled by default for every source: every stage but ``outliers``.
 DEFAULT_ENABLED: frozenset[str] = frozenset(STAGES) - {"outliers"}
+#: What changes per source profile (``PreprocessConfig.by_profile``). ZED's stereo depth has
+#: spikes and bursts of up to ~40 frames (the zed/subject_2 left hand 1-2 m off for single
+#: frames); a 2 s running median removes them and changes 13 of the 14 OptiTrack takes not at
+#: all, so it is on for ZED only (docs/preprocessing.md, "Per-source defaults").
+DEFAULT_BY_PROFILE: dict[str, dict[str, Any]] = {
+    "zed": {"enable": ["outliers"], "outliers": {"window_s": 2.0}},
+}
+#: the keys of one profile's entry: stages added to or removed from ``enabled``, and per stage
+#: the fields that replace that stage's settings
+PROFILE_KEYS: tuple[str, ...] = ("enable", "disable", *STAGES)
 
 
 @dataclass(frozen=True)
@@ -37,6 +50,12 @@ class PreprocessConfig:
     resample: ResampleConfig = field(default_factory=ResampleConfig)
     order: tuple[str, ...] = STAGES
     enabled: frozenset[str] = DEFAULT_ENABLED
+    #: per source profile (a take's ``profile``: "zed", "optitrack", "kit"), what changes for its
+    #: takes: ``{"enable": [stage, ...], "disable": [...], "<stage>": {field: value}}``; ``{}``
+    #: runs every source alike (as every build before this key existed did)
+    by_profile: dict[str, dict[str, Any]] = field(
+        default_factory=lambda: copy.deepcopy(DEFAULT_BY_PROFILE)
+    )
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "order", tuple(self.order))
@@ -46,19 +65,50 @@ class PreprocessConfig:
             raise ValueError(f"unknown preprocessing stages {unknown}; known: {list(STAGES)}")
         if len(set(self.order)) != len(self.order):
             raise ValueError(f"a stage appears twice in order {self.order}")
+        for profile in self.by_profile:
+            self.for_profile(profile)  # every entry checked now, not at the first take it meets
+
+    def for_profile(self, profile: str) -> PreprocessConfig:
+        """The config a take of source ``profile`` is preprocessed with: ``by_profile[profile]``
+        applied (``enable``/``disable`` change ``enabled``; a stage's entry replaces its fields),
+        with no per-profile entries left."""
+        over = self.by_profile.get(profile, {})
+        where = f"preprocess.by_profile[{profile!r}]"
+        if not isinstance(over, dict):
+            raise ValueError(f"{where}: a mapping expected, got {over!r}")
+        if unknown := sorted(set(over) - set(PROFILE_KEYS)):
+            raise ValueError(f"{where}: unknown keys {unknown}; known: {list(PROFILE_KEYS)}")
+        stages: dict[str, Any] = {}
+        for name in STAGES:
+            if name in over:
+                cur = getattr(self, name)
+                known = {f.name for f in fields(cur)}
+                if not isinstance(over[name], dict) or set(over[name]) - known:
+                    raise ValueError(
+                        f"{where}.{name}: a mapping of {sorted(known)} expected, got {over[name]!r}"
+                    )
+                stages[name] = replace(cur, **over[name])
+        switch = {k: set(over.get(k, ())) for k in ("enable", "disable")}
+        if unknown := sorted((switch["enable"] | switch["disable"]) - set(STAGES)):
+            raise ValueError(f"{where}: unknown stages {unknown}; known: {list(STAGES)}")
+        enabled = (self.enabled | switch["enable"]) - switch["disable"]
+        return replace(self, **stages, enabled=enabled, by_profile={})
 
     def without(self, *stages: str) -> PreprocessConfig:
-        """The same config with ``stages`` disabled."""
-        return PreprocessConfig(
-            background=self.background, outliers=self.outliers, gaps=self.gaps,
-            smooth=self.smooth,
-            resample=self.resample, order=self.order, enabled=self.enabled - set(stages),
-        )  # fmt: skip
+        """The same config with ``stages`` disabled, for every profile."""
+        by_profile = {
+            p: {**o, "enable": [s for s in o.get("enable", ()) if s not in stages]}
+            for p, o in self.by_profile.items()
+        }
+        return replace(self, enabled=self.enabled - set(stages), by_profile=by_profile)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form, for build reports."""
         d = {name: asdict(getattr(self, name)) for name in STAGES}
-        return {**d, "order": list(self.order), "enabled": sorted(self.enabled)}
+        return {
+            **d, "order": list(self.order), "enabled": sorted(self.enabled),
+            "by_profile": copy.deepcopy(self.by_profile),
+        }  # fmt: skip
 
 
 def _runner(name: str, cfg: PreprocessConfig) -> Callable[[TakeArrays], TakeArrays]:
@@ -74,8 +124,10 @@ def _runner(name: str, cfg: PreprocessConfig) -> Callable[[TakeArrays], TakeArra
 
 
 def preprocess(take: TakeArrays, cfg: PreprocessConfig = PreprocessConfig()) -> TakeArrays:
-    """Run the enabled stages of ``cfg.order`` on ``take`` (never modified); each stage appends
-    its note to ``history``."""
+    """Run the enabled stages of ``cfg.order`` on ``take`` (never modified), with the settings
+    of its source profile (:meth:`PreprocessConfig.for_profile`); each stage appends its note to
+    ``history``."""
+    cfg = cfg.for_profile(take.profile)
     out = take
     for name in cfg.order:
         if name in cfg.enabled:

@@ -10,14 +10,17 @@ The protocol compares, on the same held-out target takes:
 2. ``pretrained``: the pretrained checkpoint, not finetuned;
 3. ``finetuned``: the pretrained checkpoint after decoder-only finetuning.
 
-Target takes are split leave-one-subject-out when the target has two or more subjects (the
-first held-out subject), else by holding out a seeded fraction of its recordings.
+Target takes are split (:class:`TargetSplit`) leave-one-subject-out when the target has two or
+more subjects (the first held-out subject), else by holding out a seeded fraction of its
+recordings; or, to personalise a model to a new person, the first ``fit_takes`` recordings of
+one ``subject`` finetune and its other recordings test (the checkpoint must not have trained on
+that subject: refused).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -41,33 +44,87 @@ def decoder_only(model: TaskGraphModel) -> list[torch.nn.Parameter]:
     return list(model.decoder_parameters())
 
 
+@dataclass(frozen=True)
+class TargetSplit:
+    """Which target takes finetune and which test. Without ``subject``: the first held-out
+    subject when the target has two or more, else a ``seed``-ed ``test_fraction`` of its
+    recordings. With ``subject`` and ``fit_takes`` (personalisation): that subject's first
+    ``fit_takes`` recordings in the shards' order, with their augmented copies, finetune; its
+    other recordings test."""
+
+    test_fraction: float = 0.3
+    seed: int = 0
+    subject: str | None = None
+    fit_takes: int | None = None
+
+    def __post_init__(self) -> None:
+        if (self.subject is None) != (self.fit_takes is None):
+            raise ValueError("a personalisation split names both subject and fit_takes")
+        if self.fit_takes is not None and self.fit_takes < 1:
+            raise ValueError(f"fit_takes must be at least 1, got {self.fit_takes}")
+
+    def takes(self, store: GraphStore) -> tuple[np.ndarray, np.ndarray, str]:
+        """(train takes incl. augmented copies, test recordings, description)."""
+        subjects = store.meta.split["subjects"]
+        keys = np.array([t["subject_key"] for t in store.meta.takes])
+        aug = np.array([bool(t["augmentation"]) for t in store.meta.takes])
+        source = np.array([t["source_take"] for t in store.meta.takes])
+        if self.subject is not None:
+            return self._personal(store, keys, aug, source)
+        if len(subjects) >= 2:
+            s = subjects[0]
+            return np.flatnonzero(keys != s), np.flatnonzero((keys == s) & ~aug), f"held out {s}"
+        recs = np.unique(source[~aug])
+        rng = np.random.default_rng(self.seed)
+        n_test = max(1, round(self.test_fraction * len(recs)))
+        test_recs = set(rng.choice(recs, n_test, replace=False))
+        is_test = np.array([s in test_recs for s in source])
+        return (
+            np.flatnonzero(~is_test),
+            np.flatnonzero(is_test & ~aug),
+            f"held out {n_test} of {len(recs)} recordings",
+        )
+
+    def _personal(self, store: GraphStore, keys: np.ndarray, aug: np.ndarray,
+                  source: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:  # fmt: skip
+        assert self.fit_takes is not None
+        recs = list(dict.fromkeys(source[(keys == self.subject) & ~aug]))  # shards' order
+        if not recs:
+            raise ValueError(f"no recordings of subject {self.subject!r} in these shards; "
+                             f"subjects: {', '.join(store.meta.split['subjects'])}")  # fmt: skip
+        if self.fit_takes >= len(recs):
+            raise ValueError(f"{self.subject} has {len(recs)} recordings: fit_takes must leave "
+                             f"one to test, got {self.fit_takes}")  # fmt: skip
+        fit = set(recs[: self.fit_takes])
+        is_fit = np.array([s in fit for s in source])
+        is_test = (keys == self.subject) & ~is_fit & ~aug
+        how = (f"{self.subject}: fit on its first {self.fit_takes} of {len(recs)} recordings, "
+               f"tested on the other {len(recs) - self.fit_takes}")  # fmt: skip
+        return np.flatnonzero(is_fit), np.flatnonzero(is_test), how
+
+
 def target_split(
     store: GraphStore, test_fraction: float = 0.3, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray, str]:
-    """(train takes incl. augmented copies, test recordings, description)."""
-    subjects = store.meta.split["subjects"]
-    keys = np.array([t["subject_key"] for t in store.meta.takes])
-    aug = np.array([bool(t["augmentation"]) for t in store.meta.takes])
-    source = np.array([t["source_take"] for t in store.meta.takes])
-    if len(subjects) >= 2:
-        s = subjects[0]
-        return np.flatnonzero(keys != s), np.flatnonzero((keys == s) & ~aug), f"held out {s}"
-    recs = np.unique(source[~aug])
-    rng = np.random.default_rng(seed)
-    n_test = max(1, round(test_fraction * len(recs)))
-    test_recs = set(rng.choice(recs, n_test, replace=False))
-    is_test = np.array([s in test_recs for s in source])
-    return (
-        np.flatnonzero(~is_test),
-        np.flatnonzero(is_test & ~aug),
-        f"held out {n_test} of {len(recs)} recordings",
-    )
+    """(train takes incl. augmented copies, test recordings, description): the default
+    :class:`TargetSplit`."""
+    return TargetSplit(test_fraction, seed).takes(store)
 
 
-def _pretrained(checkpoint: Path, store: GraphStore) -> Bundle:
-    """The pretrained bundle, refused unless its vocabulary and window are the target's."""
+def _pretrained(checkpoint: Path, store: GraphStore, split: TargetSplit = TargetSplit()) -> Bundle:
+    """The pretrained bundle, refused unless its vocabulary and window are the target's and,
+    for a personalisation split, unless it was trained without the subject's takes."""
     vocab = Vocabulary.from_dict(store.meta.vocabulary)
-    return Bundle.from_pretrained(checkpoint, vocab, store.meta.window)
+    ck = Bundle.from_pretrained(checkpoint, vocab, store.meta.window)
+    if split.subject is not None:
+        shards = ck.provenance.get("shards", {})
+        seen = [t for t in (*shards.get("take_ids", ()), *shards.get("validation_take_ids", ()))
+                if t.startswith(f"{split.subject}/")]  # fmt: skip
+        if seen:
+            raise ValueError(f"{checkpoint}: trained or validated on {len(seen)} takes of "
+                             f"{split.subject} (e.g. {seen[0]}); personalise a checkpoint of the "
+                             f"fold that held {split.subject} out")  # fmt: skip
+    return ck
 
 
 def finetune(
@@ -107,7 +164,7 @@ def run_arm(
     arm: str,
     folder: Path,
     cfg: TrainConfig = TrainConfig(),
-    test_fraction: float = 0.3,
+    split: TargetSplit = TargetSplit(),
     on_step: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[dict], None] | None = None,
 ) -> dict[str, float]:
@@ -117,12 +174,13 @@ def run_arm(
     done = finished(folder)
     if done is not None:
         return done["test"]
-    train, test, _ = target_split(store, test_fraction)
+    train, test, _ = split.takes(store)
     if arm == "finetuned":
+        _pretrained(checkpoint, store, split)  # refused before any training
         return finetune(checkpoint, store, train, test, folder, cfg, on_step, on_epoch).metrics
     if arm != "target_only":
         raise ValueError(f"unknown Table I row {arm!r}; {list(ARMS)}")
-    name = _pretrained(checkpoint, store).name
+    name = _pretrained(checkpoint, store, split).name
     return train_run(store, train, test, name, folder, cfg, on_step=on_step,
                      on_epoch=on_epoch).metrics  # fmt: skip
 
@@ -133,13 +191,13 @@ def table_one_rows(
     results: dict[tuple[str, int], dict[str, float]],
     seeds: Sequence[int],
     out: Path,
-    test_fraction: float = 0.3,
+    split: TargetSplit = TargetSplit(),
     missing: Sequence[str] = (),
 ) -> pd.DataFrame:
     """Table I from the trained rows' metrics (``(arm, seed) -> metrics``): per seed target only,
     pretrained (not finetuned), finetuned, then the floors; writes the tables and the plot."""
-    train, test, how = target_split(store, test_fraction)
-    ck = _pretrained(checkpoint, store)
+    train, test, how = split.takes(store)
+    ck = _pretrained(checkpoint, store, split)
     norm = ck.standardiser.to_dict()
     pre = evaluate(ck.model, GraphWindows(store, test, norm))
     rows = []
@@ -162,7 +220,7 @@ def table_one(
     out: Path,
     cfg: TrainConfig = TrainConfig(),
     seeds: tuple[int, ...] = (0,),
-    test_fraction: float = 0.3,
+    split: TargetSplit = TargetSplit(),
     on_step: Callable[[int, int, float], None] | None = None,
 ) -> pd.DataFrame:
     """The three rows of Table I on the target shards; writes the tables and the plot."""
@@ -171,6 +229,5 @@ def table_one(
         for arm in ARMS:
             folder = out / arm / f"seed{seed}"
             c = replace(cfg, seed=seed)
-            results[(arm, seed)] = run_arm(checkpoint, store, arm, folder, c, test_fraction,
-                                           on_step)  # fmt: skip
-    return table_one_rows(checkpoint, store, results, seeds, out, test_fraction)
+            results[(arm, seed)] = run_arm(checkpoint, store, arm, folder, c, split, on_step)
+    return table_one_rows(checkpoint, store, results, seeds, out, split)

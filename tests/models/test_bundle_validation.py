@@ -193,6 +193,18 @@ def test_version_2_bundles_load_unverified(run, tmp_path):
     assert ok.to_dict()["format_version"] == 3  # what it would be written as
 
 
+def test_a_bundle_from_before_per_source_preprocessing_reads_as_built(run, tmp_path):
+    """A config.json written before ``preprocess.by_profile`` existed was preprocessed alike for
+    every source: it loads with ``by_profile == {}``, not with today's ZED default."""
+    b = _copy(run[1] / "last", tmp_path / "b")
+    assert Bundle.from_pretrained(b).graph_config.preprocess.by_profile  # today's default
+    _edit(b, _drop("graph_config", "preprocess", "by_profile"))
+    assert Bundle.from_pretrained(b).graph_config.preprocess.by_profile == {}
+    _edit(b, _set("graph_config", "preprocess", "by_profile", {"zed": {"enable": ["blur"]}}))
+    with pytest.raises(BundleError, match=r"config\.json: invalid"):
+        Bundle.from_pretrained(b)
+
+
 def test_round_trip_records_checksums(run, tmp_path):
     a = Bundle.from_pretrained(run[1] / "last")
     d = orjson.loads((run[1] / "last" / "config.json").read_bytes())

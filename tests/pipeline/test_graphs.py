@@ -69,6 +69,23 @@ def test_build_report_and_both_formats_equal(shards):
             assert np.array_equal(val, getattr(b, key)), key
 
 
+def test_the_build_records_per_source_preprocessing_and_reads_old_records_as_built(shards):
+    """The default build runs the outlier stage on the ZED takes only, and shards.json records
+    that; a shards.json written before ``by_profile`` existed reads as every source alike,
+    while a user's partial config keeps the default."""
+    meta = ShardMeta.read(shards)
+    ran = {t["take_id"]: any(h.startswith("outliers:") for h in t["history"])
+           for t in meta.report["takes"]}  # fmt: skip
+    assert ran and all(v == k.startswith("zed/") for k, v in ran.items())
+    assert meta.graph_config.preprocess.by_profile == PreprocessConfig().by_profile
+    old = dict(meta.config, preprocess={
+        k: v for k, v in meta.config["preprocess"].items() if k != "by_profile"})  # fmt: skip
+    legacy = ShardMeta(**{**meta.__dict__, "config": old})
+    assert legacy.graph_config.preprocess.by_profile == {}
+    partial = GraphConfig.from_dict({"preprocess": {"enabled": ["background", "gaps"]}})
+    assert partial.preprocess.by_profile == PreprocessConfig().by_profile
+
+
 def test_rerun_is_skipped_and_version_mismatch_refused(real_dataset, shards, tmp_path):
     before = (shards / "graphs.h5").stat().st_mtime_ns
     assert build_graphs(real_dataset, shards, GraphConfig()).skipped
@@ -137,7 +154,7 @@ def test_mirrored_copies_and_loso_split(shards):
 def raw_shards(real_dataset, tmp_path_factory):
     """No preprocessing, no augmentation: windows can be checked against the ingest tables."""
     out = tmp_path_factory.mktemp("raw_shards")
-    cfg = GraphConfig(mirror=False, preprocess=PreprocessConfig(enabled=frozenset()))
+    cfg = GraphConfig(mirror=False, preprocess=PreprocessConfig(enabled=frozenset(), by_profile={}))
     build_graphs(real_dataset, out, cfg)
     return out
 

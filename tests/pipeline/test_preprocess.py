@@ -425,7 +425,7 @@ def test_standardiser_on_real_takes(real) -> None:
 def test_pipeline_order_enabled_and_augment(synth) -> None:
     cfg = PreprocessConfig()
     assert cfg.order == STAGES == ("background", "outliers", "gaps", "smooth", "resample")
-    assert cfg.enabled == set(STAGES) - {"outliers"}  # opt-in in this release
+    assert cfg.enabled == set(STAGES) - {"outliers"}  # for every source; ZED adds it
     assert json.dumps(cfg.to_dict())
     slow = next(t for t in synth if t.fps == 15.0)
     before = snapshot(slow)
@@ -483,6 +483,53 @@ def test_a_two_second_window_also_catches_the_long_zed_bursts(real) -> None:
     wide = OutlierConfig(window_s=2.0)
     flagged = sum(int((t.valid & ~reject_outliers(t, wide).valid).sum()) for t in mocap)
     assert flagged <= 10, flagged
+
+
+def test_zed_takes_get_the_two_second_outlier_stage_by_default_and_no_other_source(real) -> None:
+    """The per-source default (``PreprocessConfig.by_profile``): a ZED take runs every stage,
+    the outliers with the 2 s window, and gives what that config run by hand gives; an
+    OptiTrack take skips the outlier stage; ``by_profile={}`` runs every source alike, as every
+    build did before the key existed."""
+    from bimacs_pipeline.preprocess.outliers import OutlierConfig
+
+    cfg = PreprocessConfig()
+    by_hand = PreprocessConfig(enabled=STAGES, outliers=OutlierConfig(window_s=2.0), by_profile={})
+    zed2 = next(t for t in real if t.take_id.startswith("zed/subject_2"))
+    mocap = next(t for t in real if t.profile == "optitrack")
+    assert zed2.profile == "zed"
+    out = preprocess(zed2, cfg)
+    assert [h.split(":")[0] for h in out.history] == list(STAGES)
+    assert "61-frame median" in out.history[1] and out.relations is None
+    ref = preprocess(zed2, by_hand)
+    np.testing.assert_array_equal(out.boxes, ref.boxes)
+    assert out.history == ref.history
+    plain = preprocess(zed2, PreprocessConfig(by_profile={}))
+    assert "outliers" not in [h.split(":")[0] for h in plain.history]
+    assert not np.array_equal(plain.boxes, out.boxes, equal_nan=True)  # the spikes went
+    mo = preprocess(mocap, cfg)
+    assert [h.split(":")[0] for h in mo.history] == [s for s in STAGES if s != "outliers"]
+    alike = preprocess(mocap, PreprocessConfig(by_profile={}))
+    np.testing.assert_array_equal(mo.boxes, alike.boxes)
+    # a profile's entry also switches stages off, and without() reaches every profile
+    no_smooth = PreprocessConfig(by_profile={"zed": {"disable": ["smooth"]}})
+    assert "smooth" not in no_smooth.for_profile("zed").enabled
+    assert "smooth" in no_smooth.for_profile("optitrack").enabled
+    assert "outliers" not in cfg.without("outliers").for_profile("zed").enabled
+
+
+@pytest.mark.parametrize(
+    ("entry", "message"),
+    [
+        ({"enabel": ["outliers"]}, "unknown keys ['enabel']"),
+        ({"enable": ["despike"]}, "unknown stages ['despike']"),
+        ({"outliers": {"window": 2.0}}, ".outliers: a mapping of"),
+        ("outliers", "a mapping expected"),
+    ],
+)
+def test_a_bad_per_profile_entry_is_refused_when_the_config_is_made(entry, message) -> None:
+    with pytest.raises(ValueError, match=r"preprocess\.by_profile\['zed'\]") as e:
+        PreprocessConfig(by_profile={"zed": entry})
+    assert message in str(e.value)
 
 
 def test_outlier_literal_spike_is_removed_then_filled() -> None:
