@@ -29,6 +29,8 @@ Rules (s = subject box i, o = object box j; bounds as in :data:`BOX_AXES`):
   - contact changed: no dynamic relation.
 - temporal (id 15) is never produced. The diagonal and every pair with an invalid or
   non-finite member are 0. Index i is the i-th box as given (the files' list order).
+- ``omit``: relations evaluated (contact still decides the dynamic relations) but not written,
+  as the writer of the real recordings' files never writes contact, inside or surround.
 
 All arithmetic is float64. ``zeta`` is in the boxes' own unit (the published files used 0.5
 metres for ZED and 0.5 millimetres for OptiTrack).
@@ -67,6 +69,18 @@ class RelationConfig:
     # None: use the past boxes given; k: the boxes k frames earlier (clamped at frame 0), which
     # then replace any past boxes / past validity passed to compute_relations.
     past_offset: int | None = None
+    #: relation names never set in the result (the source's writer does not emit them)
+    omit: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "omit", tuple(self.omit))
+        if unknown := sorted(set(self.omit) - set(RELATIONS)):
+            raise ValueError(f"unknown relations to omit {unknown}; known: {list(RELATIONS)}")
+
+    @property
+    def keep_mask(self) -> int:
+        """The 16-bit mask of the relations written."""
+        return 0xFFFF & ~sum(1 << RELATION_ID[r] for r in set(self.omit))
 
 
 def _finite_valid(boxes: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
@@ -127,10 +141,14 @@ def compute_relations(
         kernel = _numba_kernel()
         if kernel is None:
             raise ValueError("engine='numba' needs numba (pip install 'bimacs-taskgraph[fast]')")
-        return _relations_kernel(kernel, b, pb, valid, config, past_valid)
-    if engine not in ("auto", "numpy"):
+        masks = _relations_kernel(kernel, b, pb, valid, config, past_valid)
+    elif engine in ("auto", "numpy"):
+        masks = _relations_numpy(b, pb, valid, config, past_valid)
+    else:
         raise ValueError(f"unknown relation engine {engine!r}")
-    return _relations_numpy(b, pb, valid, config, past_valid)
+    if config.omit:
+        masks &= np.uint16(config.keep_mask)
+    return masks
 
 
 def _checked(

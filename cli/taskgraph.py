@@ -380,6 +380,7 @@ def finetune(
     validation: ValidationOpt = Validation.auto,
     validation_rotate: RotateOpt = False,
     patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
+    select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
     subject: Annotated[
         str | None,
         typer.Option(help="personalise: finetune on this subject's first --fit-takes recordings "
@@ -397,7 +398,7 @@ def finetune(
     from taskgraph_models.training.finetune import TargetSplit, run_arm, table_one
 
     cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
-                    validation_rotate=validation_rotate)  # fmt: skip
+                    select_on=select_on, validation_rotate=validation_rotate)  # fmt: skip
     split = TargetSplit(subject=subject, fit_takes=fit_takes)
     store = read_store(shards)
     with CommandProgress(console, quiet) as prog:

@@ -20,6 +20,9 @@ from bimacs_pipeline.preprocess import PreprocessConfig
 from bimacs_pipeline.relations import RelationConfig
 from bimacs_pipeline.targets import TargetConfig
 
+#: the relations the writer of the ZED and OptiTrack recordings' files never emits
+NOT_IN_REAL_FILES: tuple[str, ...] = ("contact", "inside", "surround")
+
 
 @dataclass(frozen=True)
 class RelationSettings:
@@ -27,7 +30,10 @@ class RelationSettings:
 
     The per-profile defaults reproduce the published files: ZED zeta 0.5 m and OptiTrack
     0.5 mm with the previous frame as the past, and KIT-style sources (including the synthetic
-    release) 5 mm with the box a third of a second earlier.
+    release) 5 mm with the box a third of a second earlier. The real recordings' writer never
+    emits contact, inside or surround (``../shared/docs/bimacs-formats.md``, section 3), so a
+    recomputed ZED or OptiTrack take omits them too: otherwise a take whose relations were
+    recomputed (the outlier stage, a speed copy) would carry relations no file of its source has.
     """
 
     mode: Literal["compatible", "corrected"] = "compatible"
@@ -36,6 +42,10 @@ class RelationSettings:
     )
     past_s: dict[str, float] = field(
         default_factory=lambda: {"kit": 1 / 3, "zed": 1 / 30, "optitrack": 1 / 30}
+    )
+    #: per profile, the relations its files never carry (computed, then not written)
+    omit: dict[str, list[str]] = field(
+        default_factory=lambda: {p: list(NOT_IN_REAL_FILES) for p in ("zed", "optitrack")}
     )
     default_zeta_m: float = 0.005
     default_past_s: float = 1 / 3
@@ -49,7 +59,8 @@ class RelationSettings:
     def engine_config(self, profile: str, fps: float) -> RelationConfig:
         """The relation engine's config for a source profile at ``fps`` (canonical metres)."""
         return RelationConfig(
-            zeta=self.zeta(profile), mode=self.mode, past_offset=self.past_offset(profile, fps)
+            zeta=self.zeta(profile), mode=self.mode, past_offset=self.past_offset(profile, fps),
+            omit=tuple(self.omit.get(profile, ())),
         )
 
 
@@ -110,8 +121,12 @@ class GraphConfig:
 
 #: keys a GraphConfig recorded before the key existed lacks (``shards.json``, a bundle's
 #: ``config.json``), with the value that describes what that build did: before
-#: ``preprocess.by_profile`` every source was preprocessed alike
-LEGACY_VALUES: dict[tuple[str, ...], Any] = {("preprocess", "by_profile"): {}}
+#: ``preprocess.by_profile`` every source was preprocessed alike, and before
+#: ``relation_settings.omit`` a recomputed take kept every relation the engine found
+LEGACY_VALUES: dict[tuple[str, ...], Any] = {
+    ("preprocess", "by_profile"): {},
+    ("relation_settings", "omit"): {},  # recomputed relations kept every bit
+}
 
 
 def as_recorded(d: dict[str, Any]) -> dict[str, Any]:

@@ -194,12 +194,15 @@ def test_version_2_bundles_load_unverified(run, tmp_path):
 
 
 def test_a_bundle_from_before_per_source_preprocessing_reads_as_built(run, tmp_path):
-    """A config.json written before ``preprocess.by_profile`` existed was preprocessed alike for
-    every source: it loads with ``by_profile == {}``, not with today's ZED default."""
+    """A config.json written before ``preprocess.by_profile`` and ``relation_settings.omit``
+    existed was preprocessed alike for every source and omitted no relation: it loads so, not
+    with today's defaults."""
     b = _copy(run[1] / "last", tmp_path / "b")
     assert Bundle.from_pretrained(b).graph_config.preprocess.by_profile  # today's default
     _edit(b, _drop("graph_config", "preprocess", "by_profile"))
-    assert Bundle.from_pretrained(b).graph_config.preprocess.by_profile == {}
+    _edit(b, _drop("graph_config", "relation_settings", "omit"))
+    old = Bundle.from_pretrained(b).graph_config
+    assert old.preprocess.by_profile == {} and old.relation_settings.omit == {}
     _edit(b, _set("graph_config", "preprocess", "by_profile", {"zed": {"enable": ["blur"]}}))
     with pytest.raises(BundleError, match=r"config\.json: invalid"):
         Bundle.from_pretrained(b)

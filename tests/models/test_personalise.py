@@ -72,16 +72,23 @@ def test_finetune_personalises_a_held_out_checkpoint_and_refuses_one_that_saw_th
     s, other = store.meta.split["subjects"][1], store.meta.split["subjects"][0]
     run = CliRunner().invoke(app, [
         "finetune", "--checkpoint", str(folds[s]), "--shards", str(shards), "--out",
-        str(tmp_path / "ft"), "--subject", s, "--fit-takes", "1", "--epochs", "1",
-        "--max-steps", "2", "--batch", "16", "--validation", "none", "-q",
+        str(tmp_path / "ft"), "--subject", s, "--fit-takes", "2", "--epochs", "2",
+        "--max-steps", "2", "--batch", "16", "--validation", "take", "--select-on",
+        "motion_rmse_m", "-q",
     ])  # fmt: skip
     assert run.exit_code == 0, run.output
     rows = json.loads((tmp_path / "ft" / "results.json").read_text())
     by = {r["model"]: r for r in rows}
     assert {"target only", "pretrained", "finetuned"} <= set(by)
-    assert f"{s}: fit on its first 1 of 3" in (tmp_path / "ft" / "summary.md").read_text()
-    # the pretrained row is the checkpoint scored on the subject's last two takes only
-    _, test, _ = TargetSplit(subject=s, fit_takes=1).takes(store)
+    assert f"{s}: fit on its first 2 of 3" in (tmp_path / "ft" / "summary.md").read_text()
+    # the finetuning validated on one of the two fit takes, selecting on the motion
+    prov = Bundle.from_pretrained(tmp_path / "ft" / "finetuned" / "seed0" / "final").provenance
+    fit, test, _ = TargetSplit(subject=s, fit_takes=2).takes(store)
+    fit_recs = {store.meta.takes[i]["source_take"] for i in fit}
+    assert prov["train"]["selected_on"] == "motion_rmse_m"
+    assert len(prov["shards"]["validation_take_ids"]) == 1
+    assert {t.split("#")[0] for t in prov["shards"]["validation_take_ids"]} < fit_recs
+    # the pretrained row is the checkpoint scored on the subject's last take only
     ck = Bundle.from_pretrained(folds[s])
     ref = evaluate(ck.model, GraphWindows(store, test, ck.standardiser.to_dict()))
     assert by["pretrained"]["motion_rmse_m"] == pytest.approx(ref["motion_rmse_m"], rel=1e-6)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import duckdb
 import numpy as np
@@ -19,6 +20,7 @@ from bimacs_pipeline.graphs.take_graph import relation_masks
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.takearrays import load_take
 from bimacs_pipeline.preprocess import PreprocessConfig
+from bimacs_pipeline.relations import compute_relations
 from taskgraph_models.data import GraphWindows, loso_takes
 from tests._doc_reads import CHECKS, run_read
 from tests.conftest import REPO
@@ -36,11 +38,13 @@ def shards(real_dataset, tmp_path_factory):
 
 def test_recomputed_relations_reproduce_the_files_on_every_real_take(real_dataset):
     """On the canonical dense grid (metres, instance order), compatible mode with the profile's
-    zeta and past offset gives the files' relations exactly wherever each instance is listed
-    once in the frame and the frame before (the files' past box is the previous frame)."""
+    zeta, past offset and omitted relations gives the files' relations exactly, every bit,
+    wherever each instance is listed once in the frame and the frame before (the files' past box
+    is the previous frame). Without the omission the engine also writes contact, which no real
+    file carries."""
     m = read_manifest(real_dataset)
     cfg = GraphConfig(relations="recompute")
-    checked = 0
+    checked = contact = 0
     for rec in m.takes:
         take = load_take(m, rec)
         recomputed, how = relation_masks(take, cfg)
@@ -48,11 +52,14 @@ def test_recomputed_relations_reproduce_the_files_on_every_real_take(real_datase
         ent = pd.read_parquet(m.take_path(rec, "objects"), columns=["entries"])["entries"]
         once = (ent.to_numpy().reshape(take.n_frames, -1) == 1).all(axis=1)
         ok = once & np.r_[False, once[:-1]]
-        a = recomputed[ok] & STATIC_AND_DYNAMIC
-        b = take.relations[ok] & STATIC_AND_DYNAMIC
-        assert np.array_equal(a, b), rec["take_id"]
+        assert np.array_equal(recomputed[ok], take.relations[ok]), rec["take_id"]
+        assert np.array_equal(recomputed[ok] & STATIC_AND_DYNAMIC, recomputed[ok])
         checked += int(ok.sum())
+        rc = cfg.relation_settings.engine_config(take.profile, take.fps)
+        every = compute_relations(take.boxes, None, take.valid, replace(rc, omit=()))
+        contact += int((every[ok] & 1).sum())
     assert checked > 15000
+    assert contact > 1000  # what the omission removes
 
 
 def test_build_report_and_both_formats_equal(shards):
@@ -71,17 +78,22 @@ def test_build_report_and_both_formats_equal(shards):
 
 def test_the_build_records_per_source_preprocessing_and_reads_old_records_as_built(shards):
     """The default build runs the outlier stage on the ZED takes only, and shards.json records
-    that; a shards.json written before ``by_profile`` existed reads as every source alike,
-    while a user's partial config keeps the default."""
+    that and the relations omitted; a shards.json written before ``by_profile`` and ``omit``
+    existed reads as every source alike and nothing omitted, while a user's partial config
+    keeps the defaults."""
     meta = ShardMeta.read(shards)
     ran = {t["take_id"]: any(h.startswith("outliers:") for h in t["history"])
            for t in meta.report["takes"]}  # fmt: skip
     assert ran and all(v == k.startswith("zed/") for k, v in ran.items())
     assert meta.graph_config.preprocess.by_profile == PreprocessConfig().by_profile
+    assert meta.graph_config.relation_settings.omit["zed"] == ["contact", "inside", "surround"]
     old = dict(meta.config, preprocess={
-        k: v for k, v in meta.config["preprocess"].items() if k != "by_profile"})  # fmt: skip
+        k: v for k, v in meta.config["preprocess"].items() if k != "by_profile"},
+        relation_settings={
+        k: v for k, v in meta.config["relation_settings"].items() if k != "omit"})  # fmt: skip
     legacy = ShardMeta(**{**meta.__dict__, "config": old})
     assert legacy.graph_config.preprocess.by_profile == {}
+    assert legacy.graph_config.relation_settings.omit == {}
     partial = GraphConfig.from_dict({"preprocess": {"enabled": ["background", "gaps"]}})
     assert partial.preprocess.by_profile == PreprocessConfig().by_profile
 

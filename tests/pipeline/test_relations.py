@@ -343,3 +343,26 @@ def test_mirror_masks() -> None:
     np.testing.assert_array_equal(
         mirror_masks(compute_relations(b, b[::-1], v)), compute_relations(flipped, flipped[::-1], v)
     )
+
+
+@pytest.mark.parametrize("engine", ["numpy", "auto"])
+def test_omitted_relations_are_evaluated_but_not_written(engine) -> None:
+    """``omit`` clears only the named bits: touching boxes still get their dynamic relation
+    (contact decides it), and a box inside another loses inside/surround but not its axes."""
+    touching = [UNIT, box(1, 2, 0, 1, 0, 1)]  # share the face x = 1
+    inner = [box(1, 2, 1, 2, 1, 2), box(0, 4, 0, 4, 0, 4)]  # the contained box listed first
+    omit = RelationConfig(zeta=0.5, omit=("contact", "inside", "surround"))
+    for boxes in (touching, inner):
+        b = np.array([boxes], float)
+        v = np.ones((1, 2), bool)
+        every = compute_relations(b, b, v, COMPATIBLE, engine=engine)
+        kept = compute_relations(b, b, v, omit, engine=engine)
+        np.testing.assert_array_equal(kept, every & np.uint16(omit.keep_mask))
+    both = rels(touching, config=omit)
+    assert "contact" in rels(touching)[(0, 1)] and "contact" not in both[(0, 1)]
+    assert "moving together" in both[(0, 1)]  # both still, in contact: the files' meaning
+    assert "inside" in rels(inner)[(0, 1)] and "surround" in rels(inner)[(1, 0)]
+    assert not {"inside", "surround"} & set().union(*rels(inner, config=omit).values())
+    assert "below" not in rels(inner, config=omit)[(0, 1)]  # overlapping: no axis relation
+    with pytest.raises(ValueError, match=r"unknown relations to omit \['touching'\]"):
+        RelationConfig(omit=("touching",))
