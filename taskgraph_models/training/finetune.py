@@ -103,14 +103,6 @@ class TargetSplit:
         return np.flatnonzero(is_fit), np.flatnonzero(is_test), how
 
 
-def target_split(
-    store: GraphStore, test_fraction: float = 0.3, seed: int = 0
-) -> tuple[np.ndarray, np.ndarray, str]:
-    """(train takes incl. augmented copies, test recordings, description): the default
-    :class:`TargetSplit`."""
-    return TargetSplit(test_fraction, seed).takes(store)
-
-
 def _pretrained(checkpoint: Path, store: GraphStore, split: TargetSplit = TargetSplit()) -> Bundle:
     """The pretrained bundle, refused unless its vocabulary and window are the target's and,
     for a personalisation split, unless it was trained without the subject's takes."""
@@ -136,9 +128,11 @@ def finetune(
     cfg: TrainConfig = TrainConfig(),
     on_step: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[dict], None] | None = None,
+    split: TargetSplit = TargetSplit(),
 ) -> RunResult:
-    """Decoder-only finetuning of ``checkpoint`` on ``train_takes``; returns the RunResult."""
-    ck = _pretrained(checkpoint, store)
+    """Decoder-only finetuning of ``checkpoint`` on ``train_takes``; returns the RunResult. A
+    personalisation ``split`` refuses a checkpoint that saw its subject, before any training."""
+    ck = _pretrained(checkpoint, store, split)
     return train_run(
         store,
         train_takes,
@@ -176,8 +170,8 @@ def run_arm(
         return done["test"]
     train, test, _ = split.takes(store)
     if arm == "finetuned":
-        _pretrained(checkpoint, store, split)  # refused before any training
-        return finetune(checkpoint, store, train, test, folder, cfg, on_step, on_epoch).metrics
+        return finetune(checkpoint, store, train, test, folder, cfg, on_step, on_epoch,
+                        split).metrics  # fmt: skip
     if arm != "target_only":
         raise ValueError(f"unknown Table I row {arm!r}; {list(ARMS)}")
     name = _pretrained(checkpoint, store, split).name
