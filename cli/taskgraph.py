@@ -246,6 +246,12 @@ def evaluate(
         typer.Option(help="also split a_{t+1} and o_{t+1} into what comes next and when "
                      "(switches.csv, switches.md)"),
     ] = False,
+    motion: Annotated[
+        bool,
+        typer.Option(help="also split the motion error into how far and which way the predicted "
+                     "displacement is off, per step and for hands and objects "
+                     "(motion.csv, motion.md)"),
+    ] = False,
 ) -> None:
     """Score trained bundles on the subject they held out, each alone and, given several (the
     seeds of one fold), as their seed ensemble (mean probabilities and motion), beside the
@@ -256,27 +262,36 @@ def evaluate(
     from taskgraph_models.training.bundle_eval import score_bundles
     from taskgraph_models.training.report import (
         markdown,
+        motion_markdown,
         row_labels,
         summarise,
         switch_markdown,
+        write_motion,
         write_results,
         write_switches,
     )
 
     store = read_store(shards)
-    rows, switch_rows = score_bundles(store, bundle, test_subject, batch, device.value, switches)
-    df = pd.DataFrame(rows)
+    scores = score_bundles(store, bundle, test_subject, batch, device.value, switches, motion)
+    df = pd.DataFrame(scores.rows)
     if out is not None:
         write_results(df, out, f"Bundles on {test_subject}")
     console.print(markdown(summarise(df.assign(row=row_labels(df)), by="row")), soft_wrap=True,
                   markup=False)  # fmt: skip
+    more = ""
     if switches:
-        sw = pd.DataFrame(switch_rows)
+        sw = pd.DataFrame(scores.switches)
         if out is not None:
             write_switches(sw, out, f"Next-step switches on {test_subject}")
+            more += ", switches.csv, switches.md"
         console.print(switch_markdown(sw), soft_wrap=True, markup=False)
+    if motion:
+        mo = pd.DataFrame(scores.motion)
+        if out is not None:
+            write_motion(mo, out, f"Motion on {test_subject}")
+            more += ", motion.csv, motion.md"
+        console.print(motion_markdown(mo), soft_wrap=True, markup=False)
     if out is not None:
-        more = ", switches.csv, switches.md" if switches else ""
         console.print(f"tables: {out}/results.csv, results.json, summary.md{more}")
 
 

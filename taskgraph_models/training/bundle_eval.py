@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -23,6 +24,7 @@ from taskgraph_models.device import resolve_device
 from taskgraph_models.ensemble import load_ensemble
 from taskgraph_models.training.floors import FLOORS, Floor
 from taskgraph_models.training.metrics import evaluate
+from taskgraph_models.training.motion_report import motion_report
 from taskgraph_models.training.report import FLOOR_PREFIX
 from taskgraph_models.training.switches import switch_report
 
@@ -89,6 +91,14 @@ def _contenders(
     return out, test_ds
 
 
+class BundleScores(NamedTuple):
+    """What :func:`score_bundles` gives: the metric rows, and the optional reports' rows."""
+
+    rows: list[dict]
+    switches: list[dict]  # one per (model, next-step metric); empty unless asked for
+    motion: list[dict]  # one per (model, node group, prediction step); empty unless asked for
+
+
 def score_bundles(
     store: GraphStore,
     paths: Sequence[Path],
@@ -96,22 +106,27 @@ def score_bundles(
     batch_size: int = 256,
     device: str = "cpu",
     switches: bool = False,
-) -> tuple[list[dict], list[dict]]:
+    motion: bool = False,
+) -> BundleScores:
     """Rows (model, subject, seed, bundle, the metrics) of every bundle, their ensemble when
-    there are two or more (seed -1) and the floors fitted on the fold's training takes; and,
-    with ``switches``, the :func:`~.switches.switch_report` of each of them, one row per
-    (model, next-step metric), else no rows. The bundles are loaded and the windows built once
-    for both."""
+    there are two or more (seed -1) and the floors fitted on the fold's training takes; with
+    ``switches`` the :func:`~.switches.switch_report` of each of them, one row per (model,
+    next-step metric), and with ``motion`` the :func:`~.motion_report.motion_report`, one row
+    per (model, node group, prediction step). The bundles are loaded and the windows built once
+    for all of them."""
     contenders, test_ds = _contenders(store, paths, subject)
     dev = resolve_device(device)
-    rows, switch_rows = [], []
+    scores = BundleScores([], [], [])
     for row, m in contenders:
         m = m.to(dev)
-        rows.append({**row, **evaluate(m, test_ds, batch_size, dev)})
+        scores.rows.append({**row, **evaluate(m, test_ds, batch_size, dev)})
         if switches:
             for metric, rep in switch_report(m, test_ds, batch_size, dev).items():
-                switch_rows.append({**row, "metric": metric, **rep})
-    return rows, switch_rows
+                scores.switches.append({**row, "metric": metric, **rep})
+        if motion:
+            scores.motion.extend({**row, **rep}
+                                 for rep in motion_report(m, test_ds, batch_size, dev))  # fmt: skip
+    return scores
 
 
 def evaluate_bundles(
@@ -122,4 +137,4 @@ def evaluate_bundles(
     device: str = "cpu",
 ) -> list[dict]:
     """The metric rows of :func:`score_bundles`."""
-    return score_bundles(store, paths, subject, batch_size, device)[0]
+    return score_bundles(store, paths, subject, batch_size, device).rows

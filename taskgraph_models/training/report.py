@@ -219,3 +219,39 @@ def write_switches(rows: pd.DataFrame, out: Path, title: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "switches.csv", rows.to_csv(index=False).encode())
     atomic_write_bytes(out / "switches.md", f"# {title}\n\n{switch_markdown(rows)}\n".encode())
+
+
+#: the columns of the motion table (:mod:`.motion_report`), with their headers
+_MOTION_COLS = {"hold_m": "hold (m)", "rmse_m": "RMSE (m)", "x_hold": "x hold", "scale": "scale",
+                "length_ratio": "|d| / |y|", "cosine": "cosine",
+                "rmse_best_scale_m": "RMSE at best scale (m)"}  # fmt: skip
+
+
+def motion_markdown(rows: pd.DataFrame) -> str:
+    """The motion reports (:func:`~.motion_report.motion_report` rows) as a markdown table:
+    per model every entry, the first and the last prediction step, the hands and the objects
+    (``motion.csv`` holds every step)."""
+    last = int(rows["step"].max()) if len(rows) else 0
+    keep = rows[rows["step"].isin([0, 1, last])]
+    label = row_labels(keep)
+    head = "| model | nodes | step | entries | " + " | ".join(_MOTION_COLS.values()) + " |"
+    lines = [head, "|---" * (len(_MOTION_COLS) + 4) + "|"]
+    for name, (_, r) in zip(label, keep.iterrows()):
+        cells = [f"{r[c]:.4f}" if c.endswith("_m") else f"{r[c]:.3f}" for c in _MOTION_COLS]
+        step = "all" if r["step"] == 0 else f"t+{int(r['step'])}"
+        lines.append(f"| {name} | {r['group']} | {step} | {int(r['entries'])} | "
+                     + " | ".join(cells) + " |")  # fmt: skip
+    note = (
+        "(displacements from the current position, in metres; scale: the least-squares gain "
+        "that fits the predicted displacement d to the true one y, above 1 where the model moves "
+        "too little; cosine: how well d points along y; RMSE at best scale: with d times that "
+        "gain, chosen on these entries; taskgraph_models/training/motion_report.py)"
+    )
+    return "\n".join(lines) + "\n\n" + note
+
+
+def write_motion(rows: pd.DataFrame, out: Path, title: str) -> None:
+    """``motion.csv`` and ``motion.md`` in ``out`` (atomically)."""
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "motion.csv", rows.to_csv(index=False).encode())
+    atomic_write_bytes(out / "motion.md", f"# {title}\n\n{motion_markdown(rows)}\n".encode())

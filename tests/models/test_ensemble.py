@@ -294,3 +294,104 @@ def test_best_threshold_never_cuts_inside_a_tie():
     assert best_threshold(switch, np.zeros(8, bool), switch.astype(float)) == 0.75
     score = np.array([0.9, 0.8, 0.1, 0.7, 0.2, 0.1, 0.1, 0.1])  # one stay between the switches
     assert best_threshold(switch, switch, score) == 0.875  # change at the top three: +2 - 1
+
+
+# --- the motion report (taskgraph_models/training/motion_report.py) -------------------------
+
+
+def test_motion_report_by_hand():
+    """Half the true displacement: a gain of 2 fits it and points the right way; at right
+    angles nothing fits; no displacement is hold position."""
+    from taskgraph_models.training.motion_report import report_from as motion_from
+
+    y = np.array([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+    r = motion_from(y, 0.5 * y)
+    assert r["entries"] == 2 and r["hold_m"] == pytest.approx((5 / 2) ** 0.5)
+    assert r["rmse_m"] == pytest.approx((1.25 / 2) ** 0.5) and r["x_hold"] == pytest.approx(0.5)
+    assert r["scale"] == pytest.approx(2.0) and r["length_ratio"] == pytest.approx(0.5)
+    assert r["cosine"] == pytest.approx(1.0) and r["rmse_best_scale_m"] == pytest.approx(0.0)
+    turned = motion_from(y, y[:, [1, 0, 2]] * [[1, -1, 1]])  # each rotated by 90 degrees
+    assert turned["cosine"] == pytest.approx(0.0) and turned["scale"] == pytest.approx(0.0)
+    assert turned["rmse_best_scale_m"] == pytest.approx(turned["hold_m"])
+    held = motion_from(y, np.zeros_like(y))
+    assert held["rmse_m"] == held["hold_m"] and math.isnan(held["scale"])
+    assert math.isnan(held["cosine"]) and held["rmse_best_scale_m"] == held["hold_m"]
+    assert motion_from(y[:0], y[:0])["entries"] == 0
+
+
+def _check_motion_report(rep: list[dict], rmse: float, hold: float, P: int) -> None:
+    by = {(r["group"], r["step"]): r for r in rep}
+    every = by[("all", 0)]
+    assert every["rmse_m"] == pytest.approx(rmse, rel=1e-5)  # the metric's motion_rmse_m
+    assert every["hold_m"] == pytest.approx(hold, rel=1e-5)  # the hold floor's
+    steps = [by[("all", p)] for p in range(1, P + 1)]
+    assert sum(s["entries"] for s in steps) == every["entries"] > 0
+    assert by[("hands", 0)]["entries"] + by[("objects", 0)]["entries"] == every["entries"]
+    assert by[("hands", 0)]["entries"] > 0 and by[("objects", 0)]["entries"] > 0
+    pooled = sum(s["entries"] * s["rmse_m"] ** 2 for s in steps) / every["entries"]
+    assert pooled == pytest.approx(every["rmse_m"] ** 2, rel=1e-6)
+    for r in rep:
+        assert r["rmse_best_scale_m"] <= r["rmse_m"] + 1e-9
+        if r["cosine"] == r["cosine"]:  # the best length leaves sqrt(1 - cos^2) of hold
+            best = r["hold_m"] * (1 - r["cosine"] ** 2) ** 0.5
+            assert r["rmse_best_scale_m"] == pytest.approx(best, rel=1e-6, abs=1e-9)
+
+
+def test_motion_report_agrees_with_the_metric_and_the_hold_floor(synth):
+    from taskgraph_models.training.motion_report import motion_report
+
+    shards, subject, paths = synth
+    store = read_store(shards)
+    train, test = loso_takes(store, subject)
+    _, (bundle,) = load_ensemble(paths[:1])
+    norm = bundle.standardiser.to_dict()
+    ds = GraphWindows(store, test, norm)
+    hold = evaluate(Floor.for_fold("repeat_hold", GraphWindows(store, train, norm)), ds)
+    rep = motion_report(bundle.model, ds)
+    _check_motion_report(rep, evaluate(bundle.model, ds)["motion_rmse_m"],
+                         hold["motion_rmse_m"], store.meta.window.P)  # fmt: skip
+    assert -1 <= rep[0]["cosine"] <= 1 and rep[0]["scale"] == rep[0]["scale"]  # not nan
+
+
+def test_motion_report_of_the_floors_on_real_recordings(real_store):
+    """zed/subject_3 held out: hold position's report is its own hold row (no displacement, so
+    no gain or direction); constant velocity's agrees with its metric, and points against the
+    true displacement one step ahead (the motion reverses within a stride, docs/training.md,
+    stop 10), so that only a negative gain would fit it."""
+    from taskgraph_models.training.motion_report import motion_report
+
+    subject = "zed/subject_3"
+    train, test = loso_takes(real_store, subject)
+    norm = real_store.meta.normalisation["folds"][subject]
+    train_ds, ds = GraphWindows(real_store, train, norm), GraphWindows(real_store, test, norm)
+    hold_floor = Floor.for_fold("repeat_hold", train_ds)
+    hold = evaluate(hold_floor, ds)["motion_rmse_m"]
+    held = motion_report(hold_floor, ds, batch_size=512)
+    _check_motion_report(held, hold, hold, real_store.meta.window.P)
+    assert all(math.isnan(r["scale"]) and math.isnan(r["cosine"]) for r in held)
+    velocity = Floor.for_fold("successor_velocity", train_ds)
+    rep = motion_report(velocity, ds, batch_size=512)
+    _check_motion_report(rep, evaluate(velocity, ds)["motion_rmse_m"], hold,
+                         real_store.meta.window.P)  # fmt: skip
+    first = next(r for r in rep if r["group"] == "all" and r["step"] == 1)
+    assert -1 < first["cosine"] < 0 and first["scale"] < 0
+    assert first["rmse_best_scale_m"] < first["hold_m"] < first["rmse_m"]
+
+
+def test_cli_evaluate_motion_writes_the_table(synth, tmp_path):
+    shards, subject, paths = synth
+    bundles = [x for p in paths for x in ("--bundle", str(p))]
+    args = ["evaluate", "--shards", str(shards), "--test-subject", subject, "--out",
+            str(tmp_path / "ev"), "--motion", *bundles]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    mo = pd.read_csv(tmp_path / "ev" / "motion.csv")
+    P = read_store(shards).meta.window.P
+    # two bundles, their ensemble and three floors, each: every entry, P steps, hands, objects
+    assert len(mo) == 6 * (P + 3)
+    res = pd.read_csv(tmp_path / "ev" / "results.csv")
+    for _, row in mo[(mo["group"] == "all") & (mo["step"] == 0)].iterrows():
+        match = res[(res["model"] == row["model"]) & (res["seed"] == row["seed"])]
+        assert row["rmse_m"] == pytest.approx(float(match["motion_rmse_m"].iloc[0]), rel=1e-5)
+    md = (tmp_path / "ev" / "motion.md").read_text()
+    assert "cosine" in md and f"t+{P}" in md and "motion.csv" in r.output
