@@ -266,9 +266,8 @@ def evaluate(
         row_labels,
         summarise,
         switch_markdown,
-        write_motion,
+        write_report,
         write_results,
-        write_switches,
     )
 
     store = read_store(shards)
@@ -279,18 +278,16 @@ def evaluate(
     console.print(markdown(summarise(df.assign(row=row_labels(df)), by="row")), soft_wrap=True,
                   markup=False)  # fmt: skip
     more = ""
-    if switches:
-        sw = pd.DataFrame(scores.switches)
+    reports = ((switches, scores.switches, "switches", "Next-step switches", switch_markdown),
+               (motion, scores.motion, "motion", "Motion", motion_markdown))  # fmt: skip
+    for asked, report_rows, stem, title, to_markdown in reports:
+        if not asked:
+            continue
+        rep = pd.DataFrame(report_rows)
         if out is not None:
-            write_switches(sw, out, f"Next-step switches on {test_subject}")
-            more += ", switches.csv, switches.md"
-        console.print(switch_markdown(sw), soft_wrap=True, markup=False)
-    if motion:
-        mo = pd.DataFrame(scores.motion)
-        if out is not None:
-            write_motion(mo, out, f"Motion on {test_subject}")
-            more += ", motion.csv, motion.md"
-        console.print(motion_markdown(mo), soft_wrap=True, markup=False)
+            write_report(rep, out, stem, f"{title} on {test_subject}", to_markdown)
+            more += f", {stem}.csv, {stem}.md"
+        console.print(to_markdown(rep), soft_wrap=True, markup=False)
     if out is not None:
         console.print(f"tables: {out}/results.csv, results.json, summary.md{more}")
 

@@ -76,19 +76,17 @@ def motion_report(
         out = model(to_device(b, device))
         now = b["pos"][:, :, -1, None]  # (B, N, 1, 3) x_t, standardised, as the hold floor
         m = b["motion_mask"]  # (B, N, P)
-        P = m.shape[-1]
         y = (b["motion"] - now) * std  # (B, N, P, 3) metres
         d = (out["motion"].float().cpu() - now) * std
         ys.append(y[m])  # (E, 3)
         ds_.append(d[m])
-        steps.append(torch.arange(1, P + 1).expand_as(m)[m])  # (E,)
+        steps.append(torch.arange(1, ds.spec.P + 1).expand_as(m)[m])  # (E,)
         is_hand = torch.isin(b["node_object"], hand_ids)[:, :, None].expand_as(m)  # (B, N, P)
         hands.append(is_hand[m])
     model.train(was_training)
     y, d = torch.cat(ys).double().numpy(), torch.cat(ds_).double().numpy()
     step, hand = torch.cat(steps).numpy(), torch.cat(hands).numpy()
-    P = int(step.max()) if len(step) else 0
     parts = [("all", 0, np.ones(len(y), bool))]
-    parts += [("all", p, step == p) for p in range(1, P + 1)]
+    parts += [("all", p, step == p) for p in range(1, ds.spec.P + 1)]
     parts += [("hands", 0, hand), ("objects", 0, ~hand)]
     return [{"group": g, "step": p, **report_from(y[k], d[k])} for g, p, k in parts]

@@ -7,7 +7,7 @@ floor, so that a model below its floor cannot go unnoticed.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -214,11 +214,14 @@ def switch_markdown(rows: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n\n" + note
 
 
-def write_switches(rows: pd.DataFrame, out: Path, title: str) -> None:
-    """``switches.csv`` and ``switches.md`` in ``out`` (atomically)."""
+def write_report(
+    rows: pd.DataFrame, out: Path, stem: str, title: str, to_markdown: Callable[[pd.DataFrame], str]
+) -> None:
+    """``<stem>.csv`` (every row) and ``<stem>.md`` (``to_markdown``'s table under ``title``) in
+    ``out``, atomically: the files of a report such as :func:`switch_markdown`'s."""
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "switches.csv", rows.to_csv(index=False).encode())
-    atomic_write_bytes(out / "switches.md", f"# {title}\n\n{switch_markdown(rows)}\n".encode())
+    atomic_write_bytes(out / f"{stem}.csv", rows.to_csv(index=False).encode())
+    atomic_write_bytes(out / f"{stem}.md", f"# {title}\n\n{to_markdown(rows)}\n".encode())
 
 
 #: the columns of the motion table (:mod:`.motion_report`), with their headers
@@ -249,9 +252,3 @@ def motion_markdown(rows: pd.DataFrame) -> str:
     )
     return "\n".join(lines) + "\n\n" + note
 
-
-def write_motion(rows: pd.DataFrame, out: Path, title: str) -> None:
-    """``motion.csv`` and ``motion.md`` in ``out`` (atomically)."""
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "motion.csv", rows.to_csv(index=False).encode())
-    atomic_write_bytes(out / "motion.md", f"# {title}\n\n{motion_markdown(rows)}\n".encode())

@@ -129,13 +129,17 @@ def test_evaluate_rows_match_the_trainer_and_the_floors(synth):
         np.testing.assert_allclose(got[m], floors[m], rtol=1e-6)
 
 
-def test_cli_evaluate_writes_the_table(synth, tmp_path):
+def _evaluate_cli(synth, out: Path, *flags: str):
+    """``taskgraph evaluate`` of the two synthetic seeds into ``out``, with ``flags``."""
     shards, subject, paths = synth
-    args = ["evaluate", "--shards", str(shards), "--test-subject", subject, "--out",
-            str(tmp_path / "ev")]  # fmt: skip
-    for p in paths:
-        args += ["--bundle", str(p)]
-    r = CliRunner().invoke(app, args)
+    bundles = [x for p in paths for x in ("--bundle", str(p))]
+    return CliRunner().invoke(app, ["evaluate", "--shards", str(shards), "--test-subject",
+                                    subject, "--out", str(out), *flags, *bundles])  # fmt: skip
+
+
+def test_cli_evaluate_writes_the_table(synth, tmp_path):
+    shards, subject, _ = synth
+    r = _evaluate_cli(synth, tmp_path / "ev")
     assert r.exit_code == 0, r.output
     assert "mpnn seed 0" in r.output and "mpnn:ensemble" in r.output
     df = pd.read_csv(tmp_path / "ev" / "results.csv")
@@ -266,11 +270,7 @@ def test_switch_report_agrees_with_the_metrics_and_bounds_every_threshold(synth)
 
 
 def test_cli_evaluate_switches_writes_the_table(synth, tmp_path):
-    shards, subject, paths = synth
-    bundles = [x for p in paths for x in ("--bundle", str(p))]
-    args = ["evaluate", "--shards", str(shards), "--test-subject", subject, "--out",
-            str(tmp_path / "ev"), "--switches", *bundles]  # fmt: skip
-    r = CliRunner().invoke(app, args)
+    r = _evaluate_cli(synth, tmp_path / "ev", "--switches")
     assert r.exit_code == 0, r.output
     sw = pd.read_csv(tmp_path / "ev" / "switches.csv")
     # two bundles, their ensemble and three floors, each for a_{t+1} and o_{t+1}
@@ -379,11 +379,8 @@ def test_motion_report_of_the_floors_on_real_recordings(real_store):
 
 
 def test_cli_evaluate_motion_writes_the_table(synth, tmp_path):
-    shards, subject, paths = synth
-    bundles = [x for p in paths for x in ("--bundle", str(p))]
-    args = ["evaluate", "--shards", str(shards), "--test-subject", subject, "--out",
-            str(tmp_path / "ev"), "--motion", *bundles]  # fmt: skip
-    r = CliRunner().invoke(app, args)
+    shards = synth[0]
+    r = _evaluate_cli(synth, tmp_path / "ev", "--motion")
     assert r.exit_code == 0, r.output
     mo = pd.read_csv(tmp_path / "ev" / "motion.csv")
     P = read_store(shards).meta.window.P
