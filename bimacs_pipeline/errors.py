@@ -20,3 +20,17 @@ class IngestError(BimacsError):
 
 class FormatVersionError(BimacsError):
     """A file written by a format version this code cannot read."""
+
+
+class InputError(BimacsError, ValueError):
+    """A value the user gave (an option, a config entry, the content of a file) that cannot be
+    used; the message names the option or the file. Also a ``ValueError``, so that library
+    callers that caught one before still do."""
+
+
+class UnknownNameError(BimacsError, KeyError):
+    """A name the user gave (a task, a subject) that is not known, with the known ones. Also a
+    ``KeyError`` for library callers; unlike a plain one it prints its message unquoted."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if len(self.args) == 1 else super().__str__()

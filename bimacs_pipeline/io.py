@@ -4,21 +4,27 @@ Temporary names carry the writer's process id (``.<name>.tmp-<pid>``, ``.buildin
 that a later run can tell the leftovers of a killed process (:func:`remove_stale`) from the files
 of one still running. :func:`inside` joins names read from files to an output folder and refuses
 any result outside it.
+
+Errors name what the user knows: a write that fails (:func:`naming_target`) names the file it
+was to produce, never the temporary name; a read that fails (:func:`reading`) names the file.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import re
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import orjson
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from bimacs_pipeline.errors import BimacsError
+from bimacs_pipeline.errors import BimacsError, InputError
 
 _PID = re.compile(r"(?:\.tmp-|^\.building-|^\.old-)(\d+)")
 
@@ -75,15 +81,78 @@ def _tmp(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
+def _swap(name: object, target: Path, temps: tuple[Path, ...]) -> Path | None:
+    """``name`` (a path an error names) moved from below one of ``temps`` to below ``target``,
+    or None when it lies below none of them."""
+    if name is None:
+        return None
+    p = Path(os.fsdecode(name))  # type: ignore[arg-type]
+    for t in temps:
+        if p == t or p.is_relative_to(t):
+            return target / p.relative_to(t)
+    return None
+
+
+@contextmanager
+def naming_target(target: Path, *temps: Path) -> Iterator[None]:
+    """Re-raise an ``OSError`` about one of ``temps`` (a temporary file or folder of an atomic
+    write, or a file inside one) as the same error about ``target`` (or the file at the same
+    place inside it): the temporary name means nothing to the user and is removed anyway."""
     try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+        yield
+    except OSError as e:
+        first, second = _swap(e.filename, target, temps), _swap(e.filename2, target, temps)
+        text = str(e)
+        named = [t for t in temps if str(t) in text] if e.filename is None else []
+        if first is None and second is None and not named:
+            raise
+        strerror = e.strerror
+        if strerror is None:  # no errno (pyarrow's): the message names the path itself
+            for t in named:
+                text = text.replace(str(t), str(target))
+            strerror = text
+        name = first or (target if e.filename is None else os.fsdecode(e.filename))
+        name2 = second or (None if e.filename2 is None else os.fsdecode(e.filename2))
+        raise OSError(e.errno, strerror, str(name), None, name2 and str(name2)) from e
+
+
+#: the errno of the path errors some readers (pyarrow) raise with neither errno nor file name
+_PATH_ERRNO: dict[type[OSError], int] = {
+    FileNotFoundError: errno.ENOENT, PermissionError: errno.EACCES,
+    IsADirectoryError: errno.EISDIR, NotADirectoryError: errno.ENOTDIR,
+}  # fmt: skip
+
+
+@contextmanager
+def reading(path: Path, what: str, hint: str = "") -> Iterator[None]:
+    """A reader's failure on ``path`` as an error naming it: a path error that lacks the name
+    (pyarrow's) gets it; a file that is no readable ``what`` (pyarrow's ``ArrowInvalid`` and
+    kin: truncated, corrupt, another format) becomes an :class:`InputError`, with ``hint``."""
+    try:
+        yield
+    except BimacsError:
+        raise
+    except (OSError, pa.ArrowException) as e:
+        if isinstance(e, OSError) and e.filename is not None:
+            raise
+        code = next((c for k, c in _PATH_ERRNO.items() if isinstance(e, k)), None)
+        if code is not None:
+            raise OSError(code, os.strerror(code), str(path)) from e
+        reason = " ".join(str(e).split()).split(f"{path}': ", 1)[-1]
+        raise InputError(f"{path}: not a readable {what} ({reason or type(e).__name__})"
+                         + (f"; {hint}" if hint else "")) from e  # fmt: skip
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = _tmp(path)
+    with naming_target(path, tmp):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            with open(tmp, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
 
 
 #: indented for people, numpy values and non-string keys as the stdlib's ``json`` would write
@@ -125,12 +194,13 @@ def atomic_save_figure(fig: object, path: Path, dpi: int = 120) -> Path:
     import matplotlib.pyplot as plt
 
     tmp = _tmp(path)
-    try:
-        fig.savefig(tmp, format="png", dpi=dpi)  # type: ignore[attr-defined]
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)  # type: ignore[arg-type]
-        tmp.unlink(missing_ok=True)
+    with naming_target(path, tmp):  # the cleanup's error too (a parent that is a file)
+        try:
+            fig.savefig(tmp, format="png", dpi=dpi)  # type: ignore[attr-defined]
+            os.replace(tmp, path)
+        finally:
+            plt.close(fig)  # type: ignore[arg-type]
+            tmp.unlink(missing_ok=True)
     return path
 
 

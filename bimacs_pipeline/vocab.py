@@ -15,6 +15,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from bimacs_pipeline.errors import UnknownNameError
+
 #: Actions, indexed by the KIT action id.
 ACTIONS: tuple[str, ...] = (
     "idle", "approach", "retreat", "lift", "place", "hold", "pour", "cut", "hammer", "saw",
@@ -96,7 +98,8 @@ def resolve_task(name: str) -> str:
     for task in TASKS:
         if task_short_name(task) == name:
             return task
-    raise KeyError(f"unknown task {name!r}; known: {', '.join(task_short_name(t) for t in TASKS)}")
+    known = ", ".join(task_short_name(t) for t in TASKS)
+    raise UnknownNameError(f"unknown task {name!r}; known: {known}")
 
 
 @dataclass(frozen=True)

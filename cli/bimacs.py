@@ -5,42 +5,46 @@ pipeline's own declarations (the source profiles, ``DuplicatePolicy``, ``SynthCo
 ``GraphConfig.relations``) because importing those at start-up would cost a second on every
 command; a test keeps each equal to its declaration.
 
-Errors: every command runs under :func:`_command`, which turns a :class:`BimacsError` (bad
-input, a refused file, a failed check) into one line ``error: ...`` and exit 2, and any other
-exception into one line naming its type and exit 3; the global ``--debug`` option
-(``bimacs --debug ingest ...``) lets the traceback through instead.
+Errors: the command group (:class:`_Commands`) reports them as
+:mod:`bimacs_taskgraph_cli.errors` does for both command lines: what the user caused (a
+:class:`BimacsError`: bad input, a refused file, a failed check; a path that cannot be read; a
+bad option) as one line ``error: ...`` and exit 2, anything else as one line naming its type
+and exit 3; the global ``--debug`` option (``bimacs --debug ingest ...``) lets the traceback
+through instead.
 """
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Callable
+import errno
+import os
 from enum import StrEnum
 from itertools import accumulate
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
-from bimacs_pipeline.errors import BimacsError
+from bimacs_taskgraph_cli.errors import Commands
 from bimacs_taskgraph_cli.progress import CommandProgress, QuietOpt
 
-#: the base class of the usage errors typer raises: click's own before typer 0.26, the copy of
-#: click that typer vendors since (standalone click need not be installed at all)
-_CLICK_ERROR: type[Exception] = next(
-    c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException"
-)
+
+class _Commands(Commands):
+    """The command group: every command's errors as :mod:`bimacs_taskgraph_cli.errors`
+    reports them (one line, exit code 2 or 3; ``bimacs --debug``: the traceback)."""
+
+    program = "bimacs"
+
 
 app = typer.Typer(
+    cls=_Commands,
     help="KIT Bimanual Actions dataset pipeline.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
 )
 console = Console(stderr=True)
-_debug = {"on": False}
 
 
 @app.callback()
@@ -49,41 +53,7 @@ def _options(
         bool, typer.Option("--debug", help="show the traceback of an error instead of one line")
     ] = False,
 ) -> None:
-    """KIT Bimanual Actions dataset pipeline."""
-    _debug["on"] = debug
-
-
-def _fail(message: str, code: int) -> None:
-    console.print(Text("error: ", style="red") + Text(message), soft_wrap=True)
-    raise typer.Exit(code)
-
-
-def _command(name: str | None = None) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """``app.command`` with the error mapping of the module docstring."""
-
-    def register(fn: Callable[..., Any]) -> Callable[..., Any]:
-        @functools.wraps(fn)
-        def run(*args: Any, **kwargs: Any) -> Any:
-            try:
-                return fn(*args, **kwargs)
-            except (_CLICK_ERROR, typer.Exit, typer.Abort):
-                raise
-            except BimacsError as e:
-                if _debug["on"]:
-                    raise
-                _fail(" ".join(str(e).split()), 2)
-            except Exception as e:
-                if _debug["on"]:
-                    raise
-                _fail(
-                    f"unexpected {type(e).__name__}: {' '.join(str(e).split())} "
-                    "(run `bimacs --debug ...` for the traceback)",
-                    3,
-                )
-
-        return app.command(name)(run)
-
-    return register
+    """KIT Bimanual Actions dataset pipeline."""  # --debug: read by _Commands (ctx.params)
 
 
 Profile = StrEnum("Profile", ["auto", "kit", "zed", "optitrack"])
@@ -120,7 +90,7 @@ def _print_hidden(hidden: int, index: Path) -> None:
                       soft_wrap=True)  # fmt: skip
 
 
-@_command()
+@app.command()
 def ingest(
     sources: Annotated[list[Path], typer.Argument(help="folders, release zips, .tar.xz archives")],
     out: Annotated[Path, typer.Option("--out", "-o", help="dataset folder to write")],
@@ -193,7 +163,7 @@ def ingest(
         raise typer.Exit(1)
 
 
-@_command()
+@app.command()
 def synth(
     out: Annotated[Path, typer.Argument(help="folder to write the release files into")],
     subjects: Annotated[int, typer.Option(help="subjects")] = 3,
@@ -223,7 +193,8 @@ def synth(
             format=fmt.value,  # type: ignore[arg-type]
             object_labels=object_labels,
         )
-    except KeyError as e:
+        cfg.validate()
+    except (KeyError, ValueError) as e:  # an unknown or unscripted task, a count below 1
         raise typer.BadParameter(str(e)) from None
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task("synth: takes", total=None)
@@ -233,7 +204,7 @@ def synth(
         console.print(str(p))
 
 
-@_command("build-graphs")
+@app.command("build-graphs")
 def build_graphs_cmd(
     dataset: Annotated[Path, typer.Argument(help="an ingested dataset folder")],
     out: Annotated[Path, typer.Option("--out", "-o", help="shard folder to write")],
@@ -272,7 +243,14 @@ def build_graphs_cmd(
         if val is not None:
             d[key] = val
     if speeds is not None:
-        d["speeds"] = [float(x) for x in speeds.split(",") if x.strip()]
+        try:
+            d["speeds"] = [float(x) for x in speeds.split(",") if x.strip()]
+        except ValueError:
+            raise typer.BadParameter(f"--speeds {speeds!r}: comma-separated numbers, e.g. "
+                                     "0.8,1.25") from None  # fmt: skip
+    chosen = tuple(f.strip() for f in formats.split(",") if f.strip())
+    if not chosen or not set(chosen) <= {"parquet", "hdf5"}:
+        raise typer.BadParameter(f"--formats {formats!r}: parquet, hdf5 or both (comma-separated)")
     try:
         cfg = GraphConfig.from_dict(d)
     except (TypeError, ValueError) as e:
@@ -287,7 +265,7 @@ def build_graphs_cmd(
             dataset,
             out,
             cfg,
-            formats=tuple(formats.split(",")),
+            formats=chosen,
             force=force,
             on_progress=on_progress,
         )
@@ -333,7 +311,7 @@ def _print_rows(title: str, head: list[str], rows: list[list[str]]) -> None:
     Console(width=max(Console().width, 140)).print(table)
 
 
-@_command()
+@app.command()
 def stats(
     folder: Annotated[Path, typer.Argument(help="an ingested dataset or a shard folder")],
     out: Annotated[
@@ -352,13 +330,16 @@ def stats(
             console.print(str(p))
 
 
-@_command()
+@app.command()
 def validate(
     folder: Annotated[Path, typer.Argument(help="an ingested dataset or a shard folder")],
 ) -> None:
     """Check schemas, format version, checksums and cross-table consistency (exit 1 if not)."""
     from bimacs_pipeline.inspect.validate import validate as run
 
+    if not folder.is_dir():  # nothing to check: the path is the user's to fix, not a finding
+        code = errno.ENOTDIR if folder.exists() else errno.ENOENT
+        raise OSError(code, os.strerror(code), str(folder))
     result = run(folder)
     if result.problems:
         _print_rows(
@@ -371,7 +352,7 @@ def validate(
         raise typer.Exit(1)
 
 
-@_command()
+@app.command()
 def show(
     folder: Annotated[Path, typer.Argument(help="an ingested dataset or a shard folder")],
     take: Annotated[str, typer.Argument(help="take id, or its unique end (subject/task/take)")],
@@ -388,7 +369,7 @@ def show(
     console.print(f"{path}: {view.take_id}, frame {f} of {view.n_frames}")
 
 
-@_command("export-lerobot")
+@app.command("export-lerobot")
 def export_lerobot_cmd(
     dataset: Annotated[Path, typer.Argument(help="an ingested dataset folder")],
     out: Annotated[Path, typer.Option("--out", "-o", help="folder to write the export into")],
@@ -421,7 +402,7 @@ def export_lerobot_cmd(
     )
 
 
-@_command()
+@app.command()
 def schemas(
     folder: Annotated[Path, typer.Argument(help="folder to write into")] = Path("schemas"),
 ) -> None:

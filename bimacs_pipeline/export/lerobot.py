@@ -51,11 +51,12 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from bimacs_pipeline.errors import BimacsError
+from bimacs_pipeline.errors import BimacsError, InputError
 from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.graphs.take_graph import relation_masks
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.takearrays import TakeArrays, load_take
+from bimacs_pipeline.io import naming_target
 from bimacs_pipeline.preprocess import ResampleConfig, resample
 from bimacs_pipeline.vocab import DEFAULT_VOCABULARY, HANDS, TASK_ID
 
@@ -204,6 +205,8 @@ def export_lerobot(
 ) -> ExportResult:
     """Write ``dataset`` (an ingested dataset folder) to ``out`` in the LeRobot v3.0 layout."""
     dataset, out = Path(dataset), Path(out)
+    if fps is not None and not fps > 0:  # before any take is read
+        raise InputError(f"--fps {fps:g}: a frame rate must be > 0")
     if out.exists() and any(out.iterdir()) and not (out / "meta" / "info.json").exists():
         raise BimacsError(f"{out}: exists and is not a LeRobot export; give an empty folder")
     takes, fps, resampled = _load(dataset, fps)
@@ -212,94 +215,94 @@ def export_lerobot(
     tasks = sorted({t.task for t in takes}, key=lambda t: TASK_ID.get(t, len(TASK_ID)))
     task_index = {t: i for i, t in enumerate(tasks)}
     tmp = out.parent / f".{out.name}.export-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        episodes, file_cols, all_cols = [], [], []
-        chunk = file = first = file_bytes = 0
-
-        def flush() -> None:
-            nonlocal file_bytes
-            table = pa.concat_tables([_arrow(c, feats) for c in file_cols])
-            _write_parquet(tmp / DATA_PATH.format(chunk_index=chunk, file_index=file), table)
-            file_cols.clear()
-            file_bytes = 0
-
-        for k, take in enumerate(takes):
-            cols = episode_arrays(take, N, k, first, task_index[take.task])
-            nbytes = sum(a.nbytes for a in cols.values())
-            if file_cols and file_bytes + nbytes > DATA_FILES_SIZE_MB * 1e6:
-                flush()
-                file += 1
-                chunk, file = (chunk + 1, 0) if file == CHUNKS_SIZE else (chunk, file)
-            file_cols.append(cols)
-            all_cols.append(cols)
-            file_bytes += nbytes
-            T = take.n_frames
-            row = {
-                "episode_index": k,
-                "tasks": [take.task],
-                "length": T,
-                "data/chunk_index": chunk,
-                "data/file_index": file,
-                "dataset_from_index": first,
-                "dataset_to_index": first + T,
-                "meta/episodes/chunk_index": 0,
-                "meta/episodes/file_index": 0,
-                "take_id": take.take_id,
-                "subject": f"{take.dataset}/{take.subject}",
-                "instances": list(take.instances),
-            }
-            for name, st in feature_stats(cols).items():
-                for key, val in st.items():
-                    row[f"stats/{name}/{key}"] = val
-            episodes.append(row)
-            first += T
-            if on_progress:
-                on_progress(k + 1, len(takes), take.take_id)
-        if file_cols:
-            flush()
-        _write_parquet(
-            tmp / EPISODES_PATH.format(chunk_index=0, file_index=0), pa.Table.from_pylist(episodes)
-        )
-        tasks_df = pd.DataFrame({"task_index": list(range(len(tasks)))}, index=pd.Index(tasks))
-        tasks_df.index.name = "task"
-        (tmp / "meta").mkdir(parents=True, exist_ok=True)
-        tasks_df.to_parquet(tmp / "meta" / "tasks.parquet")
-        merged = {name: np.concatenate([c[name] for c in all_cols]) for name in feats}
-        info = {
-            "codebase_version": CODEBASE_VERSION,
-            "robot_type": "human_bimanual",
-            "total_episodes": len(takes),
-            "total_frames": first,
-            "total_tasks": len(tasks),
-            "chunks_size": CHUNKS_SIZE,
-            "data_files_size_in_mb": DATA_FILES_SIZE_MB,
-            "video_files_size_in_mb": 200,
-            "fps": fps,
-            "splits": {"train": f"0:{len(takes)}"},
-            "data_path": DATA_PATH,
-            "video_path": None,
-            "features": feats,
-        }
-        dump = {"option": orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY}
-        (tmp / "meta" / "info.json").write_bytes(orjson.dumps(info, **dump))
-        (tmp / "meta" / "stats.json").write_bytes(orjson.dumps(feature_stats(merged), **dump))
-        bimacs = {
-            "source": str(dataset),
-            "vocabulary": DEFAULT_VOCABULARY.to_dict(),
-            "slots": N,
-            "resampled": resampled,
-            "task_ids": {t: TASK_ID.get(t) for t in tasks},
-        }
-        (tmp / "meta" / "bimacs.json").write_bytes(orjson.dumps(bimacs, **dump))
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old)
-        else:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(tmp, out)
-    finally:
+    old = out.parent / f".{out.name}.old-{os.getpid()}"
+    with naming_target(out, tmp, old):  # an error names the export, not its temporary
         shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            episodes, file_cols, all_cols = [], [], []
+            chunk = file = first = file_bytes = 0
+
+            def flush() -> None:
+                nonlocal file_bytes
+                table = pa.concat_tables([_arrow(c, feats) for c in file_cols])
+                _write_parquet(tmp / DATA_PATH.format(chunk_index=chunk, file_index=file), table)
+                file_cols.clear()
+                file_bytes = 0
+
+            for k, take in enumerate(takes):
+                cols = episode_arrays(take, N, k, first, task_index[take.task])
+                nbytes = sum(a.nbytes for a in cols.values())
+                if file_cols and file_bytes + nbytes > DATA_FILES_SIZE_MB * 1e6:
+                    flush()
+                    file += 1
+                    chunk, file = (chunk + 1, 0) if file == CHUNKS_SIZE else (chunk, file)
+                file_cols.append(cols)
+                all_cols.append(cols)
+                file_bytes += nbytes
+                T = take.n_frames
+                row = {
+                    "episode_index": k,
+                    "tasks": [take.task],
+                    "length": T,
+                    "data/chunk_index": chunk,
+                    "data/file_index": file,
+                    "dataset_from_index": first,
+                    "dataset_to_index": first + T,
+                    "meta/episodes/chunk_index": 0,
+                    "meta/episodes/file_index": 0,
+                    "take_id": take.take_id,
+                    "subject": f"{take.dataset}/{take.subject}",
+                    "instances": list(take.instances),
+                }
+                for name, st in feature_stats(cols).items():
+                    for key, val in st.items():
+                        row[f"stats/{name}/{key}"] = val
+                episodes.append(row)
+                first += T
+                if on_progress:
+                    on_progress(k + 1, len(takes), take.take_id)
+            if file_cols:
+                flush()
+            _write_parquet(tmp / EPISODES_PATH.format(chunk_index=0, file_index=0),
+                           pa.Table.from_pylist(episodes))  # fmt: skip
+            tasks_df = pd.DataFrame({"task_index": list(range(len(tasks)))}, index=pd.Index(tasks))
+            tasks_df.index.name = "task"
+            (tmp / "meta").mkdir(parents=True, exist_ok=True)
+            tasks_df.to_parquet(tmp / "meta" / "tasks.parquet")
+            merged = {name: np.concatenate([c[name] for c in all_cols]) for name in feats}
+            info = {
+                "codebase_version": CODEBASE_VERSION,
+                "robot_type": "human_bimanual",
+                "total_episodes": len(takes),
+                "total_frames": first,
+                "total_tasks": len(tasks),
+                "chunks_size": CHUNKS_SIZE,
+                "data_files_size_in_mb": DATA_FILES_SIZE_MB,
+                "video_files_size_in_mb": 200,
+                "fps": fps,
+                "splits": {"train": f"0:{len(takes)}"},
+                "data_path": DATA_PATH,
+                "video_path": None,
+                "features": feats,
+            }
+            dump = {"option": orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY}
+            (tmp / "meta" / "info.json").write_bytes(orjson.dumps(info, **dump))
+            (tmp / "meta" / "stats.json").write_bytes(orjson.dumps(feature_stats(merged), **dump))
+            bimacs = {
+                "source": str(dataset),
+                "vocabulary": DEFAULT_VOCABULARY.to_dict(),
+                "slots": N,
+                "resampled": resampled,
+                "task_ids": {t: TASK_ID.get(t) for t in tasks},
+            }
+            (tmp / "meta" / "bimacs.json").write_bytes(orjson.dumps(bimacs, **dump))
+            if out.exists():
+                os.replace(out, old)
+                os.replace(tmp, out)
+                shutil.rmtree(old)
+            else:
+                out.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(tmp, out)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     return ExportResult(out, len(takes), first, N, fps, resampled, info)

@@ -12,6 +12,7 @@ its bundle and the shards it is evaluated on are compared as one value.
 from __future__ import annotations
 
 import copy
+import numbers
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -110,6 +111,12 @@ class GraphConfig:
     #: infer target objects where the ground truth names none (KIT): see docs/targets.md
     infer_targets: bool = True
     targets: TargetConfig = field(default_factory=TargetConfig)
+
+    def __post_init__(self) -> None:
+        bad = [s for s in self.speeds
+               if isinstance(s, bool) or not isinstance(s, numbers.Real) or not s > 0]  # fmt: skip
+        if bad:  # refused here, before a build resamples anything
+            raise ValueError(f"speed factors must be numbers > 0, got {list(self.speeds)}")
 
     def to_dict(self) -> dict:
         return to_dict(self)

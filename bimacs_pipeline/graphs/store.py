@@ -31,7 +31,7 @@ from bimacs_pipeline.graphs.format import (
     ShardMeta,
     rebuild_hint,
 )
-from bimacs_pipeline.io import sha256_file
+from bimacs_pipeline.io import reading, sha256_file
 
 
 @dataclass
@@ -143,7 +143,11 @@ def read_table(folder: Path, table: str) -> pa.Table:
             f"{layout.table_dir(table)}: no part files ({layout.rel(layout.part(table))}); "
             + rebuild_hint(folder)
         )
-    return pa.concat_tables([pq.read_table(p) for p in parts])
+    tables = []
+    for p in parts:
+        with reading(p, "Parquet table", rebuild_hint(folder)):
+            tables.append(pq.read_table(p))
+    return pa.concat_tables(tables)
 
 
 def _read_parquet(folder: Path, meta: ShardMeta) -> list[dict[str, np.ndarray]]:

@@ -32,6 +32,7 @@ from bimacs_pipeline.graphs.format import (
     hdf5_root_attrs,
 )
 from bimacs_pipeline.graphs.take_graph import TakeGraph
+from bimacs_pipeline.io import naming_target
 from bimacs_pipeline.vocab import TASK_ID
 
 HANDS_COL = ("left", "right")
@@ -94,22 +95,27 @@ def _hdf5_arrays(g: TakeGraph) -> dict[str, np.ndarray]:
 
 class ShardWriter:
     """Streams take graphs into ``<out>/parquet/<table>/part-00000.parquet`` and
-    ``<out>/graphs.h5``."""
+    ``<out>/graphs.h5``. An ``OSError`` names the file in ``out``, not its temporary copy."""
 
     def __init__(self, out: Path, formats: tuple[str, ...] = ("parquet", "hdf5")) -> None:
         self.out = out
         self.formats = formats
         self._tmp = out / f".building-{os.getpid()}"
-        shutil.rmtree(self._tmp, ignore_errors=True)
-        self._tmp.mkdir(parents=True)
-        self._layout = ShardLayout(self._tmp)
-        self._pq: dict[str, pq.ParquetWriter] = {}
-        self._h5 = h5py.File(self._layout.hdf5, "w") if "hdf5" in formats else None
+        with naming_target(self.out, self._tmp):
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._tmp.mkdir(parents=True)
+            self._layout = ShardLayout(self._tmp)
+            self._pq: dict[str, pq.ParquetWriter] = {}
+            self._h5 = h5py.File(self._layout.hdf5, "w") if "hdf5" in formats else None
         self._take_ids: list[str] = []
         self.n = 0
 
     def add(self, g: TakeGraph) -> int:
         """Append one take graph; returns its take_idx."""
+        with naming_target(self.out, self._tmp):
+            return self._add(g)
+
+    def _add(self, g: TakeGraph) -> int:
         k = self.n
         if "parquet" in self.formats:
             for name, table in _tables(g, k).items():
@@ -155,6 +161,10 @@ class ShardWriter:
     def close(self, commit: bool = True) -> list[Path]:
         """Finish the files; with ``commit`` move them into place (replacing older shards) and
         remove the outputs the new build does not describe."""
+        with naming_target(self.out, self._tmp):
+            return self._close(commit)
+
+    def _close(self, commit: bool) -> list[Path]:
         for w in self._pq.values():
             w.close()
         if self._h5 is not None:
@@ -180,12 +190,13 @@ class ShardWriter:
 def _replace(src: Path, dst: Path, old: Path) -> None:
     """Move ``src`` to ``dst``; a folder at ``dst`` is first renamed to ``old`` (a rename cannot
     replace a non-empty folder) and removed after."""
-    if dst.is_dir():
-        os.replace(dst, old)
-        os.replace(src, dst)
-        shutil.rmtree(old)
-    else:
-        os.replace(src, dst)
+    with naming_target(dst, old):
+        if dst.is_dir():
+            os.replace(dst, old)
+            os.replace(src, dst)
+            shutil.rmtree(old)
+        else:
+            os.replace(src, dst)
 
 
 def _remove(path: Path) -> None:

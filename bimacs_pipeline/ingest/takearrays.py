@@ -15,6 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bimacs_pipeline.ingest.manifest import Manifest
+from bimacs_pipeline.io import reading
 from bimacs_pipeline.relations import triples_to_masks
 from bimacs_pipeline.vocab import HANDS, OBJECT_ID
 
@@ -79,20 +80,26 @@ def _codes(col: pa.ChunkedArray, index: dict[str, int]) -> np.ndarray:
     return lookup[codes.astype(np.int64)]
 
 
+#: what a reader of a damaged take table is told
+_CHECK = "`bimacs validate` lists the damaged files; re-ingest the dataset"
+
+
 def load_take(manifest: Manifest, take: dict) -> TakeArrays:
     """Read one take's ingest tables into :class:`TakeArrays`."""
     instances: list[str] = list(take["instances"])
     N, T = len(instances), int(take["n_frames"])
-    obj = pd.read_parquet(manifest.take_path(take, "objects"))
+    path = manifest.take_path(take, "objects")
+    with reading(path, "Parquet table", _CHECK):
+        obj = pd.read_parquet(path)
     box_cols = ["x0", "x1", "y0", "y1", "z0", "z1"]
     boxes = obj[box_cols].to_numpy(np.float64).reshape(T, N, 6)  # rows sorted (frame, instance)
     missing = obj["missing"].to_numpy(bool).reshape(T, N)
     certainty = obj["certainty"].to_numpy(np.float32).reshape(T, N)
     index = {name: i for i, name in enumerate(instances)}
 
-    rel = pq.read_table(
-        manifest.take_path(take, "relations"), columns=["frame", "subject", "object", "relation"]
-    )
+    path = manifest.take_path(take, "relations")
+    with reading(path, "Parquet table", _CHECK):
+        rel = pq.read_table(path, columns=["frame", "subject", "object", "relation"])
     s = _codes(rel.column("subject"), index)
     o = _codes(rel.column("object"), index)
     keep = s != o  # the OptiTrack duplicates relate an instance to its own second entry
@@ -104,7 +111,9 @@ def load_take(manifest: Manifest, take: dict) -> TakeArrays:
         (T, N),
     )
 
-    lab = pq.read_table(manifest.take_path(take, "labels"))
+    path = manifest.take_path(take, "labels")
+    with reading(path, "Parquet table", _CHECK):
+        lab = pq.read_table(path)
     action = np.full((T, 2), -1, dtype=np.int64)
     object_ = np.full((T, 2), -1, dtype=np.int64)
     target = np.full((T, 2), -1, dtype=np.int64)
