@@ -7,10 +7,13 @@ Beside every accuracy the balanced (macro) accuracy ``<name>_bal``: the mean ove
 that occur in the targets of the per-class recall, so that what class-weighted cross-entropy
 trades (rare classes against plain accuracy) is visible rather than hidden in one number.
 Everything that is scored (models and the trivial floors of :mod:`.floors`) goes through
-:class:`MetricAccumulator`, so the rows of a table are comparable by construction.
+:class:`MetricAccumulator`, so the rows of a table are comparable by construction;
+:func:`evaluate_per_take` splits the same pass by take, one accumulator per take.
 """
 
 from __future__ import annotations
+
+import itertools
 
 import numpy as np
 import torch
@@ -97,6 +100,58 @@ def skill(val: dict[str, float], floors: dict[str, dict[str, float]]) -> float:
     return float(np.mean(parts)) if parts else float("nan")
 
 
+def window_takes(ds) -> np.ndarray:
+    """(M,) the take index of every window of ``ds`` (a ``GraphWindows``), in window order."""
+    return ds.store.take_of_frame[ds.frames]
+
+
+def windows_per_take(ds) -> dict[int, int]:
+    """Take index -> how many windows of ``ds`` lie in it (the takes with any)."""
+    takes, counts = np.unique(window_takes(ds), return_counts=True)
+    return dict(zip(takes.tolist(), counts.tolist(), strict=True))
+
+
+@torch.no_grad()
+def _accumulate(
+    model: torch.nn.Module,
+    ds,
+    batch_size: int,
+    device: str | torch.device,
+    loss_fn: torch.nn.Module | None = None,
+    per_take: bool = False,
+) -> tuple[MetricAccumulator, dict[int, MetricAccumulator], float]:
+    """One pass over ``ds`` in eval mode: the pooled accumulator, one per take (with
+    ``per_take``; else empty) and the sample-weighted mean loss (0 without ``loss_fn``). The
+    pooled accumulator sees exactly the batches :func:`evaluate` always gave it, so its
+    numbers do not depend on ``per_take``."""
+    was_training = model.training
+    model.eval()
+    std = torch.as_tensor(ds.std)
+    pooled, takes = MetricAccumulator(std), {}
+    take_of = window_takes(ds) if per_take else None  # (M,)
+    total, n, start = 0.0, 0, 0
+    for b in ds.iter_batches(batch_size, shuffle=False):  # windows in order: ds[start:stop]
+        B = len(b["t"])
+        b = to_device(b, device)
+        out = model(b)
+        if loss_fn is not None:
+            total += float(loss_fn(out, b).total) * B
+            n += B
+        pooled.add(out, b)
+        if take_of is not None:
+            k = take_of[start : start + B]  # (B,) take of each window
+            # a take's windows are consecutive (frames ascend, a take's frames are one range):
+            # the batch splits into a few runs of one take each, added as slices (views)
+            cuts = [0, *(np.flatnonzero(np.diff(k)) + 1).tolist(), B]
+            for a, z in itertools.pairwise(cuts):
+                acc = takes.setdefault(int(k[a]), MetricAccumulator(std))
+                acc.add({key: v[a:z] for key, v in out.items()},
+                        {key: v[a:z] for key, v in b.items()})  # fmt: skip
+        start += B
+    model.train(was_training)
+    return pooled, takes, total / max(n, 1)
+
+
 @torch.no_grad()
 def evaluate(
     model: torch.nn.Module,
@@ -107,17 +162,29 @@ def evaluate(
 ) -> dict[str, float]:
     """The metrics over every sample of ``ds`` (a ``GraphWindows``), in eval mode; with
     ``loss_fn`` also the sample-weighted mean ``loss`` (first key)."""
-    was_training = model.training
-    model.eval()
-    acc = MetricAccumulator(torch.as_tensor(ds.std))
-    total, n = 0.0, 0
-    for b in ds.iter_batches(batch_size, shuffle=False):
-        b = to_device(b, device)
-        out = model(b)
-        if loss_fn is not None:
-            total += float(loss_fn(out, b).total) * len(b["t"])
-            n += len(b["t"])
-        acc.add(out, b)
-    model.train(was_training)
-    res = acc.result()
-    return {"loss": total / max(n, 1), **res} if loss_fn is not None else res
+    pooled, _, loss = _accumulate(model, ds, batch_size, device, loss_fn)
+    res = pooled.result()
+    return {"loss": loss, **res} if loss_fn is not None else res
+
+
+def evaluate_with_takes(
+    model: torch.nn.Module, ds, batch_size: int = 256, device: str | torch.device = "cpu"
+) -> tuple[dict[str, float], dict[int, dict[str, float]]]:
+    """:func:`evaluate` and :func:`evaluate_per_take` from one forward pass over ``ds``."""
+    pooled, takes, _ = _accumulate(model, ds, batch_size, device, per_take=True)
+    return pooled.result(), {k: takes[k].result() for k in sorted(takes)}
+
+
+def evaluate_per_take(
+    model: torch.nn.Module, ds, batch_size: int = 256, device: str | torch.device = "cpu"
+) -> dict[int, dict[str, float]]:
+    """Take index -> the metrics of :func:`evaluate` over that take's windows of ``ds``, in
+    one pass: a person's pooled score can hide a take where the model is under a floor."""
+    return evaluate_with_takes(model, ds, batch_size, device)[1]
+
+
+def take_rows(ds, per_take: dict[int, dict[str, float]]) -> list[dict]:
+    """``per_take`` (:func:`evaluate_per_take` on ``ds``) as rows ``{take, windows, **metrics}``
+    in take order, ``take`` the take's id: what ``metrics.json`` and ``per_take.csv`` hold."""
+    n, takes = windows_per_take(ds), ds.store.meta.takes
+    return [{"take": takes[k]["take_id"], "windows": n[k], **m} for k, m in per_take.items()]

@@ -2,7 +2,9 @@
 
 Rows whose model name starts with ``floor:`` are the trivial floors (:mod:`.floors`); the
 markdown summary lists them first and names every cell where a model is not above the best
-floor, so that a model below its floor cannot go unnoticed.
+floor, so that a model below its floor cannot go unnoticed; given the per-take rows
+(``per_take.csv``) it also names every take where a model is under that take's best floor, which
+a person's pooled score can hide.
 """
 
 from __future__ import annotations
@@ -160,10 +162,17 @@ def curve_plot(history: list[dict], floors: dict[str, dict[str, float]], best_ep
 
 
 def write_results(
-    rows: pd.DataFrame, out: Path, title: str = "", missing: Sequence[str] = ()
+    rows: pd.DataFrame,
+    out: Path,
+    title: str = "",
+    missing: Sequence[str] = (),
+    per_take: pd.DataFrame | None = None,
 ) -> dict[str, Path]:
     """``results.csv`` (one row per run), ``results.json``, ``summary.md``, ``results.png``;
-    ``missing`` names runs without a result (a sweep's failed jobs), listed in the summary."""
+    ``missing`` names runs without a result (a sweep's failed jobs), listed in the summary.
+    With ``per_take`` (one row per model row and take) also ``per_take.csv``, ``per_take.md``
+    (:func:`per_take_markdown`) and the summary's section on the takes under a floor
+    (:func:`takes_under_floor`)."""
     out.mkdir(parents=True, exist_ok=True)
     summary = summarise(rows)
     paths = {
@@ -178,9 +187,83 @@ def write_results(
     if missing:
         md += (f"\n**Missing ({len(missing)} runs without a result; the means above leave "
                "them out):**\n\n" + "".join(f"- {m}\n" for m in missing))  # fmt: skip
+    if per_take is not None and len(per_take):
+        md += "\n" + takes_under_floor_markdown(per_take)
+        paths["per_take_csv"], paths["per_take_md"] = out / "per_take.csv", out / "per_take.md"
+        write_report(per_take, out, "per_take", f"{title}: per take" if title else "Per take",
+                     per_take_markdown)  # fmt: skip
     atomic_write_bytes(paths["markdown"], md.encode())
     bar_chart(summary, paths["png"], title)
     return paths
+
+
+#: how far (a fraction for accuracies, metres for the RMSE) a model's metric on a take may fall
+#: short of that take's best floor before :func:`takes_under_floor` names it
+TAKE_MARGIN = 0.01
+
+
+def takes_under_floor(per_take: pd.DataFrame, margin: float = TAKE_MARGIN) -> list[str] | None:
+    """``<model row>, take T: <metric> v vs floor <kind> f; ...``, one line per (model row,
+    take) where the model is under that take's best floor (accuracies: lower, RMSE: higher) by
+    more than ``margin`` on one of the 7 metrics, in the rows' order; None without floor rows.
+    ``per_take`` holds ``model``, ``seed``, ``take`` (and ``subject``, where several folds share
+    the table) and the metrics, floors as ``floor:<kind>`` rows of the same takes."""
+    if per_take.empty:
+        return None
+    is_floor = per_take["model"].astype(str).str.startswith(FLOOR_PREFIX).to_numpy()  # (R,)
+    if not is_floor.any():
+        return None
+    key = [c for c in ("subject", "take") if c in per_take]
+    group, _ = pd.factorize(pd.MultiIndex.from_frame(per_take[key]))  # (R,) take of each row
+    kind, kinds = pd.factorize(per_take["model"].where(is_floor))  # (R,) floor kind, -1: model
+    fl, mo = np.flatnonzero(is_floor), np.flatnonzero(~is_floor)
+    found: dict[int, list[str]] = {}  # model row position -> its metrics under a floor
+    for m in (m for m in METRICS if m in per_take):
+        lower = m == "motion_rmse_m"  # lower is better
+        v = per_take[m].to_numpy(np.float64)  # (R,)
+        table = np.full((group.max() + 1, len(kinds)), np.nan)  # (takes, floor kinds)
+        table[group[fl], kind[fl]] = v[fl]
+        pick = np.where(np.isnan(table), np.inf if lower else -np.inf, table)
+        which = pick.argmin(1) if lower else pick.argmax(1)  # (takes,) best floor kind
+        best = table[np.arange(len(table)), which]  # (takes,) NaN where no floor scored it
+        gap = v[mo] - best[group[mo]] if lower else best[group[mo]] - v[mo]  # (models,)
+        for i in mo[gap > margin]:  # NaN compares False
+            g = group[i]
+            name = str(kinds[which[g]]).removeprefix(FLOOR_PREFIX)
+            found.setdefault(int(i), []).append(
+                f"{LABELS[m]} {v[i]:.3f} vs floor {name} {best[g]:.3f}")  # fmt: skip
+    label, take = row_labels(per_take).to_numpy(), per_take["take"].to_numpy()
+    return [f"{label[i]}, take {take[i]}: " + "; ".join(found[i]) for i in sorted(found)]
+
+
+def takes_under_floor_markdown(per_take: pd.DataFrame, margin: float = TAKE_MARGIN) -> str:
+    """The section of ``summary.md`` (and ``per_take.md``) on :func:`takes_under_floor`."""
+    lines = takes_under_floor(per_take, margin)
+    if lines is None:
+        return "No floor rows per take: no take is compared with a floor.\n"
+    if not lines:
+        return f"Every model is within {margin} of the best floor on every take and metric.\n"
+    return (f"**Takes under a floor** (by more than {margin}, against that take's best floor; "
+            "per_take.csv):\n\n" + "".join(f"- {line}\n" for line in lines))  # fmt: skip
+
+
+def per_take_markdown(rows: pd.DataFrame) -> str:
+    """The per-take rows as a markdown table, one line per (take, model row), each take's
+    floors first (accuracies in %, the RMSE in metres; the balanced accuracies are in
+    ``per_take.csv``), then :func:`takes_under_floor_markdown`."""
+    metrics = tuple(m for m in METRICS if m in rows)
+    take_order = {t: i for i, t in enumerate(dict.fromkeys(rows["take"]))}
+    is_floor = rows["model"].astype(str).str.startswith(FLOOR_PREFIX)
+    rank = rows["take"].map(take_order) * 2 + (~is_floor).astype(int)  # (take, floors first)
+    ordered = rows.iloc[np.argsort(rank.to_numpy(), kind="stable")]
+    label = row_labels(ordered)
+    head = "| take | model | windows | " + " | ".join(LABELS[m] for m in metrics) + " |"
+    lines = [head, "|---" * (len(metrics) + 3) + "|"]
+    for name, (_, r) in zip(label, ordered.iterrows(), strict=True):
+        cells = [f"{r[m]:.3f}" if m == "motion_rmse_m" else f"{100 * r[m]:.1f}" for m in metrics]
+        lines.append(f"| {r['take']} | {name} | {int(r['windows'])} | " + " | ".join(cells) + " |")
+    note = "(accuracies in %, RMSE in metres; each row scored on that take's test windows alone)"
+    return "\n".join(lines) + "\n\n" + note + "\n\n" + takes_under_floor_markdown(rows)
 
 
 def row_labels(rows: pd.DataFrame) -> pd.Series:
