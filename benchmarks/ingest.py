@@ -1,7 +1,7 @@
 """Ingest throughput next to the raw rate of merely reading and decoding the same files.
 
     python benchmarks/ingest.py [--repeat 3] [--kit DIR] [--only zed-folder,kit-zips,...]
-                                [--baseline OTHER_CHECKOUT/.venv/bin]
+                                [--baseline OTHER_CHECKOUT/.venv/bin] [--markdown FILE]
 
 Inputs (each one row group of the table):
 
@@ -170,6 +170,7 @@ def main() -> None:
     ap.add_argument("--kit", type=Path, default=Path(tempfile.gettempdir()) / "bimacs-bench-kit")
     ap.add_argument("--only", default="", help="comma-separated inputs (default: all)")
     ap.add_argument("--baseline", type=Path, help="bin folder of another checkout's venv")
+    ap.add_argument("--markdown", type=Path, help="also write the table(s) as Markdown")
     args = ap.parse_args()
     if not all(p.exists() for p in TARS.values()):
         sys.exit(f"real recordings not found in {REAL}")
@@ -234,15 +235,19 @@ def main() -> None:
     from bimacs_pipeline.ingest import zipformat
 
     inflater = "libdeflate" if zipformat._libdeflate is not None else "zlib"
-    print(f"ingest's zip reader inflates with {inflater}")
-    print(
+    notes = [
+        f"ingest's zip reader inflates with {inflater}",
         f"two CPU-bound processes ran at {min(scaling):.2f}-{max(scaling):.2f}x one "
-        f"({len(scaling)} checks, one before each repeat of each input; 2.00 = two free cores)"
-    )
-    print(
+        f"({len(scaling)} checks, one before each repeat of each input; 2.00 = two free cores)",
         f"load average before the run {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}; "
-        f"after {' '.join(f'{x:.1f}' for x in os.getloadavg())}"
-    )
+        f"after {' '.join(f'{x:.1f}' for x in os.getloadavg())}",
+    ]
+    for line in notes:
+        print(line)
+    if args.markdown is not None:
+        from _markdown import write_markdown
+
+        write_markdown(args.markdown, [table, *notes])
 
 
 if __name__ == "__main__":

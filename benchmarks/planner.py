@@ -1,6 +1,6 @@
 """Latency of one planner query (both hands, k = 4) next to one model forward, same run.
 
-    python benchmarks/planner.py [--model mpnn] [--repeat 30]
+    python benchmarks/planner.py [--model mpnn] [--repeat 30] [--threads N] [--markdown FILE]
 
 The scene is a simulated clear-up table; the model has the paper's size (untrained weights:
 latency does not depend on them); the ProMP library is learnt from robot demonstrations.
@@ -40,6 +40,7 @@ def main() -> None:
     ap.add_argument("--model", default="mpnn")
     ap.add_argument("--repeat", type=int, default=30)
     ap.add_argument("--threads", type=int, default=torch.get_num_threads())
+    ap.add_argument("--markdown", type=Path, help="also write the table(s) as Markdown")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     lib = build_library(["cooking", "clear_up"], 10, seed=0)
@@ -86,6 +87,10 @@ def main() -> None:
     )
     table.add_row("query / forward", f"{q / f:.2f}x")
     Console().print(table)
+    if args.markdown is not None:
+        from _markdown import write_markdown
+
+        write_markdown(args.markdown, [table])
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The vectorised relation engine against a per-frame loop in the style of the lab's script.
 
-    python benchmarks/relations.py [--repeats 3] [--stride 1]
+    python benchmarks/relations.py [--repeats 3] [--stride 1] [--markdown FILE]
 
 The reference is a re-implementation, written for this benchmark, of the algorithm of the lab's
 public ``generate_relations.py`` (the ZED recordings' writer): per frame, a list of detected
@@ -162,6 +162,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--stride", type=int, default=1, help="reference: every k-th frame")
+    parser.add_argument("--markdown", type=Path, help="also write the table(s) as Markdown")
     args = parser.parse_args()
     console = Console()
     if not REAL_DIR.exists():
@@ -218,12 +219,17 @@ def main() -> None:
         f"per-frame loop, lab script style ({stride})", f"{ref_pairs:,}",
         f"{best['reference']:.3f}", f"{ref_rate:,.0f}", "1.0x",
     )  # fmt: skip
-    console.print(table)
-    console.print(
+    note = (
         f"masks identical on all {sum(len(v) for v in ref.values()):,} reference frames "
         f"(and between the engines on every frame); "
         f"pairs = sum over frames of n (n - 1), n the entries listed; numpy {np.__version__}"
     )
+    console.print(table)
+    console.print(note)
+    if args.markdown is not None:
+        from _markdown import write_markdown
+
+        write_markdown(args.markdown, [table, note])
 
 
 if __name__ == "__main__":

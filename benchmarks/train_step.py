@@ -2,6 +2,7 @@
 
     python benchmarks/train_step.py [--batch 128] [--steps 5] [--threads N] [--models mpnn,...]
                                     [--variants eager,compile,bf16] [--repeat 2] [--breakdown]
+                                    [--markdown FILE]
 
 Batches are real: the real recordings are ingested and built into shards first. FLOPs of one
 training step (forward + backward) are counted with ``torch.utils.flop_counter``; the peak is
@@ -156,6 +157,7 @@ def main() -> None:
     ap.add_argument("--variants", default="eager", help=f"comma-separated of {VARIANTS}")
     ap.add_argument("--repeat", type=int, default=2, help="rounds over the variants; best of")
     ap.add_argument("--breakdown", action="store_true", help="profile the eager steps too")
+    ap.add_argument("--markdown", type=Path, help="also write the table(s) as Markdown")
     args = ap.parse_args()
     variants = args.variants.split(",")
     if bad := set(variants) - set(VARIANTS):
@@ -214,19 +216,25 @@ def main() -> None:
         if args.breakdown and "eager" in steps:
             s = breakdown(steps["eager"], batches, args.steps)
             shares.add_row(name, *(f"{100 * s[k]:.0f}%" for k in ("matmul", "attention", "rest")))
-    console.print(table)
-    console.print(f"float32 matmul peak measured in this run: {peak['eager']:.1f} GFLOP/s")
+    parts: list[Table | str] = [table]
+    parts.append(f"float32 matmul peak measured in this run: {peak['eager']:.1f} GFLOP/s")
     if "bf16" in variants:
-        console.print(f"bfloat16 matmul peak measured in this run: {peak['bf16']:.1f} GFLOP/s")
+        parts.append(f"bfloat16 matmul peak measured in this run: {peak['bf16']:.1f} GFLOP/s")
     if args.breakdown:
-        console.print(shares)
+        parts.append(shares)
         forms = Table(title="temporal attention, forward + backward, ms per call")
         for col in ("attention over", "scaled_dot_product_attention", "explicit softmax"):
             forms.add_column(col, justify="right")
         n = batches[0]["node_object"].shape[1]
         for what, a, b in attention_forms(args.batch, n, 4 * args.steps):
             forms.add_row(what, f"{a:.1f}", f"{b:.1f}")
-        console.print(forms)
+        parts.append(forms)
+    for part in parts:
+        console.print(part)
+    if args.markdown is not None:
+        from _markdown import write_markdown
+
+        write_markdown(args.markdown, parts)
 
 
 if __name__ == "__main__":
