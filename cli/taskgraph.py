@@ -1,76 +1,53 @@
 """``taskgraph``: the model zoo's command line.
 
-Every command reports the toolkit's errors the same way (:class:`_Commands`): the project's own
-(``BimacsError`` and its subclasses: ``BundleError``, ``TrainingDivergedError``, the pipeline's),
-an unusable input (``ValueError``, e.g. a pydantic validation error, a corrupt Parquet or CSV
-file) and a path the user gave that cannot be read (``OSError``) become one line
-``error: <file>: <problem>`` on stderr and exit code 2; ``taskgraph --debug <command>`` shows the
-traceback instead. Anything else is a bug and keeps its traceback.
+Every command reports errors through :mod:`bimacs_taskgraph_cli.errors`: what the user caused
+(the project's ``BimacsError`` and its subclasses, a path that cannot be read, a bad option) is
+one line ``error: <file or option>: <problem>`` with exit code 2; anything else is one line
+naming an internal error, exit code 3; ``taskgraph --debug <command>`` shows the traceback.
+The settings of ``train``, ``cv``, ``finetune``, ``sweep`` and ``plan-eval`` are the options
+of :mod:`bimacs_taskgraph_cli.settings_options` (a recipe, a file, ``--set``, one option per
+config field).
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 from rich.console import Console
 from rich.table import Table
-from typer.core import TyperGroup
 
-from bimacs_taskgraph_cli import taskgraph_robot, taskgraph_sweep
+from bimacs_pipeline.config_io import to_dict
+from bimacs_taskgraph_cli import taskgraph_reproduce, taskgraph_robot, taskgraph_sweep
+from bimacs_taskgraph_cli.errors import Commands
 from bimacs_taskgraph_cli.progress import CommandProgress, QuietOpt
+from bimacs_taskgraph_cli.settings_options import SettingsArgs, settings_options
 from bimacs_taskgraph_cli.taskgraph_options import (
-    DEFAULT_TRAIN,
-    USER_ERRORS,
     AddressOpt,
-    BatchOpt,
-    DecoderDropoutOpt,
     Device,
     DeviceOpt,
     EpochNotes,
-    EpochsOpt,
     Executor,
     ExecutorOpt,
-    HuberOpt,
-    LrOpt,
-    MaxStepsOpt,
     ModelName,
     OutOpt,
-    PaperOpt,
-    PatienceOpt,
-    RotateOpt,
-    ScaleOpt,
-    SceneDropOpt,
-    SelectOnOpt,
     ShardsOpt,
-    SuccessorPriorOpt,
-    TimingPriorOpt,
-    TranslateOpt,
-    Validation,
-    ValidationOpt,
     console,
-    decoder_overrides,
-    error_line,
     fail,
     model_names,
     print_summary,
-    train_cfg,
 )
 from bimacs_taskgraph_cli.taskgraph_sweep import cv_on_executor
+from taskgraph_models.recipes import Settings
 
 
-class _Commands(TyperGroup):
-    """The command group: maps :data:`USER_ERRORS` of any command to :func:`fail`."""
+class _Commands(Commands):
+    """The command group: every command's errors as :mod:`bimacs_taskgraph_cli.errors`
+    reports them (one line, exit code 2 or 3; ``taskgraph --debug``: the traceback)."""
 
-    def invoke(self, ctx: typer.Context) -> Any:
-        try:
-            return super().invoke(ctx)
-        except USER_ERRORS as e:
-            if ctx.params.get("debug"):
-                raise
-            fail(error_line(e))
+    program = "taskgraph"
 
 
 
@@ -122,57 +99,33 @@ def models() -> None:
 
 
 @app.command()
+@settings_options(exclude=("train.seed",), report=("seeds", "ensemble"))
 def cv(
     shards: ShardsOpt,
     out: OutOpt,
+    settings: Settings,
     model: Annotated[
         list[ModelName], typer.Option(help="model(s); repeat the option, or 'all'")
     ] = [ModelName.mpnn],  # noqa: B006
     task: Annotated[
         list[str] | None, typer.Option(help="restrict to task(s) (single-task)")
     ] = None,
-    seeds: Annotated[int, typer.Option(help="seeds per fold")] = 4,
-    epochs: EpochsOpt = DEFAULT_TRAIN.epochs,
-    batch: BatchOpt = DEFAULT_TRAIN.batch_size,
-    lr: LrOpt = DEFAULT_TRAIN.lr,
-    max_steps: MaxStepsOpt = None,
     subject: Annotated[list[str] | None, typer.Option(help="only these held-out subjects")] = None,
-    device: DeviceOpt = Device.cpu,
-    validation: ValidationOpt = Validation.auto,
-    validation_rotate: RotateOpt = False,
-    patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
-    translate_m: TranslateOpt = DEFAULT_TRAIN.translate_m,
-    scale_sigma: ScaleOpt = DEFAULT_TRAIN.scale_sigma,
-    motion_huber: HuberOpt = DEFAULT_TRAIN.motion_huber,
-    select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
-    scene_drop: SceneDropOpt = 0.0,
-    decoder_dropout: DecoderDropoutOpt = 0.0,
-    successor_prior: SuccessorPriorOpt = False,
-    timing_prior: TimingPriorOpt = False,
-    paper_settings: PaperOpt = False,
-    ensemble: Annotated[
-        bool, typer.Option(help="also score each fold's seed ensemble (rows <model>:ensemble)")
-    ] = False,
     quiet: QuietOpt = False,
     executor: ExecutorOpt = Executor.local,
     address: AddressOpt = None,
 ) -> None:
-    """Leave-one-subject-out cross-validation over subjects and seeds, beside the trivial
-    floors of every fold; tables and a plot."""
+    """Leave-one-subject-out cross-validation over subjects and seeds with the recipe's
+    settings (default: the best measured), beside the trivial floors of every fold and, with
+    several seeds, each fold's seed ensemble; tables and a plot."""
     from bimacs_pipeline.graphs import read_store
     from taskgraph_models.training.cv import cross_validate, n_runs
 
     names = model_names(model)
-    cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
-                     paper_settings, translate_m, select_on, scale_sigma, motion_huber,
-                     validation_rotate)  # fmt: skip
-    overrides = decoder_overrides(scene_drop, decoder_dropout, successor_prior, timing_prior)
+    cfg, overrides, seeds = settings.train, settings.model_overrides(), settings.seeds
     if executor is not Executor.local:
-        if ensemble:
-            fail("--ensemble runs with the local executor; score a sweep's seeds with "
-                 "`taskgraph evaluate --bundle RUN/final ...`")  # fmt: skip
         return cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
-                               overrides, quiet)  # fmt: skip
+                              overrides, quiet, settings)  # fmt: skip
     store = read_store(shards)
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task("cv: runs", total=n_runs(store, names, seeds, task, subject))
@@ -198,7 +151,10 @@ def cv(
             model_overrides=overrides,
             on_run=on_run,
             on_step=on_step,
-            ensemble=ensemble,
+            ensemble=settings.ensemble,
+            shards=shards,
+            recipe=settings.recipe,
+            settings=settings.to_dict(),
         )
     if not len(df):
         fail("no fold has both training and test takes")
@@ -238,9 +194,11 @@ def evaluate(
         list[Path], typer.Option(help="bundle folder (e.g. RUN/final); repeat for an ensemble")
     ],
     test_subject: Annotated[str, typer.Option(help="the subject the bundles held out")],
-    out: Annotated[Path | None, typer.Option(help="write results.csv/json, summary.md")] = None,
-    batch: BatchOpt = 256,
-    device: DeviceOpt = Device.cpu,
+    out: Annotated[
+        Path | None, typer.Option(help="write results.csv/json, summary.md, per_take.csv/md")
+    ] = None,
+    batch: Annotated[int, typer.Option(help="windows per forward")] = 256,
+    device: DeviceOpt = Device.auto,
     switches: Annotated[
         bool,
         typer.Option(help="also split a_{t+1} and o_{t+1} into what comes next and when "
@@ -255,7 +213,7 @@ def evaluate(
 ) -> None:
     """Score trained bundles on the subject they held out, each alone and, given several (the
     seeds of one fold), as their seed ensemble (mean probabilities and motion), beside the
-    fold's trivial floors."""
+    fold's trivial floors; pooled over the subject's test takes and per take."""
     import pandas as pd
 
     from bimacs_pipeline.graphs import read_store
@@ -266,17 +224,19 @@ def evaluate(
         row_labels,
         summarise,
         switch_markdown,
+        takes_under_floor_markdown,
         write_report,
         write_results,
     )
 
     store = read_store(shards)
     scores = score_bundles(store, bundle, test_subject, batch, device.value, switches, motion)
-    df = pd.DataFrame(scores.rows)
+    df, per_take = pd.DataFrame(scores.rows), pd.DataFrame(scores.per_take)
     if out is not None:
-        write_results(df, out, f"Bundles on {test_subject}")
+        write_results(df, out, f"Bundles on {test_subject}", per_take=per_take)
     console.print(markdown(summarise(df.assign(row=row_labels(df)), by="row")), soft_wrap=True,
                   markup=False)  # fmt: skip
+    console.print(takes_under_floor_markdown(per_take), soft_wrap=True, markup=False)
     more = ""
     reports = ((switches, scores.switches, "switches", "Next-step switches", switch_markdown),
                (motion, scores.motion, "motion", "Motion", motion_markdown))  # fmt: skip
@@ -289,42 +249,47 @@ def evaluate(
             more += f", {stem}.csv, {stem}.md"
         console.print(to_markdown(rep), soft_wrap=True, markup=False)
     if out is not None:
-        console.print(f"tables: {out}/results.csv, results.json, summary.md{more}")
+        console.print(f"tables: {out}/results.csv, results.json, summary.md, per_take.csv, "
+                      f"per_take.md{more}")  # fmt: skip
 
 
 @app.command()
+@settings_options(pass_args=True)
 def train(
-    shards: ShardsOpt,
     out: OutOpt,
-    model: Annotated[ModelName, typer.Option(help="model name")] = ModelName.mpnn,
-    test_subject: Annotated[str | None, typer.Option(help="hold out this subject")] = None,
-    epochs: EpochsOpt = DEFAULT_TRAIN.epochs,
-    batch: BatchOpt = DEFAULT_TRAIN.batch_size,
-    lr: LrOpt = DEFAULT_TRAIN.lr,
-    seed: Annotated[int, typer.Option(help="seed")] = 0,
-    max_steps: MaxStepsOpt = None,
-    device: DeviceOpt = Device.cpu,
-    validation: ValidationOpt = Validation.auto,
-    validation_rotate: RotateOpt = False,
-    patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
-    translate_m: TranslateOpt = DEFAULT_TRAIN.translate_m,
-    scale_sigma: ScaleOpt = DEFAULT_TRAIN.scale_sigma,
-    motion_huber: HuberOpt = DEFAULT_TRAIN.motion_huber,
-    select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
-    scene_drop: SceneDropOpt = 0.0,
-    decoder_dropout: DecoderDropoutOpt = 0.0,
-    successor_prior: SuccessorPriorOpt = False,
-    timing_prior: TimingPriorOpt = False,
-    paper_settings: PaperOpt = False,
+    settings_args: SettingsArgs,
+    shards: Annotated[
+        Path | None, typer.Option("--shards", "-s", help="graph shard folder [default: the "
+                                  "--config job.json's]")
+    ] = None,
+    model: Annotated[
+        ModelName | None, typer.Option(help="model name [default: mpnn, or the --config "
+                                       "job.json's]")
+    ] = None,
+    test_subject: Annotated[
+        str | None, typer.Option(help="hold out this subject [default: none, or the --config "
+                                 "job.json's]")
+    ] = None,
     quiet: QuietOpt = False,
 ) -> None:
-    """Train one model (resumes from OUT/last when present); selects the best validation
-    epoch and prints the test metrics beside the fold's trivial floors."""
+    """Train one model with the recipe's settings (resumes from OUT/last when present);
+    selects the best validation epoch and prints the test metrics beside the fold's trivial
+    floors. `--config RUN/job.json` reruns a finished run exactly."""
     from bimacs_pipeline.graphs import read_store
     from taskgraph_models.data import loso_takes
+    from taskgraph_models.training.identity import check_job, job_record, read_job
     from taskgraph_models.training.trainer import train_run
 
-    (name,) = model_names([model])
+    settings, config = settings_args.resolve(), settings_args.config
+    ran = read_job(config) if config is not None and config.suffix == ".json" else None
+    shards = shards or (Path(ran["shards"]) if ran else None)
+    if shards is None:
+        fail("--shards: the graph shard folder is required (or --config RUN/job.json)")
+    name = model.value if model is not None else ran["model"] if ran else "mpnn"
+    if name == "all":
+        fail("--model all: train takes one model; `taskgraph cv --model all` runs every one")
+    if test_subject is None and ran:
+        test_subject = ran["subject"] or None
     store = read_store(shards)
     tr, te = loso_takes(store, test_subject)
     norm = (
@@ -332,9 +297,11 @@ def train(
         if test_subject
         else store.meta.normalisation["all"]
     )
-    cfg = train_cfg(epochs, batch, lr, seed, max_steps, device, validation, patience,
-                     paper_settings, translate_m, select_on, scale_sigma, motion_huber,
-                     validation_rotate)  # fmt: skip
+    cfg, overrides = settings.train, settings.model_overrides()
+    check_job(out, job_record(store=store, shards=shards, model=name, subject=test_subject,
+                              seed=cfg.seed, train=to_dict(cfg), model_overrides=overrides,
+                              recipe=settings.recipe, settings=settings.to_dict(),
+                              kind="train", run_dir=out))  # fmt: skip
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task(name, total=cfg.epochs)
         step_cb = EpochNotes(prog, bar, [name], cfg.epochs)
@@ -343,15 +310,13 @@ def train(
             prog.update(bar, completed=epoch)
             step_cb(epoch, step, loss)
 
-        res = train_run(store, tr, te, name, out, cfg, norm,
-                        decoder_overrides(scene_drop, decoder_dropout, successor_prior,
-                                          timing_prior),
-                        on_step=on_step)
+        res = train_run(store, tr, te, name, out, cfg, norm, overrides, on_step=on_step)
         prog.update(bar, completed=cfg.epochs, description=f"{name}: done")  # early stops too
     if res.resumed_from is not None:
         console.print(f"resumed from epoch {res.resumed_from}")
     console.print(
-        f"checkpoint: {out}/final (epoch {res.best_epoch}); curves: {out}/curves.png",
+        f"checkpoint: {out}/final (epoch {res.best_epoch}); curves: {out}/curves.png; "
+        f"rerun: taskgraph train --config {out}/job.json --out NEW",
         soft_wrap=True,
     )
     if res.metrics:
@@ -378,21 +343,13 @@ def _print_against_floors(store, tr, te, norm, name: str, metrics: dict) -> None
 
 
 @app.command()
+@settings_options(sections=("train",), exclude=("train.seed",), report=("seeds",))
 def finetune(
     checkpoint: Annotated[Path, typer.Option(help="pretrained checkpoint folder")],
     shards: ShardsOpt,
     out: OutOpt,
+    settings: Settings,
     protocol: Annotated[bool, typer.Option(help="run the Table I protocol (3 rows)")] = True,
-    epochs: EpochsOpt = DEFAULT_TRAIN.epochs,
-    batch: BatchOpt = DEFAULT_TRAIN.batch_size,
-    lr: LrOpt = DEFAULT_TRAIN.lr,
-    seeds: Annotated[int, typer.Option(help="seeds")] = 1,
-    max_steps: MaxStepsOpt = None,
-    device: DeviceOpt = Device.cpu,
-    validation: ValidationOpt = Validation.auto,
-    validation_rotate: RotateOpt = False,
-    patience: PatienceOpt = DEFAULT_TRAIN.patience or 0,
-    select_on: SelectOnOpt = DEFAULT_TRAIN.select_on,
     subject: Annotated[
         str | None,
         typer.Option(help="personalise: finetune on this subject's first --fit-takes recordings "
@@ -405,12 +362,12 @@ def finetune(
 ) -> None:
     """Decoder-only finetuning (encoder frozen) on a small target dataset; with --protocol the
     paper's Table I: target only / pretrained not finetuned / finetuned. With --subject and
-    --fit-takes the same three rows personalise a model to a new person."""
+    --fit-takes the same three rows personalise a model to a new person. The decoder is the
+    checkpoint's; the training settings are the recipe's."""
     from bimacs_pipeline.graphs import read_store
     from taskgraph_models.training.finetune import TargetSplit, run_arm, table_one
 
-    cfg = train_cfg(epochs, batch, lr, 0, max_steps, device, validation, patience,
-                    select_on=select_on, validation_rotate=validation_rotate)  # fmt: skip
+    cfg, seeds = settings.train, settings.seeds
     split = TargetSplit(subject=subject, fit_takes=fit_takes)
     store = read_store(shards)
     with CommandProgress(console, quiet) as prog:
@@ -419,11 +376,11 @@ def finetune(
         on_step = EpochNotes(prog, bar, ["finetune"], cfg.epochs, count_epochs=True)
         if protocol:
             table_one(checkpoint, store, out, cfg, seeds=tuple(range(seeds)), split=split,
-                      on_step=on_step)  # fmt: skip
+                      on_step=on_step, shards=shards, recipe=settings.recipe)  # fmt: skip
         else:
             how = split.takes(store)[2]
             metrics = run_arm(checkpoint, store, "finetuned", out, replace(cfg, seed=0), split,
-                              on_step)  # fmt: skip
+                              on_step, shards=shards, recipe=settings.recipe)  # fmt: skip
         prog.update(bar, completed=runs * cfg.epochs, description="finetune: done")
     if protocol:
         print_summary(out / "summary.md")
@@ -453,6 +410,7 @@ app.command("robot-demos")(taskgraph_robot.robot_demos)
 app.command("collect-eval")(taskgraph_robot.collect_eval)
 app.command("plan-eval")(taskgraph_robot.plan_eval_cmd)
 app.command()(taskgraph_sweep.sweep)
+app.command()(taskgraph_reproduce.reproduce)
 
 
 def main() -> None:

@@ -10,18 +10,16 @@ from typing import Annotated
 import typer
 
 from bimacs_taskgraph_cli.progress import CommandProgress, QuietOpt
+from bimacs_taskgraph_cli.settings_options import settings_options
 from bimacs_taskgraph_cli.taskgraph_options import (
-    DecideOn,
-    Device,
-    DeviceOpt,
     OutOpt,
-    PairRule,
     Policy,
     console,
     error_line,
     fail,
     print_summary,
 )
+from taskgraph_models.recipes import Settings
 
 
 def promps(
@@ -91,8 +89,10 @@ def collect_eval(
     print_summary(root / "table2.md")
 
 
+@settings_options(sections=("planner",))
 def plan_eval_cmd(
     out: OutOpt,
+    settings: Settings,
     checkpoint: Annotated[Path | None, typer.Option(help="bundle from `taskgraph export`")] = None,
     task: Annotated[str, typer.Option(help="cooking or clear_up")] = "clear_up",
     trials: Annotated[int, typer.Option(help="trials")] = 10,
@@ -100,34 +100,15 @@ def plan_eval_cmd(
     policy: Annotated[
         Policy, typer.Option(help="model (the planner) or an expert reference")
     ] = Policy.model,
-    k: Annotated[int, typer.Option(help="top-k candidates")] = 4,
     seed: Annotated[int, typer.Option(help="seed of the scenes")] = 0,
     max_seconds: Annotated[float, typer.Option(help="trial time limit (simulated s)")] = 60.0,
-    decide_on: Annotated[
-        DecideOn, typer.Option(help="pair probabilities: next segment (a_F, o_F) or next step")
-    ] = DecideOn.segment,
-    rollout_sigma_m: Annotated[
-        float | None,
-        typer.Option(help="rollout error std (m) in the ProMP distance [default: the bundle's "
-                     "validation motion RMSE]"),
-    ] = None,
-    pair_rule: Annotated[
-        PairRule, typer.Option(help="mask and p(a) p(o): product, or p(a) p(o | feasible for a)")
-    ] = PairRule.product,
-    break_idle_deadlock: Annotated[
-        bool, typer.Option(help="never both hands idle at once (the paper's planner: off)")
-    ] = True,
-    motion_weight: Annotated[
-        float, typer.Option(help="score = p x motion score ** w (1: the paper's product)")
-    ] = 1.0,
-    device: DeviceOpt = Device.cpu,
     quiet: QuietOpt = False,
 ) -> None:
-    """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE)."""
+    """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE), with
+    the recipe's planner settings (every PlannerConfig field is an option)."""
     from taskgraph_models.bundle import Bundle
     from taskgraph_models.planning.evaluate import build_library, plan_eval
     from taskgraph_models.planning.library import ProMPLibrary
-    from taskgraph_models.planning.planner import PlannerConfig
 
     policy = policy.value
     lib = ProMPLibrary.load(library) if library else build_library(["cooking", "clear_up"], 15)
@@ -136,14 +117,10 @@ def plan_eval_cmd(
         if checkpoint is None:
             raise typer.BadParameter("--checkpoint is required with --policy model")
         bundle = Bundle.from_pretrained(checkpoint)
-    cfg = PlannerConfig(k=k, decide_on=decide_on.value, rollout_sigma_m=rollout_sigma_m,
-                        pair_rule=pair_rule.value, device=device.value,
-                        break_idle_deadlock=break_idle_deadlock,
-                        motion_weight=motion_weight)  # fmt: skip
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task(f"plan-eval {task}: trials", total=trials)
-        plan_eval(task, trials, lib, out, bundle, cfg=cfg, seed=seed, policy=policy,
-                  max_seconds=max_seconds, on_trial=lambda i, r: prog.advance(bar))  # fmt: skip
+        plan_eval(task, trials, lib, out, bundle, cfg=settings.planner, seed=seed,
+                  policy=policy, max_seconds=max_seconds,
+                  on_trial=lambda i, r: prog.advance(bar))  # fmt: skip
     print_summary(out / "summary.md")
     console.print(f"trials: {out}/trials.csv; one trial: {out}/trial0.png")
-

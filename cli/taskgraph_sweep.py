@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from bimacs_taskgraph_cli.progress import QuietOpt
+from bimacs_taskgraph_cli.settings_options import SettingsArgs, settings_options
 from bimacs_taskgraph_cli.taskgraph_options import (
     AddressOpt,
     Executor,
@@ -16,23 +17,27 @@ from bimacs_taskgraph_cli.taskgraph_options import (
     console,
     print_summary,
 )
+from taskgraph_models.recipes import Settings
 from taskgraph_models.training.trainer import TrainConfig
 
 if TYPE_CHECKING:
     from taskgraph_models.sweep.run import SweepReport
 
 def cv_on_executor(shards: Path, out: Path, names: list[str], seeds: int, cfg: TrainConfig,
-                    task: list[str] | None, subject: list[str] | None, executor: Executor,
-                    address: str | None, overrides: dict | None = None,
-                    quiet: bool = False) -> None:  # fmt: skip
-    """``taskgraph cv --executor ray``: the same grid as one sweep; the tables where cv puts
-    them. Like cv it always resumes (finished runs are skipped)."""
+                   task: list[str] | None, subject: list[str] | None, executor: Executor,
+                   address: str | None, overrides: dict | None = None, quiet: bool = False,
+                   settings: Settings | None = None) -> None:  # fmt: skip
+    """``taskgraph cv --executor ray``: the same grid as one sweep, with the job records the
+    local cv writes; the tables (and, with the settings' ``ensemble``, each fold's seed
+    ensemble) where cv puts them. Like cv it always resumes (finished runs are skipped)."""
     from taskgraph_models.sweep.jobs import cv_sweep
     from taskgraph_models.sweep.monitor import Monitor
     from taskgraph_models.sweep.run import run_sweep
 
+    s = settings or Settings()
     plan = cv_sweep(shards, out, names, range(seeds), cfg, task, subject, overrides,
-                    gpus=1.0 if cfg.device == "cuda" else 0.0)  # fmt: skip
+                    gpus=1.0 if cfg.device == "cuda" else 0.0, recipe_name=s.recipe,
+                    settings=s.to_dict(), ensemble=s.ensemble)  # fmt: skip
     monitor = Monitor([j.id for j in plan.jobs], console, quiet=quiet)
     report = run_sweep(plan, executor.value, resume=True, address=address, monitor=monitor)
     report_sweep(report, out, [out])
@@ -49,8 +54,11 @@ def report_sweep(report: SweepReport, out: Path, tables: list[Path]) -> None:
         raise typer.Exit(1)
 
 
+@settings_options(config_file=False, exclude=("train.seed", "train.threads"),
+                  report=("seeds", "ensemble"), pass_args=True)  # fmt: skip
 def sweep(
     config: Annotated[Path, typer.Argument(help="sweep config (.toml, .yaml); see configs/")],
+    settings_args: SettingsArgs,
     executor: ExecutorOpt = Executor.local,
     address: AddressOpt = None,
     resume: Annotated[
@@ -62,17 +70,18 @@ def sweep(
     quiet: QuietOpt = False,
 ) -> None:
     """Run a sweep (experiments x models x held-out subjects x seeds) on an executor, with a
-    live table of its jobs; every experiment's tables as `taskgraph cv` writes them. Exit code
-    1 when a job failed for good (it is listed, with its error, in OUT/jobs.md)."""
-    from taskgraph_models.sweep.config import load_config
+    live table of its jobs; every experiment's tables as `taskgraph cv` writes them. The
+    settings options and --set override every experiment's own. Exit code 1 when a job failed
+    for good (it is listed, with its error, in OUT/jobs.md)."""
+    from taskgraph_models.sweep.config import load_config, with_overrides
     from taskgraph_models.sweep.jobs import plan_sweep
     from taskgraph_models.sweep.monitor import Monitor
     from taskgraph_models.sweep.run import run_sweep
 
-    plan = plan_sweep(load_config(config), config, out)
+    cfg = with_overrides(load_config(config), settings_args.given(), settings_args.recipe)
+    plan = plan_sweep(cfg, config, out)
     console.print(f"{len(plan.jobs)} jobs in {len(plan.experiments)} experiment(s) -> {plan.out}",
                   soft_wrap=True)  # fmt: skip
     monitor = Monitor([j.id for j in plan.jobs], console, quiet=quiet)
     report = run_sweep(plan, executor.value, resume=resume, address=address, monitor=monitor)
     report_sweep(report, plan.out, [e.out for e in plan.experiments])
-

@@ -43,7 +43,7 @@ from safetensors.torch import load_file, save_file
 
 from bimacs_pipeline.config_io import to_dict
 from bimacs_pipeline.graphs.config import GraphConfig, WindowSpec
-from bimacs_pipeline.io import sha256_file
+from bimacs_pipeline.io import naming_target, sha256_file
 from bimacs_pipeline.preprocess.standardise import Standardiser
 from bimacs_pipeline.vocab import Vocabulary
 from taskgraph_models import __version__
@@ -173,22 +173,24 @@ class Bundle:
             raise BundleError(f"{path}: not written: non-finite values (NaN or inf) in tensor "
                               f"{', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}")  # fmt: skip
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        save_file(state, tmp / WEIGHTS)
-        sha256 = {WEIGHTS: sha256_file(tmp / WEIGHTS)}
-        if opt_state is not None:
-            groups = orjson.dumps(opt_state["param_groups"]).decode()
-            save_file(opt_tensors, tmp / OPTIMIZER, metadata={"param_groups": groups})
-            sha256[OPTIMIZER] = sha256_file(tmp / OPTIMIZER)
-        opts = orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY
-        (tmp / CONFIG).write_bytes(orjson.dumps(self.to_dict() | {"sha256": sha256}, option=opts))
-        (tmp / CARD).write_text(model_card(self))
         old = path.with_name(f".{path.name}.old-{os.getpid()}")
-        if path.exists():
-            os.replace(path, old)
-        os.replace(tmp, path)
-        shutil.rmtree(old, ignore_errors=True)
+        with naming_target(path, tmp, old):  # an error names the bundle, not the temporary
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+            save_file(state, tmp / WEIGHTS)
+            sha256 = {WEIGHTS: sha256_file(tmp / WEIGHTS)}
+            if opt_state is not None:
+                groups = orjson.dumps(opt_state["param_groups"]).decode()
+                save_file(opt_tensors, tmp / OPTIMIZER, metadata={"param_groups": groups})
+                sha256[OPTIMIZER] = sha256_file(tmp / OPTIMIZER)
+            opts = orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY
+            config = orjson.dumps(self.to_dict() | {"sha256": sha256}, option=opts)
+            (tmp / CONFIG).write_bytes(config)
+            (tmp / CARD).write_text(model_card(self))
+            if path.exists():
+                os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
         return path
 
     def to_dict(self) -> dict[str, Any]:

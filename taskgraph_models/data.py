@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bimacs_pipeline.errors import InputError, UnknownNameError
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.preprocess.standardise import Standardiser
 from taskgraph_models.batch import IGNORE, history_steps, object_class
@@ -37,7 +38,8 @@ def loso_takes(store: GraphStore, test_subject: str | None) -> tuple[np.ndarray,
     if test_subject is None:
         return np.arange(store.n_takes), np.zeros(0, dtype=np.int64)
     if test_subject not in set(keys):
-        raise KeyError(f"unknown subject {test_subject!r}; shards have {sorted(set(keys))}")
+        known = ", ".join(sorted(map(str, set(keys))))
+        raise UnknownNameError(f"unknown subject {test_subject!r}; the shards have {known}")
     return np.flatnonzero(keys != test_subject), np.flatnonzero((keys == test_subject) & ~aug)
 
 
@@ -80,7 +82,8 @@ def validation_takes(
             return train_takes, np.zeros(0, np.int64), "no validation split (one take a subject)"
     if mode == "subject":
         if len(subjects) < 3:
-            raise ValueError(f"nested LOSO needs three training subjects; the fold has {subjects}")
+            raise InputError(f"validation split 'subject' (nested LOSO) needs three training "
+                             f"subjects; the fold has {', '.join(map(str, subjects))}")
         by_dataset: dict[str, list[str]] = {}
         for s in subjects:
             by_dataset.setdefault(s.split("/")[0], []).append(s)
@@ -93,7 +96,8 @@ def validation_takes(
         last = {s: max(source[(keys == s) & ~aug]) for s in subjects if ((keys == s) & ~aug).any()}
         held = np.isin(source, list(last.values()))
         if held.all():
-            raise ValueError("a validation take per subject leaves nothing to fit on")
+            raise InputError("validation split 'take': a validation take per subject leaves "
+                             "nothing to fit on")
         how = f"validation takes {', '.join(sorted(last.values()))}"
     return train_takes[~held], train_takes[held & ~aug], how
 

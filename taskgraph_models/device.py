@@ -9,15 +9,20 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from bimacs_pipeline.errors import InputError
+
+#: the device names a config may give (resolve_device)
+DEVICE_PATTERN = r"^(auto|cpu|cuda(:[0-9]+)?)$"
+
 
 def resolve_device(name: str) -> torch.device:
     """``auto`` -> cuda where available, else cpu; refuses cuda where there is none."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} asked for but torch sees no CUDA device")
+        raise InputError(f"--device {name}: asked for, but torch sees no CUDA device")
     if name != "cpu" and not name.startswith("cuda"):
-        raise ValueError(f"device {name!r}: use auto, cpu or cuda")
+        raise InputError(f"--device {name}: use auto, cpu or cuda")
     return torch.device(name)
 
 

@@ -103,7 +103,7 @@ class DecoderConfig:
     #: models that see geometry; measured in docs/training.md). Dreher's config turns it off:
     #: it would hand geometry to an encoder that must not see it
     motion_residual: bool = True
-    dropout: Rate = 0.0  # silent
+    dropout: Rate = 0.0  # silent: dropout of the decoder's transformer layers
     #: silent: dropout on the pooled scene summary mean_H g_u where the stage-1/2 classifiers
     #: read it (0: off)
     stage_dropout: Rate = 0.0

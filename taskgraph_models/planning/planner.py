@@ -38,14 +38,16 @@ implements too; the simulated tabletop implements it (``tabletop_sim.TabletopSce
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
+from pydantic import Field
 
 from bimacs_pipeline.relations import RelationConfig
 from bimacs_pipeline.vocab import ACTIONS
 from taskgraph_models.bundle import Bundle
-from taskgraph_models.device import resolve_device, to_device
+from taskgraph_models.device import DEVICE_PATTERN, resolve_device, to_device
 from taskgraph_models.models.base import Encoded
 from taskgraph_models.planning.ensemble import TemporalEnsemble
 from taskgraph_models.planning.library import ProMPLibrary
@@ -81,26 +83,30 @@ def primitive_trajectory(promp: ProMP, n_frames: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    k: int = 4  # top-k candidates (paper)
-    ensemble_k: float = 0.01  # ACT's exponential decay
-    rollout_steps: int = 1  # bootstrapped model windows per candidate (each P steps)
-    jump_tol_m: float = 0.05  # no penalty for a first rollout point this close to the hand
-    jump_scale_m: float = 0.05  # exp(-(jump - tol) / scale)
-    max_rejections: int = 10  # paper: a trial fails after 10 rejections of the same query
-    duration_s: float = 1.5  # trajectory length of an action without demonstrations
+    k: Annotated[int, Field(ge=1, le=1000)] = 4  # top-k candidates (paper)
+    ensemble_k: Annotated[float, Field(ge=0.0, le=100.0)] = 0.01  # ACT's exponential decay
+    #: bootstrapped model windows per candidate (each P steps)
+    rollout_steps: Annotated[int, Field(ge=1, le=100)] = 1
+    #: no penalty for a first rollout point this close (m) to the hand
+    jump_tol_m: Annotated[float, Field(ge=0.0)] = 0.05
+    jump_scale_m: Annotated[float, Field(gt=0.0)] = 0.05  # exp(-(jump - tol) / scale)
+    #: paper: a trial fails after 10 rejections of the same query
+    max_rejections: Annotated[int, Field(ge=1)] = 10
+    #: trajectory length (s) of an action without demonstrations
+    duration_s: Annotated[float, Field(gt=0.0, le=600.0)] = 1.5
     #: which prediction the pair probabilities come from when a hand is free:
     #: "segment": a_F, o_F (the segment after the current one) from a forward at query time;
     #: "step": the temporally ensembled a_{t+1}, o_{t+1} (mostly the pair just finished, which
     #: the precondition mask then removes, leaving little mass on the rest)
-    decide_on: str = "segment"
+    decide_on: Literal["segment", "step"] = "segment"
     #: std (m) of the model's rollout error, added as variance to the ProMP's covariance in the
     #: Mahalanobis distance; None: the bundle's motion RMSE on its validation takes at the
     #: selected epoch (DEFAULT_ROLLOUT_SIGMA_M where it recorded none); 0 compares the rollout
     #: as if it were exact (a few cm of error then rule out every moving primitive against idle)
-    rollout_sigma_m: float | None = None
+    rollout_sigma_m: Annotated[float, Field(ge=0.0)] | None = None
     #: how the mask combines with p(a) p(o): "product" (the paper's reading) or
     #: "object_given_action" (Planner.masked); measured, the product did better (results.md)
-    pair_rule: str = "product"
+    pair_rule: Literal["product", "object_given_action"] = "product"
     #: silent, off: after a primitive ends, do not pick the same (action, object) again at once
     exclude_repeat: bool = False
     #: never both hands idle at once: a hand may not choose idle while the other hand's
@@ -110,10 +116,10 @@ class PlannerConfig:
     #: paper's planner, which stalls there (results.md, Table II ablations)
     break_idle_deadlock: bool = True
     #: score = probability x motion score ** motion_weight (1: the paper's product)
-    motion_weight: float = 1.0
-    fps: float = 30.0
-    #: where the model runs: cpu (tested), cuda, or auto (cuda where present)
-    device: str = "cpu"
+    motion_weight: Annotated[float, Field(ge=0.0, le=10.0)] = 1.0
+    fps: Annotated[float, Field(gt=0.0, le=10_000.0)] = 30.0  # the frame rate of the scene
+    #: where the model runs: auto (cuda where present, else cpu), cpu or cuda[:N]
+    device: Annotated[str, Field(pattern=DEVICE_PATTERN)] = "auto"
 
     def __post_init__(self) -> None:
         if self.decide_on not in ("segment", "step"):

@@ -41,6 +41,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.vocab import resolve_task
 from taskgraph_models.models import MODELS, make_config
+from taskgraph_models.recipes import RECIPES
 from taskgraph_models.training.trainer import TrainConfig
 
 #: TrainConfig fields a sweep sets itself (the job's seed; threads from its CPUs)
@@ -69,7 +70,10 @@ class _Common(BaseModel):
     models: list[str] | None = None
     seeds: int | list[int] | None = None
     subjects: list[str] | None = None
-    paper_settings: bool | None = None
+    #: the named recipe the settings start from (taskgraph_models.recipes; default "default")
+    recipe: str | None = None
+    #: score each fold's seed ensemble beside its members (default: the recipe's)
+    ensemble: bool | None = None
     train: dict[str, Any] = {}
     model: dict[str, Any] = {}
     resources: Resources | None = None
@@ -90,10 +94,17 @@ class _Common(BaseModel):
     @field_validator("seeds")
     @classmethod
     def _seeds(cls, v: int | list[int] | None) -> int | list[int] | None:
-        if isinstance(v, int) and v < 1:
-            raise ValueError("seeds: a count of at least 1, or a list of seeds")
+        if isinstance(v, int) and not 1 <= v <= 1000:
+            raise ValueError("seeds: a count between 1 and 1000, or a list of seeds")
         if isinstance(v, list) and (not v or len(set(v)) != len(v)):
             raise ValueError("seeds: a non-empty list without repeats")
+        return v
+
+    @field_validator("recipe")
+    @classmethod
+    def _known_recipe(cls, v: str | None) -> str | None:
+        if v is not None and v not in RECIPES:
+            raise ValueError(f"unknown recipe {v!r}; known: {', '.join(RECIPES)}")
         return v
 
     @field_validator("train")
@@ -175,24 +186,40 @@ class Resolved:
     models: list[str]
     seeds: list[int]
     subjects: list[str] | None
-    paper_settings: bool
+    recipe: str
     train: dict[str, Any]
     model: dict[str, Any]
     resources: Resources
+    ensemble: bool = True
+
+
+def model_dict(recipe_name: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The model overrides of an experiment: the recipe's decoder and model fields, then the
+    config's ``model`` table (its ``decoder`` merged key by key)."""
+    base = RECIPES[recipe_name].settings.model_overrides() or {}
+    out = base | {k: v for k, v in overrides.items() if k != "decoder"}
+    if "decoder" in base or "decoder" in overrides:
+        out["decoder"] = dict(base.get("decoder", {})) | dict(overrides.get("decoder", {}))
+    return out
 
 
 def resolved(cfg: SweepConfig, e: Experiment) -> Resolved:
-    seeds = e.seeds if e.seeds is not None else cfg.seeds if cfg.seeds is not None else 4
+    """The experiment's keys, else the top level's, else its recipe's (seeds, ensemble, the
+    decoder and model fields; the training fields are merged over the recipe's when the jobs
+    are planned)."""
+    name = e.recipe or cfg.recipe or "default"
+    base = RECIPES[name].settings
+    seeds = e.seeds if e.seeds is not None else cfg.seeds if cfg.seeds is not None else base.seeds
+    ensemble = next((v for v in (e.ensemble, cfg.ensemble) if v is not None), base.ensemble)
     return Resolved(
         models=e.models or cfg.models or ["mpnn"],
         seeds=list(range(seeds)) if isinstance(seeds, int) else list(seeds),
         subjects=e.subjects if e.subjects is not None else cfg.subjects,
-        paper_settings=bool(
-            e.paper_settings if e.paper_settings is not None else cfg.paper_settings
-        ),
+        recipe=name,
         train=cfg.train | e.train,
-        model=cfg.model | e.model,
+        model=model_dict(name, cfg.model | e.model),
         resources=e.resources or cfg.resources or Resources(),
+        ensemble=ensemble,
     )
 
 
@@ -310,3 +337,45 @@ def load_config(path: Path) -> SweepConfig:
             line = _line(where, loc)
             problems.append(f"{path}:{line or '?'}: {_dotted(loc)}: {msg}")
         raise SweepConfigError("; ".join(problems)) from None
+
+
+def with_overrides(cfg: SweepConfig, given: dict[str, Any], recipe: str | None,
+                   where: str = "--set") -> SweepConfig:  # fmt: skip
+    """``cfg`` with command-line settings over every experiment's own: dotted ``train.X``,
+    ``decoder.X``, ``model.X``, ``seeds``, ``ensemble`` (each checked against its field) and
+    the recipe."""
+    from taskgraph_models.recipes import SettingsError, check_value
+    from taskgraph_models.recipes import recipe as named
+
+    if recipe is not None:
+        named(recipe)  # an unknown name is the recipe's own error
+    train, model, decoder, top = {}, {}, {}, {}
+    for dotted, value in given.items():
+        section, _, key = dotted.partition(".")
+        if section in ("train", "decoder", "model") and key:
+            v = check_value(section, key, value, f"{where} {dotted}={value}")
+            {"train": train, "decoder": decoder, "model": model}[section][key] = v
+        elif dotted in ("seeds", "ensemble"):
+            top[dotted] = value
+        else:
+            raise SettingsError(f"{where} {dotted}={value}: a sweep takes train.KEY, "
+                                "decoder.KEY, model.KEY, seeds and ensemble")  # fmt: skip
+    bad = sorted(set(train) & set(JOB_FIELDS))
+    if bad:
+        raise SettingsError(f"{where} train.{bad[0]}: a sweep sets {list(JOB_FIELDS)} itself")
+    exps = []
+    for e in cfg.experiment:
+        m = e.model | model
+        if decoder:
+            m = m | {"decoder": dict(e.model.get("decoder", cfg.model.get("decoder", {})))
+                     | decoder}  # fmt: skip
+        upd: dict[str, Any] = {"train": e.train | train, "model": m,
+                               "recipe": recipe or e.recipe}  # fmt: skip
+        upd |= {k: v for k, v in top.items() if e.kind == "cv" or k == "seeds"}
+        exps.append(e.model_copy(update=upd))
+    top_upd: dict[str, Any] = {"train": cfg.train | train, "model": cfg.model | model,
+                               "experiment": exps, "recipe": recipe or cfg.recipe}  # fmt: skip
+    try:
+        return SweepConfig.model_validate(cfg.model_copy(update=top_upd | top).model_dump())
+    except pydantic.ValidationError as e:
+        raise SettingsError(f"{where}: {'; '.join(x['msg'] for x in e.errors())}") from None

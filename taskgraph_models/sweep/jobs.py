@@ -4,7 +4,9 @@ A job is one run of ``taskgraph cv``'s grid (:class:`~taskgraph_models.training.
 what makes it self-contained on any worker: the shards' absolute path, the task set, the full
 training config and model overrides, its resources and its run folder. It is plain data (JSON)
 so that Ray ships it to a worker and ``job.json`` in the run folder records it: a rerun with
-``--resume`` refuses a run folder whose job differs (another config would mix two runs).
+``--resume`` refuses a run folder whose job differs (another config would mix two runs;
+:mod:`taskgraph_models.training.identity` is that check, shared with ``taskgraph cv`` and
+``train``).
 """
 
 from __future__ import annotations
@@ -15,14 +17,18 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import orjson
-
 from bimacs_pipeline.config_io import from_dict, to_dict
 from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.graphs import read_store
-from bimacs_pipeline.io import atomic_write_bytes
+from taskgraph_models.recipes import recipe
 from taskgraph_models.sweep.config import Resolved, SweepConfig, resolved
 from taskgraph_models.training.cv import CVRun, check_subjects, cv_runs, run_cv_job, run_dir
+from taskgraph_models.training.identity import (
+    RESULTS_VERSION,
+    check_job,
+    checkpoint_digest,
+    shards_fingerprint,
+)
 from taskgraph_models.training.trainer import TrainConfig
 
 JOB_FILE = "job.json"
@@ -45,6 +51,11 @@ class Job:
     run_dir: str  # absolute
     kind: str = "cv"  # or "finetune"
     checkpoint: str | None = None  # finetune: the pretrained bundle (absolute)
+    recipe: str = "default"  # the named recipe the settings start from
+    shards_fingerprint: str = ""  # the shards' content (training.identity)
+    results_version: int = RESULTS_VERSION
+    settings: dict[str, Any] | None = None  # the resolved Settings.to_dict(), for reruns
+    checkpoint_digest: str = ""  # finetune: the pretrained bundle's (training.identity)
 
     @property
     def id(self) -> str:
@@ -81,6 +92,7 @@ class Experiment:
     jobs: list[Job] = field(default_factory=list)
     kind: str = "cv"
     checkpoint: Path | None = None
+    ensemble: bool = True  # also score each fold's seed ensemble (cv.aggregate)
 
 
 @dataclass
@@ -94,10 +106,10 @@ class Sweep:
         return [j for e in self.experiments for j in e.jobs]
 
 
-def train_dict(paper_settings: bool, overrides: dict[str, Any], gpus: float) -> dict[str, Any]:
-    """The full TrainConfig of an experiment as a dict: the measured defaults or the paper's,
-    then the overrides; a job that reserves a GPU trains on cuda unless the config says."""
-    base = TrainConfig.paper() if paper_settings else TrainConfig()
+def train_dict(recipe_name: str, overrides: dict[str, Any], gpus: float) -> dict[str, Any]:
+    """The full TrainConfig of an experiment as a dict: the recipe's, then the overrides; a
+    job that reserves a GPU trains on cuda unless the config says."""
+    base = recipe(recipe_name).settings.train
     d = to_dict(replace(base, **overrides))
     if gpus > 0 and "device" not in overrides:
         d["device"] = "cuda"
@@ -116,12 +128,16 @@ def plan_experiment(
     store = read_store(shards)
     subjects = check_subjects(store, r.subjects)
     tasks = list(tasks) if tasks else None
-    train = train_dict(r.paper_settings, r.train, r.resources.gpus)
-    exp = Experiment(name, Path(out).resolve(), shards, tasks, subjects, r.seeds)
+    train = train_dict(r.recipe, r.train, r.resources.gpus)
+    model = r.model
+    fp = shards_fingerprint(store)
+    exp = Experiment(name, Path(out).resolve(), shards, tasks, subjects, r.seeds,
+                     ensemble=r.ensemble)  # fmt: skip
     for run in cv_runs(store, r.models, r.seeds, tasks, subjects):
-        exp.jobs.append(Job(name, str(shards), tasks, run.model, run.subject, run.seed, train,
-                            r.model, r.resources.cpus, r.resources.gpus,
-                            str(run_dir(exp.out, run))))  # fmt: skip
+        exp.jobs.append(Job(name, str(shards), tasks, run.model, run.subject, run.seed,
+                            train | {"seed": run.seed}, model, r.resources.cpus,
+                            r.resources.gpus, str(run_dir(exp.out, run)), recipe=r.recipe,
+                            shards_fingerprint=fp))  # fmt: skip
     return exp
 
 
@@ -135,16 +151,18 @@ def plan_finetune(name: str, out: Path, shards: Path, checkpoint: Path, r: Resol
         raise BimacsError(f"{checkpoint}: no pretrained bundle (config.json) here; train it "
                           "first (a finetune experiment needs it when the sweep is "
                           "planned)")  # fmt: skip
-    read_store(shards)  # refuses a folder that is not a shard set, naming it
-    train = train_dict(r.paper_settings, r.train, r.resources.gpus)
+    fp = shards_fingerprint(read_store(shards))  # refuses a folder that is not a shard set
+    train = train_dict(r.recipe, r.train, r.resources.gpus)
     exp = Experiment(name, Path(out).resolve(), shards, None, [], r.seeds, kind="finetune",
                      checkpoint=checkpoint)  # fmt: skip
     for seed in r.seeds:
         for arm in ARMS:
-            exp.jobs.append(Job(name, str(shards), None, arm, "", seed, train, {},
-                                r.resources.cpus, r.resources.gpus,
-                                str(exp.out / arm / f"seed{seed}"), "finetune",
-                                str(checkpoint)))  # fmt: skip
+            exp.jobs.append(Job(name, str(shards), None, arm, "", seed,
+                                train | {"seed": seed}, {}, r.resources.cpus,
+                                r.resources.gpus, str(exp.out / arm / f"seed{seed}"),
+                                "finetune", str(checkpoint), recipe=r.recipe,
+                                shards_fingerprint=fp,
+                                checkpoint_digest=checkpoint_digest(checkpoint)))  # fmt: skip
     return exp
 
 
@@ -165,37 +183,10 @@ def plan_sweep(cfg: SweepConfig, config_path: Path, out: Path | None = None) -> 
 
 
 def record(job: Job, resume: bool) -> None:
-    """Write ``job.json`` in the job's run folder, or check the one there: the same job
-    (execution settings aside) may resume, another is refused naming the file."""
-    folder = Path(job.run_dir)
-    path = folder / JOB_FILE
-    if path.exists():
-        try:
-            old = orjson.loads(path.read_bytes())
-        except orjson.JSONDecodeError as e:
-            msg = f"{path}: not valid JSON ({e}); delete {folder} to rerun it"
-            raise BimacsError(msg) from None
-        if _what(old) != _what(job.to_dict()):
-            diff = sorted(k for k in set(old) | set(job.to_dict())
-                          if old.get(k) != job.to_dict().get(k))  # fmt: skip
-            raise BimacsError(f"{path}: this run folder holds another job (differs in {diff}); "
-                              "use another out or delete the folder")  # fmt: skip
-        if not resume:
-            raise BimacsError(f"{path}: the job has run here before; pass --resume to skip it "
-                              "when finished and resume it otherwise")  # fmt: skip
-    folder.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, orjson.dumps(job.to_dict(), option=orjson.OPT_INDENT_2))
-
-
-def _what(d: dict[str, Any]) -> dict[str, Any]:
-    """A job's identity: everything but where and how fast it runs (its resources, the
-    trainer's execution fields, and the run folder's path: an output moved as a whole may
-    resume)."""
-    from taskgraph_models.training.trainer import EXECUTION_FIELDS
-
-    train = {k: v for k, v in d.get("train", {}).items() if k not in EXECUTION_FIELDS}
-    skip = ("cpus", "gpus", "train", "run_dir")
-    return {k: v for k, v in d.items() if k not in skip} | {"train": train}
+    """Write ``job.json`` in the job's run folder, or check the one there
+    (:func:`~taskgraph_models.training.identity.check_job`, the one identity every command
+    uses): the same job may resume, another is refused naming what differs."""
+    check_job(Path(job.run_dir), job.to_dict(), resume)
 
 
 def run_job(
@@ -252,12 +243,20 @@ def cv_sweep(
     cpus: int = 1,
     gpus: float = 0.0,
     max_failures: int = 2,
+    recipe_name: str = "default",
+    settings: dict[str, Any] | None = None,
+    ensemble: bool = True,
 ) -> Sweep:
     """``taskgraph cv``'s grid as a one-experiment sweep whose tables and run folders sit where
-    ``taskgraph cv`` puts them (``OUT/<model>/<subject>/seed<k>``)."""
+    ``taskgraph cv`` puts them (``OUT/<model>/<subject>/seed<k>``), with the job records the
+    local ``taskgraph cv`` writes (either may resume the other's folders)."""
     from taskgraph_models.sweep.config import JOB_FIELDS, Resources
 
     train = {k: v for k, v in to_dict(cfg).items() if k not in JOB_FIELDS}
-    r = Resolved(list(models), list(seeds), list(subjects) if subjects else None, False, train,
-                 dict(model_overrides or {}), Resources(cpus=cpus, gpus=gpus))  # fmt: skip
-    return Sweep(Path(out).resolve(), [plan_experiment("", out, shards, tasks, r)], max_failures)
+    r = Resolved(list(models), list(seeds), list(subjects) if subjects else None, recipe_name,
+                 train, dict(model_overrides or {}), Resources(cpus=cpus, gpus=gpus),
+                 ensemble)  # fmt: skip
+    exp = plan_experiment("", out, shards, tasks, r)
+    for j in range(len(exp.jobs)):
+        exp.jobs[j] = replace(exp.jobs[j], settings=settings)
+    return Sweep(Path(out).resolve(), [exp], max_failures)

@@ -120,7 +120,7 @@ def aggregate_sweep(sweep: Sweep, outcomes: dict[str, Outcome]) -> dict[str, pd.
         else:
             runs = [(j.run, m) for j, m in results]
             tables[e.name] = aggregate(store, runs, e.out, e.tasks, e.subjects, len(e.seeds),
-                                       missing)  # fmt: skip
+                                       missing, ensemble=e.ensemble)  # fmt: skip
     return tables
 
 

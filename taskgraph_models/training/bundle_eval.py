@@ -3,7 +3,8 @@
 ``taskgraph evaluate`` calls :func:`score_bundles`: each bundle's test metrics, the
 ensemble's (:mod:`taskgraph_models.ensemble`) where there are several, and the fold's trivial
 floors, all through the same :class:`~.metrics.MetricAccumulator` on the same windows, as one
-table of rows like those of ``taskgraph cv``. A bundle that saw any of the test takes in its
+table of rows like those of ``taskgraph cv``, and the same per test take
+(:func:`~.metrics.evaluate_per_take`). A bundle that saw any of the test takes in its
 fit or validation split is refused: its score would not be a new person's.
 """
 
@@ -16,6 +17,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from bimacs_pipeline.errors import InputError
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.vocab import Vocabulary
 from taskgraph_models.bundle import Bundle, BundleError
@@ -23,7 +25,7 @@ from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.device import resolve_device
 from taskgraph_models.ensemble import load_ensemble
 from taskgraph_models.training.floors import FLOORS, Floor
-from taskgraph_models.training.metrics import evaluate
+from taskgraph_models.training.metrics import evaluate_with_takes, take_rows
 from taskgraph_models.training.motion_report import motion_report
 from taskgraph_models.training.report import FLOOR_PREFIX
 from taskgraph_models.training.switches import switch_report
@@ -51,16 +53,25 @@ def ensemble_name(bundles: Sequence[Bundle]) -> str:
     return (names.pop() if len(names) == 1 else "mixed") + ENSEMBLE_SUFFIX
 
 
-def ensemble_metrics(store: GraphStore, paths: Sequence[Path], test: np.ndarray, subject: str,
-                     batch_size: int = 256, device: str = "cpu") -> dict[str, float]:  # fmt: skip
+def ensemble_scores(store: GraphStore, paths: Sequence[Path], test: np.ndarray, subject: str,
+                    batch_size: int = 256, device: str = "cpu"
+                    ) -> tuple[dict[str, float], list[dict]]:  # fmt: skip
     """The metrics of the seed ensemble of the bundles at ``paths`` on the ``test`` takes of
-    ``subject`` (refused where a bundle saw one of them: :func:`check_unseen`)."""
+    ``subject`` (refused where a bundle saw one of them: :func:`check_unseen`), pooled and per
+    take (:func:`~.metrics.take_rows`), from one pass."""
     vocab, window = Vocabulary.from_dict(store.meta.vocabulary), store.meta.window
     ensemble, bundles = load_ensemble(paths, vocab, window)
     check_unseen(store, paths, bundles, test, subject)
     test_ds = GraphWindows(store, test, bundles[0].standardiser.to_dict())
     dev = resolve_device(device)
-    return evaluate(ensemble.to(dev), test_ds, batch_size, dev)
+    pooled, per_take = evaluate_with_takes(ensemble.to(dev), test_ds, batch_size, dev)
+    return pooled, take_rows(test_ds, per_take)
+
+
+def ensemble_metrics(store: GraphStore, paths: Sequence[Path], test: np.ndarray, subject: str,
+                     batch_size: int = 256, device: str = "cpu") -> dict[str, float]:  # fmt: skip
+    """The pooled metrics of :func:`ensemble_scores`."""
+    return ensemble_scores(store, paths, test, subject, batch_size, device)[0]
 
 
 def _contenders(
@@ -73,7 +84,7 @@ def _contenders(
     ensemble, bundles = load_ensemble(paths, vocab, window)
     train, test = loso_takes(store, subject)
     if not len(test):
-        raise ValueError(f"{subject}: the shards hold no test takes of this subject")
+        raise InputError(f"{subject}: the shards hold no test takes of this subject")
     check_unseen(store, paths, bundles, test, subject)
     norm = bundles[0].standardiser.to_dict()
     test_ds = GraphWindows(store, test, norm)
@@ -92,11 +103,13 @@ def _contenders(
 
 
 class BundleScores(NamedTuple):
-    """What :func:`score_bundles` gives: the metric rows, and the optional reports' rows."""
+    """What :func:`score_bundles` gives: the metric rows, the optional reports' rows and the
+    metrics of every contender on each test take."""
 
     rows: list[dict]
     switches: list[dict]  # one per (model, next-step metric); empty unless asked for
     motion: list[dict]  # one per (model, node group, prediction step); empty unless asked for
+    per_take: list[dict]  # one per (model, test take): take id, its windows, the metrics
 
 
 def score_bundles(
@@ -112,14 +125,18 @@ def score_bundles(
     there are two or more (seed -1) and the floors fitted on the fold's training takes; with
     ``switches`` the :func:`~.switches.switch_report` of each of them, one row per (model,
     next-step metric), and with ``motion`` the :func:`~.motion_report.motion_report`, one row
-    per (model, node group, prediction step). The bundles are loaded and the windows built once
-    for all of them."""
+    per (model, node group, prediction step). ``per_take`` holds one row per (contender, test
+    take): the row's identity, ``take`` (its id), ``windows`` and the metrics on that take, from
+    the same pass as the pooled row. The bundles are loaded and the windows built once for all
+    of them."""
     contenders, test_ds = _contenders(store, paths, subject)
     dev = resolve_device(device)
-    scores = BundleScores([], [], [])
+    scores = BundleScores([], [], [], [])
     for row, m in contenders:
         m = m.to(dev)
-        scores.rows.append({**row, **evaluate(m, test_ds, batch_size, dev)})
+        pooled, per_take = evaluate_with_takes(m, test_ds, batch_size, dev)
+        scores.rows.append({**row, **pooled})
+        scores.per_take.extend({**row, **r} for r in take_rows(test_ds, per_take))
         if switches:
             for metric, rep in switch_report(m, test_ds, batch_size, dev).items():
                 scores.switches.append({**row, "metric": metric, **rep})

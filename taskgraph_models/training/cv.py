@@ -9,7 +9,9 @@ with seed -1 (they do not depend on a seed). With ``ensemble`` every fold with t
 finished seeds of a model also scores their seed ensemble (:mod:`taskgraph_models.ensemble`):
 rows ``<model>:ensemble``, seed -1. ``tasks`` restricts both sides
 to those tasks (single-task); by default every task in the shards is used (multi-task; shards
-built from several datasets give the mixed setting).
+built from several datasets give the mixed setting). Beside the pooled tables, ``per_take.csv``
+and ``per_take.md`` hold every row's metrics on each test take of its fold (a person's pooled
+score can hide a take under a floor; the summary names such takes).
 """
 
 from __future__ import annotations
@@ -22,11 +24,17 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
+from bimacs_pipeline.config_io import to_dict
+from bimacs_pipeline.errors import InputError
 from bimacs_pipeline.graphs.store import GraphStore
-from bimacs_pipeline.vocab import resolve_task
+from bimacs_pipeline.vocab import Vocabulary, resolve_task
+from taskgraph_models.bundle import Bundle
 from taskgraph_models.data import GraphWindows, loso_takes
-from taskgraph_models.training.bundle_eval import ENSEMBLE_SUFFIX, ensemble_metrics
-from taskgraph_models.training.floors import floor_metrics
+from taskgraph_models.device import resolve_device
+from taskgraph_models.training.bundle_eval import ENSEMBLE_SUFFIX, ensemble_scores
+from taskgraph_models.training.floors import FLOORS, Floor
+from taskgraph_models.training.identity import check_job, job_record
+from taskgraph_models.training.metrics import evaluate_per_take, evaluate_with_takes, take_rows
 from taskgraph_models.training.report import FLOOR_PREFIX, write_results
 from taskgraph_models.training.trainer import TrainConfig, finished, train_run
 
@@ -42,21 +50,40 @@ def fold_takes(
     return train, test
 
 
-def floor_rows(
+class Scored(NamedTuple):
+    """Rows of the pooled tables and of the per-take table (``per_take.csv``)."""
+
+    rows: list[dict]  # one per (model row, held-out subject)
+    per_take: list[dict]  # one per (model row, test take): its id, windows and metrics
+
+
+def floor_scores(
     store: GraphStore, tasks: Sequence[str] | None = None, subjects: Sequence[str] | None = None
-) -> list[dict]:
-    """One row per (floor, held-out subject): the floors fitted on the fold's training takes
-    and scored on its test takes (seed -1: they have none)."""
-    rows = []
+) -> Scored:
+    """Per held-out subject every floor, fitted once on the fold's training takes and scored on
+    its test takes in one pass: one row per (floor, subject) and one per (floor, test take)
+    (seed -1: they have none)."""
+    out = Scored([], [])
     for subject in subjects or store.meta.split["subjects"]:
         train, test = fold_takes(store, subject, tasks)
         if not len(train) or not len(test):
             continue
         norm = store.meta.normalisation["folds"][subject]
-        floors = floor_metrics(GraphWindows(store, train, norm), GraphWindows(store, test, norm))
-        rows += [{"model": f"{FLOOR_PREFIX}{kind}", "subject": subject, "seed": -1, **m}
-                 for kind, m in floors.items()]  # fmt: skip
-    return rows
+        train_ds, test_ds = GraphWindows(store, train, norm), GraphWindows(store, test, norm)
+        for kind in FLOORS:
+            pooled, per_take = evaluate_with_takes(Floor.for_fold(kind, train_ds), test_ds)
+            row = {"model": f"{FLOOR_PREFIX}{kind}", "subject": subject, "seed": -1}
+            out.rows.append({**row, **pooled})
+            out.per_take.extend({**row, **r} for r in take_rows(test_ds, per_take))
+    return out
+
+
+def floor_rows(
+    store: GraphStore, tasks: Sequence[str] | None = None, subjects: Sequence[str] | None = None
+) -> list[dict]:
+    """One row per (floor, held-out subject): the floors fitted on the fold's training takes
+    and scored on its test takes (seed -1: they have none)."""
+    return floor_scores(store, tasks, subjects).rows
 
 
 class CVRun(NamedTuple):
@@ -71,7 +98,7 @@ def check_subjects(store: GraphStore, subjects: Sequence[str] | None) -> list[st
     """The held-out subjects (default: every subject of the shards); refuses shards with one."""
     subjects = list(subjects or store.meta.split["subjects"])
     if len(subjects) < 2 and subjects == list(store.meta.split["subjects"]):
-        raise ValueError(
+        raise InputError(
             f"leave-one-subject-out needs at least two subjects; the shards have {subjects}"
         )
     return subjects
@@ -105,9 +132,15 @@ def run_cv_job(
     model_overrides: dict | None = None,
     on_step: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[dict], None] | None = None,
+    job: dict | None = None,
 ) -> dict[str, float]:
     """One run of the grid in ``folder`` with ``cfg`` at the run's seed: the test metrics of a
-    finished run, else train (or resume from ``last/``) and return them."""
+    finished run, else train (or resume from ``last/``) and return them. With ``job`` (a
+    :func:`~taskgraph_models.training.identity.job_record`) the folder's record is checked
+    first, so a folder holding another job is refused instead of reused (a sweep checks its
+    jobs itself before they reach a worker)."""
+    if job is not None:
+        check_job(folder, job)
     done = finished(folder)
     if done is not None:
         return done["test"]
@@ -125,6 +158,31 @@ def cv_title(tasks: Sequence[str] | None, n_subjects: int, n_seeds: int) -> str:
     )
 
 
+def ensemble_scores_cv(
+    store: GraphStore,
+    runs: Sequence[CVRun],
+    out: Path,
+    tasks: Sequence[str] | None = None,
+    device: str = "cpu",
+) -> Scored:
+    """Per (model, held-out subject) with two or more finished ``runs``: the seed ensemble of
+    their ``final/`` bundles on the fold's test takes (seed -1), pooled and per test take."""
+    groups: dict[tuple[str, str], list[CVRun]] = {}
+    for r in runs:
+        groups.setdefault((r.model, r.subject), []).append(r)
+    scored = Scored([], [])
+    for (model, subject), members in groups.items():
+        if len(members) < 2:
+            continue
+        _, test = fold_takes(store, subject, tasks)
+        paths = [run_dir(out, r) / "final" for r in sorted(members, key=lambda r: r.seed)]
+        m, per_take = ensemble_scores(store, paths, test, subject, device=device)
+        row = {"model": model + ENSEMBLE_SUFFIX, "subject": subject, "seed": -1}
+        scored.rows.append({**row, **m})
+        scored.per_take.extend({**row, **t} for t in per_take)
+    return scored
+
+
 def ensemble_rows(
     store: GraphStore,
     runs: Sequence[CVRun],
@@ -134,17 +192,34 @@ def ensemble_rows(
 ) -> list[dict]:
     """One row per (model, held-out subject) with two or more finished ``runs``: the seed
     ensemble of their ``final/`` bundles on the fold's test takes (seed -1)."""
-    groups: dict[tuple[str, str], list[CVRun]] = {}
-    for r in runs:
-        groups.setdefault((r.model, r.subject), []).append(r)
+    return ensemble_scores_cv(store, runs, out, tasks, device).rows
+
+
+def run_take_rows(
+    store: GraphStore,
+    runs: Sequence[CVRun],
+    out: Path,
+    tasks: Sequence[str] | None = None,
+    device: str = "cpu",
+) -> list[dict]:
+    """One row per (finished run, test take): the ``test_per_take`` of the run's
+    ``metrics.json``, or, for a run finished before that key existed, the per-take metrics of
+    its ``final/`` bundle on the fold's test takes, computed here (not written back)."""
+    vocab, window = Vocabulary.from_dict(store.meta.vocabulary), store.meta.window
     rows = []
-    for (model, subject), members in groups.items():
-        if len(members) < 2:
-            continue
-        _, test = fold_takes(store, subject, tasks)
-        paths = [run_dir(out, r) / "final" for r in sorted(members, key=lambda r: r.seed)]
-        m = ensemble_metrics(store, paths, test, subject, device=device)
-        rows.append({"model": model + ENSEMBLE_SUFFIX, "subject": subject, "seed": -1, **m})
+    for r in runs:
+        folder = run_dir(out, r)
+        per_take = (finished(folder) or {}).get("test_per_take")
+        if per_take is None:
+            bundle = Bundle.from_pretrained(folder / "final", vocab, window)
+            _, test = fold_takes(store, r.subject, tasks)
+            ds = GraphWindows(store, test, bundle.standardiser.to_dict())
+            dev = resolve_device(device)
+            per_take = take_rows(ds, evaluate_per_take(bundle.model.to(dev), ds, device=dev))
+        row = {"model": r.model, "subject": r.subject, "seed": r.seed}
+        # a NaN metric reads back from JSON as null
+        rows += [{**row, **{k: np.nan if v is None else v for k, v in t.items()}}
+                 for t in per_take]  # fmt: skip
     return rows
 
 
@@ -161,14 +236,21 @@ def aggregate(
 ) -> pd.DataFrame:
     """The floors of every fold, then one row per finished run (and, with ``ensemble``, per
     fold's seed ensemble: :func:`ensemble_rows`); writes the tables and the plot (``missing``:
-    runs without a result, listed in the summary)."""
-    rows = floor_rows(store, tasks, subjects)
-    rows += [{"model": r.model, "subject": r.subject, "seed": r.seed, **m} for r, m in results]
+    runs without a result, listed in the summary), and the same rows per test take
+    (``per_take.csv``, ``per_take.md``: :func:`floor_scores`, :func:`run_take_rows`,
+    :func:`ensemble_scores_cv`). Returns the pooled rows."""
+    floors = floor_scores(store, tasks, subjects)
+    runs = [r for r, _ in results]
+    rows = floors.rows + [{"model": r.model, "subject": r.subject, "seed": r.seed, **m}
+                          for r, m in results]  # fmt: skip
+    per_take = floors.per_take + run_take_rows(store, runs, out, tasks, device)
     if ensemble:
-        rows += ensemble_rows(store, [r for r, _ in results], out, tasks, device)
+        ens = ensemble_scores_cv(store, runs, out, tasks, device)
+        rows, per_take = rows + ens.rows, per_take + ens.per_take
     df = pd.DataFrame(rows)
     if len(df):
-        write_results(df, Path(out), cv_title(tasks, len(subjects), n_seeds), missing)
+        write_results(df, Path(out), cv_title(tasks, len(subjects), n_seeds), missing,
+                      per_take=pd.DataFrame(per_take))  # fmt: skip
     return df
 
 
@@ -195,18 +277,34 @@ def cross_validate(
     on_run: Callable[[str, str, int, str], None] | None = None,
     on_step: Callable[[int, int, float], None] | None = None,
     ensemble: bool = False,
+    shards: Path | None = None,
+    recipe: str = "default",
+    settings: dict | None = None,
 ) -> pd.DataFrame:
     """Run (or resume) every fold and seed of every model, one after another in this process;
     write the tables and the plot (``taskgraph sweep`` runs the same grid on an executor).
-    ``ensemble``: add each fold's seed ensemble (:func:`ensemble_rows`)."""
+    ``ensemble``: add each fold's seed ensemble (:func:`ensemble_rows`). Every run folder
+    records its job (``shards``, the folder the store was read from, ``recipe`` and
+    ``settings`` go into it) and a folder holding another job is refused
+    (:mod:`.identity`)."""
     out = Path(out)
     subjects = check_subjects(store, subjects)
     results = []
-    for run in cv_runs(store, models, seeds, tasks, subjects):
+    runs = cv_runs(store, models, seeds, tasks, subjects)
+    jobs = {run: job_record(store=store, shards=shards or out, model=run.model,
+                            subject=run.subject, seed=run.seed, tasks=tasks,
+                            train=to_dict(replace(cfg, seed=run.seed)),
+                            model_overrides=model_overrides, recipe=recipe,
+                            settings=settings, run_dir=run_dir(out, run))
+            for run in runs}  # fmt: skip
+    for run in runs:  # every folder checked before any trains: a stale one fails fast
+        check_job(run_dir(out, run), jobs[run])
+    for run in runs:
         folder = run_dir(out, run)
         if on_run:
             on_run(*run, "skipped" if finished(folder) is not None else "training")
-        metrics = run_cv_job(store, run, folder, cfg, tasks, model_overrides, on_step)
+        metrics = run_cv_job(store, run, folder, cfg, tasks, model_overrides, on_step,
+                             job=jobs[run])  # fmt: skip
         if on_run:
             on_run(*run, "done")
         results.append((run, metrics))

@@ -27,12 +27,15 @@ import numpy as np
 import pandas as pd
 import torch
 
+from bimacs_pipeline.config_io import to_dict
+from bimacs_pipeline.errors import InputError
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.vocab import Vocabulary
 from taskgraph_models.bundle import Bundle
 from taskgraph_models.data import GraphWindows
 from taskgraph_models.models.base import TaskGraphModel
 from taskgraph_models.training.floors import floor_metrics
+from taskgraph_models.training.identity import check_job, job_record
 from taskgraph_models.training.metrics import evaluate
 from taskgraph_models.training.report import FLOOR_PREFIX, write_results
 from taskgraph_models.training.trainer import RunResult, TrainConfig, finished, train_run
@@ -59,9 +62,9 @@ class TargetSplit:
 
     def __post_init__(self) -> None:
         if (self.subject is None) != (self.fit_takes is None):
-            raise ValueError("a personalisation split names both subject and fit_takes")
+            raise InputError("a personalisation split names both subject and fit_takes")
         if self.fit_takes is not None and self.fit_takes < 1:
-            raise ValueError(f"fit_takes must be at least 1, got {self.fit_takes}")
+            raise InputError(f"fit_takes must be at least 1, got {self.fit_takes}")
 
     def takes(self, store: GraphStore) -> tuple[np.ndarray, np.ndarray, str]:
         """(train takes incl. augmented copies, test recordings, description)."""
@@ -90,10 +93,10 @@ class TargetSplit:
         assert self.fit_takes is not None
         recs = list(dict.fromkeys(source[(keys == self.subject) & ~aug]))  # shards' order
         if not recs:
-            raise ValueError(f"no recordings of subject {self.subject!r} in these shards; "
+            raise InputError(f"no recordings of subject {self.subject!r} in these shards; "
                              f"subjects: {', '.join(store.meta.split['subjects'])}")  # fmt: skip
         if self.fit_takes >= len(recs):
-            raise ValueError(f"{self.subject} has {len(recs)} recordings: fit_takes must leave "
+            raise InputError(f"{self.subject} has {len(recs)} recordings: fit_takes must leave "
                              f"one to test, got {self.fit_takes}")  # fmt: skip
         fit = set(recs[: self.fit_takes])
         is_fit = np.array([s in fit for s in source])
@@ -113,7 +116,7 @@ def _pretrained(checkpoint: Path, store: GraphStore, split: TargetSplit = Target
         seen = [t for t in (*shards.get("take_ids", ()), *shards.get("validation_take_ids", ()))
                 if t.startswith(f"{split.subject}/")]  # fmt: skip
         if seen:
-            raise ValueError(f"{checkpoint}: trained or validated on {len(seen)} takes of "
+            raise InputError(f"{checkpoint}: trained or validated on {len(seen)} takes of "
                              f"{split.subject} (e.g. {seen[0]}); personalise a checkpoint of the "
                              f"fold that held {split.subject} out")  # fmt: skip
     return ck
@@ -161,10 +164,19 @@ def run_arm(
     split: TargetSplit = TargetSplit(),
     on_step: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[dict], None] | None = None,
+    shards: Path | None = None,
+    recipe: str = "default",
 ) -> dict[str, float]:
     """One trained row of Table I at ``cfg.seed`` in ``folder`` (a finished run's metrics are
     read back): ``target_only`` from scratch, ``finetuned`` from the checkpoint (shared with
-    :mod:`taskgraph_models.sweep`)."""
+    :mod:`taskgraph_models.sweep`). Given ``shards`` (the folder ``store`` was read from), the
+    run folder's job record is checked first (:mod:`.identity`; a sweep checks its own)."""
+    if shards is not None:
+        check_job(folder, job_record(
+            store=store, shards=shards, model=arm, subject=split.subject, seed=cfg.seed,
+            train=to_dict(cfg), model_overrides=None, recipe=recipe, kind="finetune",
+            checkpoint=str(checkpoint), run_dir=folder,
+            extra={"fit_takes": split.fit_takes}))  # fmt: skip
     done = finished(folder)
     if done is not None:
         return done["test"]
@@ -216,12 +228,16 @@ def table_one(
     seeds: tuple[int, ...] = (0,),
     split: TargetSplit = TargetSplit(),
     on_step: Callable[[int, int, float], None] | None = None,
+    shards: Path | None = None,
+    recipe: str = "default",
 ) -> pd.DataFrame:
-    """The three rows of Table I on the target shards; writes the tables and the plot."""
+    """The three rows of Table I on the target shards; writes the tables and the plot
+    (``shards``, ``recipe``: recorded in each run folder's job, :func:`run_arm`)."""
     results = {}
     for seed in seeds:
         for arm in ARMS:
             folder = out / arm / f"seed{seed}"
             c = replace(cfg, seed=seed)
-            results[(arm, seed)] = run_arm(checkpoint, store, arm, folder, c, split, on_step)
+            results[(arm, seed)] = run_arm(checkpoint, store, arm, folder, c, split, on_step,
+                                           shards=shards, recipe=recipe)  # fmt: skip
     return table_one_rows(checkpoint, store, results, seeds, out, split)

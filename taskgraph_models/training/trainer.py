@@ -22,10 +22,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 import orjson
 import torch
+from pydantic import Field
 
 from bimacs_pipeline.config_io import to_dict
 from bimacs_pipeline.errors import BimacsError
@@ -34,20 +36,28 @@ from bimacs_pipeline.io import atomic_write_json
 from bimacs_pipeline.vocab import Vocabulary
 from taskgraph_models.bundle import CONFIG, Bundle, load_optimizer_state, read_config
 from taskgraph_models.data import GraphWindows, validation_takes
-from taskgraph_models.device import resolve_device, to_device
-from taskgraph_models.models import build_model
+from taskgraph_models.device import DEVICE_PATTERN, resolve_device, to_device
+from taskgraph_models.models import build_model, make_config
 from taskgraph_models.training.floors import (
     duration_survival,
     floor_metrics,
     successor_log_prior,
     successor_table,
 )
+from taskgraph_models.training.identity import EXECUTION_FIELDS, StaleRunError
 from taskgraph_models.training.loss import TaskLoss
-from taskgraph_models.training.metrics import MetricAccumulator, evaluate, skill
+from taskgraph_models.training.metrics import (
+    METRICS,
+    MetricAccumulator,
+    evaluate,
+    evaluate_with_takes,
+    skill,
+    take_rows,
+)
 from taskgraph_models.training.schedule import lr_factor
 
-#: TrainConfig fields that say where and how fast a run executes, not what it computes
-EXECUTION_FIELDS = ("epochs", "device", "threads")
+#: what may pick the best validation epoch (TrainConfig.select_on)
+SELECT_ON = ("loss", "skill", *METRICS)
 
 
 class TrainingDivergedError(BimacsError, FloatingPointError):
@@ -58,25 +68,33 @@ class TrainingDivergedError(BimacsError, FloatingPointError):
 @dataclass(frozen=True)
 class TrainConfig:
     """Training settings. ``paper`` marks the paper's values; every other default was chosen by
-    measurement on the real recordings (docs/training.md names each departure)."""
+    measurement on the real recordings (docs/training.md names each departure). The named
+    recipes (:mod:`taskgraph_models.recipes`) start from these values; the annotations bound
+    what a config file or the command line may set."""
 
-    epochs: int = 8  # budget: validation peaks within it on the real recordings (docs/training.md)
-    batch_size: int = 128  # paper
-    lr: float = 1e-3  # AdamW (paper); the rate is not given
-    weight_decay: float = 1e-2  # AdamW (paper); decay value not given
-    beta_mse: float = 1000.0  # paper
+    #: epoch budget (every model gets the same; early stopping may end it sooner)
+    epochs: Annotated[int, Field(ge=1, le=100_000)] = 8
+    batch_size: Annotated[int, Field(ge=1, le=1_000_000)] = 128  # samples per step (paper)
+    lr: Annotated[float, Field(gt=0.0, le=10.0)] = 1e-3  # AdamW peak rate (the paper's: silent)
+    weight_decay: Annotated[float, Field(ge=0.0, le=10.0)] = 1e-2  # AdamW (the paper's: silent)
+    beta_mse: Annotated[float, Field(ge=0.0)] = 1000.0  # paper: weight of the motion MSE
     #: the unit of the MSE that beta_MSE weighs: "metres" (m^2) or "standardised" coordinates
-    mse_space: str = "metres"
+    mse_space: Literal["metres", "standardised"] = "metres"
     #: the motion loss: squared error (0, the paper's) or squared up to this Euclidean error and
     #: linear beyond (a Huber loss, in the unit of mse_space; training/loss.py)
-    motion_huber: float = 0.0
-    grad_clip: float = 1.0
-    seed: int = 0
-    max_steps_per_epoch: int | None = None  # tests and smoke runs
-    class_weights: bool = False  # paper: True (class-frequency-weighted CE); see docs
-    schedule: str = "cosine"  # linear warm-up then cosine decay; "constant" for none
-    warmup: float = 0.05  # fraction of all steps
-    validation: str = "auto"  # auto | subject | take | none (data.validation_takes)
+    motion_huber: Annotated[float, Field(ge=0.0)] = 0.0
+    grad_clip: Annotated[float, Field(ge=0.0)] = 1.0  # gradient norm clip (0: off)
+    seed: Annotated[int, Field(ge=0)] = 0  # seeds the weights, the batches and the augmentations
+    #: cap on the optimizer steps of an epoch (tests and smoke runs; None: the whole epoch)
+    max_steps_per_epoch: Annotated[int, Field(ge=1)] | None = None
+    #: class-frequency-weighted cross-entropy (the paper's; off by measurement, docs/training.md)
+    class_weights: bool = False
+    #: learning-rate schedule: linear warm-up then cosine decay, or constant after the warm-up
+    schedule: Literal["cosine", "constant"] = "cosine"
+    warmup: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.05  # warm-up: fraction of all steps
+    #: where validation takes come from (data.validation_takes): auto, a training subject, some
+    #: takes of each, or none (then the last epoch is reported)
+    validation: Literal["auto", "subject", "take", "none"] = "auto"
     #: nested LOSO: validate on the (seed mod n)-th subject of the largest training dataset
     #: instead of its last, so that a fold's seeds fit on different people (an ensemble of them
     #: has seen every training person; docs/training.md, "Rotating the validation person")
@@ -84,15 +102,21 @@ class TrainConfig:
     #: validation quantity that picks the best epoch: "loss", a metric, or "skill" (the mean
     #: skill against the validation floors over the 7 metrics, :func:`skill`)
     select_on: str = "loss"
-    patience: int | None = 2  # epochs without validation improvement before stopping
+    #: early stopping: epochs without validation improvement before stopping (0 or None: never)
+    patience: Annotated[int, Field(ge=0)] | None = 2
     #: augmentation: std (metres) of a random translation of the whole scene per training
     #: sample, history and targets alike (0: off)
-    translate_m: float = 0.0
+    translate_m: Annotated[float, Field(ge=0.0, le=10.0)] = 0.0
     #: augmentation: std of the log of a random scale of the whole scene per training sample,
     #: about its current centroid, history and targets alike (0: off; docs/training.md)
-    scale_sigma: float = 0.0
-    device: str = "cpu"  # cpu | cuda | auto
-    threads: int | None = None  # torch CPU threads (None: torch's default)
+    scale_sigma: Annotated[float, Field(ge=0.0, le=5.0)] = 0.0
+    #: where to train and score: auto (cuda where present, else cpu), cpu or cuda[:N]
+    device: Annotated[str, Field(pattern=DEVICE_PATTERN)] = "auto"
+    threads: Annotated[int, Field(ge=1)] | None = None  # torch CPU threads (None: torch's default)
+
+    def __post_init__(self) -> None:
+        if self.select_on not in SELECT_ON:
+            raise ValueError(f"select_on {self.select_on!r}: one of {', '.join(SELECT_ON)}")
 
     @classmethod
     def paper(cls, **overrides) -> TrainConfig:
@@ -205,11 +229,16 @@ def train_run(
     if (last / CONFIG).exists():
         ck = Bundle.from_pretrained(last, expect_vocabulary=vocab, expect_window=window)
         state = ck.provenance["train"]
-        if not _same_run(state["config"], to_dict(cfg)) or ck.name != model_name:
-            raise ValueError(
-                f"{last}: a different run lives here (model or training config "
-                "differ); use another --out"
-            )
+        differs = [what for what, same in (
+            ("model", ck.name == model_name),
+            ("training config", _same_run(state["config"], to_dict(cfg))),
+            ("model config", init_from is not None or ck.name != model_name
+             or ck.model.config == make_config(model_name, vocab, window=window,
+                                               **(model_overrides or {}))),
+        ) if not same]  # fmt: skip
+        if differs:
+            raise StaleRunError(f"{last}: a different run lives here ({', '.join(differs)} "
+                                "differ); use another --out")  # fmt: skip
         model = ck.model
         start_epoch = resumed = int(state["epoch"]) + 1
         history = state["history"]
@@ -328,13 +357,17 @@ def train_run(
         model = Bundle.from_pretrained(src, vocab, window).model
         model.to(device)
     best_epoch = best["epoch"] if best is not None else (history[-1]["epoch"] if history else None)
-    metrics = evaluate(model, test_ds, device=device) if test_ds is not None else {}
+    metrics, per_take = {}, []  # pooled and per test take, from one pass
+    if test_ds is not None:
+        metrics, by_take = evaluate_with_takes(model, test_ds, device=device)
+        per_take = take_rows(test_ds, by_take)
     train = {"epoch": best_epoch, "history": history, "validation": val_how,
              "selected_on": cfg.select_on}  # fmt: skip
     bundle(train, metrics).save_pretrained(run_dir / "final")
     summary = {
         "model": model_name,
         "test": metrics,
+        "test_per_take": per_take,  # [{take, windows, **metrics}], one per test take
         "best_epoch": best_epoch,
         "validation": val_how,
         "val_floors": val_floors,

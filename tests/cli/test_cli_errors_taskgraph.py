@@ -33,9 +33,15 @@ def inputs(tmp_path_factory) -> dict[str, Path]:
     w = bytearray((flipped / "model.safetensors").read_bytes())
     w[len(w) // 2] ^= 1
     (flipped / "model.safetensors").write_bytes(bytes(w))
-    # a run folder whose last/ checkpoint has a truncated config.json
+    # a run folder of the same job (trained by the command itself, so its job.json matches),
+    # unfinished, whose last/ checkpoint has a truncated config.json
     resume = bad / "resume"
-    shutil.copytree(run / "last", resume / "last")
+    r = CliRunner().invoke(app, ["train", "--shards", str(shards), "--out", str(resume),
+                                 "--model", "decoder_only", "--epochs", "1", "--max-steps", "1",
+                                 "--quiet"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    shutil.rmtree(resume / "final")
+    (resume / "metrics.json").unlink()
     raw = (resume / "last" / "config.json").read_bytes()
     (resume / "last" / "config.json").write_bytes(raw[: len(raw) // 3])
     # shards whose metadata is truncated
@@ -46,10 +52,14 @@ def inputs(tmp_path_factory) -> dict[str, Path]:
     (bad / "eval" / "a").mkdir(parents=True)
     (bad / "eval" / "a" / "trials.csv").write_bytes(b"\xff\xfe\x00garbage\x00")
     (bad / "a_file").write_text("not a folder")
-    # a cross-validation folder whose first run looks finished but has damaged metrics
+    # a cross-validation folder whose first run finished (by the command) but has damaged
+    # metrics
     subject = read_store(shards).meta.split["subjects"][0]
+    r = CliRunner().invoke(app, ["cv", "--shards", str(shards), "--out", str(bad / "cv"),
+                                 "--model", "decoder_only", "--seeds", "1", "--subject", subject,
+                                 "--epochs", "1", "--max-steps", "1", "--quiet"])  # fmt: skip
+    assert r.exit_code == 0, r.output
     seed0 = bad / "cv" / "decoder_only" / subject.replace("/", "_") / "seed0"
-    shutil.copytree(run / "final", seed0 / "final")
     (seed0 / "metrics.json").write_text('{"test": {"a_next": 0.5')
     return {"shards": shards, "run": run, "bad": bad, "missing": root / "nowhere"}
 
@@ -69,7 +79,7 @@ def _cases(i: dict[str, Path], out: Path) -> dict[str, tuple[list[str], Path]]:
         "cv: no shards": (["cv", "--shards", str(missing), *o], missing / "shards.json"),
         "cv: damaged metrics of a finished run": (
             ["cv", "--shards", s, "--out", str(bad / "cv"), "--model", "decoder_only",
-             "--seeds", "1"],
+             "--seeds", "1", "--epochs", "1", "--max-steps", "1"],
             bad / "cv" / "decoder_only",
         ),
         "baselines: no shards": (["baselines", "--shards", str(missing)], missing / "shards.json"),
@@ -164,7 +174,7 @@ def test_debug_shows_the_error_itself(inputs, tmp_path):
 def test_training_divergence_exits_non_zero(inputs, tmp_path):
     r = CliRunner().invoke(app, ["train", "--shards", str(inputs["shards"]), "--out",
                                  str(tmp_path / "r"), "--model", "decoder_only", "--epochs", "1",
-                                 "--max-steps", "3", "--lr", "1e30"])  # fmt: skip
+                                 "--max-steps", "3", "--beta-mse", "1e300"])  # fmt: skip
     # progress before the error is allowed: CliRunner's stderr is no terminal, so plain lines
     lines = [x for x in r.output.splitlines() if x.strip() and not PLAIN_LINE.match(x)]
     assert r.exit_code == 2, r.output

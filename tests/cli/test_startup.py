@@ -50,7 +50,8 @@ def test_usage_errors_keep_their_exit_code_without_click(tmp_path: Path) -> None
     assert "unexpected" not in r.stderr + r.stdout
     assert "-j" in r.stderr or "--jobs" in r.stderr, r.stderr
     r = _run(
-        "sys.argv = ['taskgraph', 'train', '--epochs', 'many']\n"
+        f"sys.argv = ['taskgraph', 'train', '--out', {str(tmp_path / 'r')!r}, '--shards', "
+        f"{str(tmp_path)!r}, '--epochs', 'many']\n"
         "from bimacs_taskgraph_cli.taskgraph import main\n"
         "main()\n"
     )

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from bimacs_taskgraph_cli.taskgraph import app
 from taskgraph_models.bundle import Bundle, BundleError
 from taskgraph_models.data import GraphWindows, loso_takes
 from taskgraph_models.ensemble import MOTION, SeedEnsemble, load_ensemble
+from taskgraph_models.recipes import recipe
 from taskgraph_models.training.bundle_eval import ensemble_metrics, evaluate_bundles
 from taskgraph_models.training.cv import cross_validate, floor_rows
 from taskgraph_models.training.floors import Floor
@@ -201,15 +203,39 @@ def test_cv_ensemble_rows_are_each_fold_s_seed_ensemble(tmp_path):
         assert len(members) == 2
         assert not np.isclose(members["motion_rmse_m"], ens.loc[subject, "motion_rmse_m"]).any()
     assert "decoder_only:ensemble" in (out / "summary.md").read_text()
-    cfg = TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=2)
-    one = cross_validate(store, ["decoder_only"], out, seeds=(0,), ensemble=True, cfg=cfg)
+    # the same job through the library (the default recipe's settings, as the command ran it):
+    # its finished seed-0 runs are reused, and one seed per fold has no ensemble
+    d = recipe("default").settings
+    cfg = replace(d.train, epochs=1, batch_size=16, max_steps_per_epoch=2)
+    one = cross_validate(store, ["decoder_only"], out, seeds=(0,), ensemble=True, cfg=cfg,
+                         model_overrides=d.model_overrides())  # fmt: skip
     assert not one["model"].str.endswith(":ensemble").any()  # one finished seed per fold
 
 
-def test_cv_ensemble_on_another_executor_is_refused(tmp_path):
-    r = CliRunner().invoke(app, ["cv", "--shards", str(tmp_path), "--out", str(tmp_path / "o"),
-                                 "--ensemble", "--executor", "ray"])  # fmt: skip
-    assert r.exit_code == 2 and "--ensemble runs with the local executor" in r.output
+def test_cv_on_another_executor_scores_the_recipe_s_ensembles(tmp_path, monkeypatch):
+    """`taskgraph cv --executor ray` plans the same grid as a sweep whose experiment scores the
+    seed ensembles as the settings say (the default recipe: on; `--no-ensemble`: off)."""
+    from taskgraph_models.sweep import run as sweep_run
+
+    shards = synth_shards(tmp_path, 2, 1, 5)
+    planned = []
+
+    class StopError(Exception):
+        pass
+
+    def capture(plan, *a, **k):
+        planned.append(plan)
+        raise StopError
+
+    monkeypatch.setattr(sweep_run, "run_sweep", capture)
+    for extra, want in (([], True), (["--no-ensemble"], False)):
+        r = CliRunner().invoke(app, ["--debug", "cv", "--shards", str(shards), "--out",
+                                     str(tmp_path / "o"), "--executor", "ray", "--seeds", "2",
+                                     *extra])  # fmt: skip
+        assert isinstance(r.exception, StopError), r.output
+        (exp,) = planned[-1].experiments
+        assert exp.ensemble is want and exp.seeds == [0, 1]
+        assert {j.recipe for j in exp.jobs} == {"default"}
 
 
 # --- the next-step switch report (taskgraph_models/training/switches.py) ----------------------

@@ -265,7 +265,8 @@ def test_cli_models_and_cv(tiny_shards, tmp_path):
 
 def test_cli_decoder_options_reach_the_checkpoint(tiny_shards, tmp_path):
     """`--scene-drop`, `--decoder-dropout` and `--successor-prior` on train and cv become the
-    model's decoder config (recorded in the bundle); the defaults leave the paper's decoder."""
+    model's decoder config (recorded in the bundle); no option gives the default recipe's
+    decoder, `--recipe paper` the paper's."""
     base = ["--shards", str(tiny_shards), "--model", "decoder_only", "--epochs", "1",
             "--batch", "16", "--max-steps", "1", "-q"]  # fmt: skip
     r = CliRunner().invoke(app, ["train", *base, "--out", str(tmp_path / "t"),
@@ -289,9 +290,16 @@ def test_cli_decoder_options_reach_the_checkpoint(tiny_shards, tmp_path):
         assert decoder.timing_survival.sum() > 0
     r = CliRunner().invoke(app, ["train", *base, "--out", str(tmp_path / "p")])
     dec = orjson.loads((tmp_path / "p" / "final" / "config.json").read_bytes())
-    assert dec["model_config"]["decoder"]["scene_drop"] == 0.0
+    assert dec["model_config"]["decoder"]["scene_drop"] == 0.5  # the default recipe
+    assert dec["model_config"]["decoder"]["dropout"] == 0.1
     assert dec["model_config"]["decoder"]["successor_prior"] is False
-    assert dec["model_config"]["decoder"]["timing_prior"] is False
+    assert dec["model_config"]["decoder"]["timing_prior"] is True
+    r = CliRunner().invoke(app, ["train", *base, "--out", str(tmp_path / "q"), "--recipe",
+                                 "paper"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    dec = orjson.loads((tmp_path / "q" / "final" / "config.json").read_bytes())["model_config"]
+    assert dec["decoder"]["scene_drop"] == 0.0 and dec["decoder"]["timing_prior"] is False
+    assert dec["decoder"]["copy_gate"] is False and dec["decoder"]["motion_residual"] is False
     r = CliRunner().invoke(app, ["train", *base, "--out", str(tmp_path / "x"),
                                  "--scene-drop", "1.5"])  # fmt: skip
     assert r.exit_code == 2

@@ -71,7 +71,7 @@ def test_toml_and_yaml_give_the_same_config_and_defaults_merge(tmp_path):
         ('tasks = ["cooking"]', 'tasks = ["cooking"]\nheld_out = 3', 12,
          ["experiment[0].held_out", "Extra inputs"]),
         ('name = "all"', 'name = "a/b"', 14, ["experiment[1].name", "pattern"]),
-        ("seeds = 2", "seeds = 0", 3, ["seeds", "at least 1"]),
+        ("seeds = 2", "seeds = 0", 3, ["seeds", "between 1 and 1000"]),
         ('tasks = ["cooking"]', 'tasks = ["cookin"]', 11, ["experiment[0].tasks", "'cookin'"]),
         ("[train]\nepochs = 3", "[train]\nepochs = 3\nseed = 4", 7, ["train.seed", "itself"]),
     ],

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pandas as pd
 import pytest
 
 from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.graphs import read_store
 from taskgraph_models.data import loso_takes
+from taskgraph_models.recipes import recipe
 from taskgraph_models.sweep.config import SweepConfigError, load_config
 from taskgraph_models.sweep.jobs import plan_sweep
 from taskgraph_models.sweep.monitor import Monitor
@@ -51,7 +54,10 @@ def test_finetune_experiment_equals_table_one(pretrained, tmp_path):
                                          "table1/target_only/seed1", "table1/finetuned/seed1"]
     report = run_sweep(plan, "local", monitor=Monitor([j.id for j in plan.jobs], live=False))
     assert not report.failed
-    cfg = TrainConfig(epochs=1, batch_size=16, max_steps_per_epoch=2, threads=1)
+    # a sweep starts from the default recipe's training settings (its decoder is the
+    # checkpoint's): the reference table is that recipe with the config's overrides
+    cfg = replace(recipe("default").settings.train, epochs=1, batch_size=16,
+                  max_steps_per_epoch=2, threads=1)  # fmt: skip
     ref = table_one(ck, read_store(shards), tmp_path / "ref", cfg, seeds=(0, 1))
     pd.testing.assert_frame_equal(report.tables["table1"], ref, check_exact=True)
     assert list(ref.model[:3]) == ["target only", "pretrained", "finetuned"]

@@ -84,7 +84,10 @@ def test_failure_is_reported_then_resume_finishes_it_from_its_last_epoch(shards,
     summary = (plan.out / "cooking" / "summary.md").read_text()
     assert "Missing (1 runs" in summary and victim.id in summary and "worker lost" in summary
     rows = pd.read_csv(plan.out / "cooking" / "results.csv")
-    assert len(rows[~rows.model.str.startswith("floor:")]) == 3  # the failed job is not a row
+    members = rows[rows.seed >= 0]  # floors and seed ensembles have seed -1
+    assert len(members) == 3  # the failed job is not a row
+    # the default recipe scores seed ensembles: the fold whose both seeds finished has one
+    assert list(rows.model[rows.model.str.endswith(":ensemble")]) == ["decoder_only:ensemble"]
     jobs = pd.read_csv(plan.out / "jobs.csv")
     assert jobs.set_index("job").loc[victim.id, "state"] == "failed"
     assert "worker lost" in (plan.out / "jobs.md").read_text()
@@ -103,7 +106,7 @@ def test_failure_is_reported_then_resume_finishes_it_from_its_last_epoch(shards,
     assert report.outcomes[victim.id].state == "done" and epochs == [2]
     assert sorted(o.state for o in report.outcomes.values()) == ["done"] + ["skipped"] * 3
     rows = pd.read_csv(plan.out / "cooking" / "results.csv")
-    assert len(rows[~rows.model.str.startswith("floor:")]) == 4
+    assert len(rows[rows.seed >= 0]) == 4 and rows.model.str.endswith(":ensemble").sum() == 2
     assert "Missing" not in (plan.out / "cooking" / "summary.md").read_text()
 
 
@@ -114,7 +117,8 @@ def test_resume_refuses_a_changed_job(shards, tmp_path):
     write_config(cfg_path, shards, epochs=1, steps=1).write_text(
         cfg_path.read_text().replace("batch_size = 16", "batch_size = 8"))
     plan = plan_sweep(load_config(cfg_path), cfg_path)
-    with pytest.raises(BimacsError, match=r"job\.json: this run folder holds another job .*train"):
+    with pytest.raises(BimacsError, match=r"seed0: holds another run \(differs in "
+                                          r"train\.batch_size \(16 there, 8 asked\)\)"):
         run_sweep(plan, "local", resume=True, monitor=_quiet(plan.jobs))
 
 

@@ -32,7 +32,7 @@ shards = "{shards}"
 subjects = ["synth/subject_1"]
 seeds = [0]
 [experiment.train]
-select_on = "bogus"
+beta_mse = 1e300
 """
 
 
@@ -55,6 +55,8 @@ def _results(path):
 
 
 def test_killed_worker_is_retried_and_the_aggregate_equals_local(shards, cluster, tmp_path):
+    # the broken experiment's motion weight overflows the loss: its job diverges in the
+    # worker on every try (a setting out of its range would be refused when the config is read)
     cfg = write_config(tmp_path / "s.toml", shards, epochs=4, steps=3, max_failures=1,
                        extra=BROKEN.format(shards=shards), seeds="[1]")  # fmt: skip
     plan = plan_sweep(load_config(cfg), cfg, tmp_path / "ray")
@@ -79,7 +81,7 @@ def test_killed_worker_is_retried_and_the_aggregate_equals_local(shards, cluster
     # the broken job: retried, then reported with its error, and listed as missing
     (broken,) = [j.id for j in plan.jobs if j.experiment == "broken"]
     assert report.failed == [broken]
-    assert "KeyError" in report.outcomes[broken].error and "bogus" in report.outcomes[broken].error
+    assert "TrainingDivergedError" in report.outcomes[broken].error, report.outcomes[broken].error
     assert report.outcomes[broken].retries == 1
     assert broken in (plan.out / "broken" / "summary.md").read_text()
     assert pd.read_csv(plan.out / "jobs.csv").set_index("job").loc[broken, "state"] == "failed"
