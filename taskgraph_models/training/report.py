@@ -202,12 +202,11 @@ def write_results(
 TAKE_MARGIN = 0.01
 
 
-def takes_under_floor(per_take: pd.DataFrame, margin: float = TAKE_MARGIN) -> list[str] | None:
-    """``<model row>, take T: <metric> v vs floor <kind> f; ...``, one line per (model row,
-    take) where the model is under that take's best floor (accuracies: lower, RMSE: higher) by
-    more than ``margin`` on one of the 7 metrics, in the rows' order; None without floor rows.
-    ``per_take`` holds ``model``, ``seed``, ``take`` (and ``subject``, where several folds share
-    the table) and the metrics, floors as ``floor:<kind>`` rows of the same takes."""
+def _under_floor(per_take: pd.DataFrame, margin: float
+                 ) -> tuple[dict[int, dict[str, str]], np.ndarray] | None:
+    """For each model row position that is under its take's best floor (accuracies: lower,
+    RMSE: higher) by more than ``margin``, its metrics so and ``<metric> v vs floor <kind> f``
+    for each; and the positions of all model rows. None without floor rows."""
     if per_take.empty:
         return None
     is_floor = per_take["model"].astype(str).str.startswith(FLOOR_PREFIX).to_numpy()  # (R,)
@@ -217,7 +216,7 @@ def takes_under_floor(per_take: pd.DataFrame, margin: float = TAKE_MARGIN) -> li
     group, _ = pd.factorize(pd.MultiIndex.from_frame(per_take[key]))  # (R,) take of each row
     kind, kinds = pd.factorize(per_take["model"].where(is_floor))  # (R,) floor kind, -1: model
     fl, mo = np.flatnonzero(is_floor), np.flatnonzero(~is_floor)
-    found: dict[int, list[str]] = {}  # model row position -> its metrics under a floor
+    found: dict[int, dict[str, str]] = {}  # model row position -> metric -> its comparison
     for m in (m for m in METRICS if m in per_take):
         lower = m == "motion_rmse_m"  # lower is better
         v = per_take[m].to_numpy(np.float64)  # (R,)
@@ -230,21 +229,65 @@ def takes_under_floor(per_take: pd.DataFrame, margin: float = TAKE_MARGIN) -> li
         for i in mo[gap > margin]:  # NaN compares False
             g = group[i]
             name = str(kinds[which[g]]).removeprefix(FLOOR_PREFIX)
-            found.setdefault(int(i), []).append(
+            found.setdefault(int(i), {})[m] = (
                 f"{LABELS[m]} {v[i]:.3f} vs floor {name} {best[g]:.3f}")  # fmt: skip
+    return found, mo
+
+
+def takes_under_floor(per_take: pd.DataFrame, margin: float = TAKE_MARGIN) -> list[str] | None:
+    """``<model row>, take T: <metric> v vs floor <kind> f; ...``, one line per (model row,
+    take) where the model is under that take's best floor (accuracies: lower, RMSE: higher) by
+    more than ``margin`` on one of the 7 metrics, in the rows' order; None without floor rows.
+    ``per_take`` holds ``model``, ``seed``, ``take`` (and ``subject``, where several folds share
+    the table) and the metrics, floors as ``floor:<kind>`` rows of the same takes."""
+    under = _under_floor(per_take, margin)
+    if under is None:
+        return None
+    found, _ = under
     label, take = row_labels(per_take).to_numpy(), per_take["take"].to_numpy()
-    return [f"{label[i]}, take {take[i]}: " + "; ".join(found[i]) for i in sorted(found)]
+    return [f"{label[i]}, take {take[i]}: " + "; ".join(found[i].values()) for i in sorted(found)]
 
 
-def takes_under_floor_markdown(per_take: pd.DataFrame, margin: float = TAKE_MARGIN) -> str:
-    """The section of ``summary.md`` (and ``per_take.md``) on :func:`takes_under_floor`."""
-    lines = takes_under_floor(per_take, margin)
-    if lines is None:
+def takes_under_floor_counts(per_take: pd.DataFrame, margin: float = TAKE_MARGIN
+                             ) -> pd.DataFrame | None:
+    """Per model row (``model`` or ``model seed k``), in how many of its takes each metric is
+    under that take's best floor by more than ``margin`` (columns: the metrics, and ``takes``,
+    the number of takes it was scored on); None without floor rows."""
+    under = _under_floor(per_take, margin)
+    if under is None:
+        return None
+    found, mo = under
+    metrics = [m for m in METRICS if m in per_take]
+    flags = pd.DataFrame(False, index=mo, columns=metrics)  # (model rows, metrics)
+    for i, ms in found.items():
+        flags.loc[i, list(ms)] = True
+    flags["row"] = row_labels(per_take).to_numpy()[mo]
+    counts = flags.groupby("row", sort=False)[metrics].sum()
+    counts["takes"] = flags.groupby("row", sort=False).size()
+    return counts.reset_index()
+
+
+def takes_under_floor_markdown(per_take: pd.DataFrame, margin: float = TAKE_MARGIN,
+                               listed: bool = False) -> str:
+    """The section on the takes under a floor: a count per model row and metric (the summary,
+    the terminal), or with ``listed`` every such take and metric (``per_take.md``)."""
+    counts = takes_under_floor_counts(per_take, margin)
+    if counts is None:
         return "No floor rows per take: no take is compared with a floor.\n"
-    if not lines:
+    metrics = [m for m in METRICS if m in counts]
+    if not counts[metrics].to_numpy().any():
         return f"Every model is within {margin} of the best floor on every take and metric.\n"
-    return (f"**Takes under a floor** (by more than {margin}, against that take's best floor; "
-            "per_take.csv):\n\n" + "".join(f"- {line}\n" for line in lines))  # fmt: skip
+    head = (f"**Takes under a floor** (by more than {margin}, against that take's best floor; "
+            "per_take.csv, per_take.md)")  # fmt: skip
+    if listed:
+        lines = takes_under_floor(per_take, margin) or []
+        return head + ":\n\n" + "".join(f"- {line}\n" for line in lines)
+    cols = ["row", *metrics, "takes"]
+    header = "| model | " + " | ".join(LABELS[m] for m in metrics) + " | takes |"
+    rule = "|" + "---|" * len(cols)
+    body = ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in counts.to_dict("records")]
+    return (head + ", the number of takes per model and metric:\n\n"
+            + "\n".join([header, rule, *body]) + "\n")  # fmt: skip
 
 
 def per_take_markdown(rows: pd.DataFrame) -> str:
@@ -263,7 +306,8 @@ def per_take_markdown(rows: pd.DataFrame) -> str:
         cells = [f"{r[m]:.3f}" if m == "motion_rmse_m" else f"{100 * r[m]:.1f}" for m in metrics]
         lines.append(f"| {r['take']} | {name} | {int(r['windows'])} | " + " | ".join(cells) + " |")
     note = "(accuracies in %, RMSE in metres; each row scored on that take's test windows alone)"
-    return "\n".join(lines) + "\n\n" + note + "\n\n" + takes_under_floor_markdown(rows)
+    return ("\n".join(lines) + "\n\n" + note + "\n\n"
+            + takes_under_floor_markdown(rows, listed=True))  # fmt: skip
 
 
 def row_labels(rows: pd.DataFrame) -> pd.Series:

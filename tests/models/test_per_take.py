@@ -39,6 +39,7 @@ from taskgraph_models.training.metrics import (
 from taskgraph_models.training.report import (
     per_take_markdown,
     takes_under_floor,
+    takes_under_floor_counts,
     write_results,
 )
 from taskgraph_models.training.trainer import TrainConfig, train_run
@@ -199,7 +200,7 @@ def test_cli_evaluate_writes_per_take_files(synth, tmp_path):
     lines = takes_under_floor(pt)
     assert lines is not None
     if lines:
-        assert "**Takes under a floor**" in summary and all(x in summary for x in lines)
+        assert "**Takes under a floor**" in summary and all(x in md for x in lines)
     else:
         assert "Every model is within 0.01 of the best floor on every take" in summary
 
@@ -264,8 +265,15 @@ def test_cv_writes_per_take_rows_and_recomputes_them_for_old_runs(tmp_path):
         _same(r, {k: np.nan if v is None else v for k, v in s.items()})
     md = (out / "summary.md").read_text()
     lines = takes_under_floor(again)  # a tiny model: some take is under a floor
-    assert lines and "**Takes under a floor**" in md and all(f"- {x}\n" in md for x in lines)
-    assert "| floor:repeat_hold |" in (out / "per_take.md").read_text()
+    per_take_md = (out / "per_take.md").read_text()
+    assert lines and "**Takes under a floor**" in md
+    assert all(f"- {x}\n" in per_take_md for x in lines)
+    assert "| floor:repeat_hold |" in per_take_md
+    counts = takes_under_floor_counts(again).set_index("row")
+    for label in ("decoder_only seed 0", "decoder_only seed 1", "decoder_only:ensemble"):
+        n = sum(x.startswith(f"{label}, take ") for x in lines)
+        assert counts.loc[label, "takes"] == len(subjects) * 2  # 2 folds x 2 test takes
+        assert counts.loc[label, METRICS].max() <= n <= counts.loc[label, METRICS].sum()
 
 
 # --- the summary's takes under a floor ----------------------------------------------------------
@@ -310,8 +318,15 @@ def test_takes_under_a_floor_are_named_and_none_is_said_where_none_is(tmp_path):
     assert md.startswith(plain)  # the pooled part as before
     tail = md[len(plain) :]
     assert "**Takes under a floor**" in tail
-    assert "- m seed 0, take s/t1: a_{t+1} 0.850 vs floor repeat_hold 0.900" in tail
-    assert "s/t2" not in tail and "m:ensemble" not in tail
+    # the summary counts: m seed 0 is under a floor on 1 of its 2 takes on a_{t+1} and RMSE
+    row = next(x for x in tail.splitlines() if x.startswith("| m seed 0 |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells == ["m seed 0", *("1" if m in ("a_next", "motion_rmse_m") else "0"
+                                   for m in METRICS), "2"]  # fmt: skip
+    assert next(x for x in tail.splitlines() if x.startswith("| m:ensemble |")).count(" 0 |") == 7
+    listed = paths["per_take_md"].read_text()
+    assert "- m seed 0, take s/t1: a_{t+1} 0.850 vs floor repeat_hold 0.900" in listed
+    assert "- m seed 0, take s/t2" not in listed and "- m:ensemble" not in listed
     assert pd.read_csv(paths["per_take_csv"]).shape == bad.shape
     good = write_results(rows, tmp_path / "good", "T", per_take=edge)["markdown"].read_text()
     assert "Takes under a floor" not in good
