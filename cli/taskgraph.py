@@ -31,11 +31,13 @@ from bimacs_taskgraph_cli.taskgraph_options import (
     EpochNotes,
     Executor,
     ExecutorOpt,
+    LaterTakesOpt,
     ModelName,
     OutOpt,
     ShardsOpt,
     console,
     fail,
+    fold_keys,
     model_names,
     print_summary,
 )
@@ -110,17 +112,22 @@ def cv(
     task: Annotated[
         list[str] | None, typer.Option(help="restrict to task(s) (single-task)")
     ] = None,
-    subject: Annotated[list[str] | None, typer.Option(help="only these held-out subjects")] = None,
+    subject: Annotated[
+        list[str] | None, typer.Option(help="only these held-out subjects (or folds later:N)")
+    ] = None,
+    later_takes: LaterTakesOpt = None,
     quiet: QuietOpt = False,
     executor: ExecutorOpt = Executor.local,
     address: AddressOpt = None,
 ) -> None:
     """Leave-one-subject-out cross-validation over subjects and seeds with the recipe's
     settings (default: the best measured), beside the trivial floors of every fold and, with
-    several seeds, each fold's seed ensemble; tables and a plot."""
+    several seeds, each fold's seed ensemble; tables and a plot. `--later-takes N`: one fold
+    instead, testing every person's last N recordings of each task."""
     from bimacs_pipeline.graphs import read_store
     from taskgraph_models.training.cv import cross_validate, n_runs
 
+    subject = fold_keys(subject, later_takes)
     names = model_names(model)
     cfg, overrides, seeds = settings.train, settings.model_overrides(), settings.seeds
     if executor is not Executor.local:
@@ -168,21 +175,25 @@ def baselines(
     out: Annotated[Path | None, typer.Option(help="write results.csv/json, summary.md")] = None,
     task: Annotated[list[str] | None, typer.Option(help="restrict to task(s)")] = None,
     subject: Annotated[list[str] | None, typer.Option(help="only these held-out subjects")] = None,
+    later_takes: LaterTakesOpt = None,
 ) -> None:
-    """The trivial floors on every leave-one-subject-out fold: repeat current / hold position
-    and successor / constant velocity, scored with the models' metric code."""
+    """The trivial floors on every leave-one-subject-out fold (or the `--later-takes N`
+    fold): repeat current / hold position and successor / constant velocity, scored with the
+    models' metric code."""
     import pandas as pd
 
     from bimacs_pipeline.graphs import read_store
     from taskgraph_models.training.cv import floor_rows
     from taskgraph_models.training.report import markdown, summarise, write_results
 
+    subject = fold_keys(subject, later_takes)
     store = read_store(shards)
     df = pd.DataFrame(floor_rows(store, task, subject))
     if not len(df):
         fail("no fold has both training and test takes")
     if out is not None:
-        write_results(df, out, "Trivial floors (LOSO test splits)")
+        write_results(df, out, "Trivial floors (later takes)" if later_takes
+                      else "Trivial floors (LOSO test splits)")  # fmt: skip
     by_fold = df.assign(row=df["model"] + " @ " + df["subject"])
     console.print(markdown(summarise(by_fold, by="row")), soft_wrap=True, markup=False)
 
@@ -193,7 +204,9 @@ def evaluate(
     bundle: Annotated[
         list[Path], typer.Option(help="bundle folder (e.g. RUN/final); repeat for an ensemble")
     ],
-    test_subject: Annotated[str, typer.Option(help="the subject the bundles held out")],
+    test_subject: Annotated[
+        str, typer.Option(help="the subject the bundles held out (or their fold, later:N)")
+    ],
     out: Annotated[
         Path | None, typer.Option(help="write results.csv/json, summary.md, per_take.csv/md")
     ] = None,
@@ -267,8 +280,8 @@ def train(
                                        "job.json's]")
     ] = None,
     test_subject: Annotated[
-        str | None, typer.Option(help="hold out this subject [default: none, or the --config "
-                                 "job.json's]")
+        str | None, typer.Option(help="hold out this subject, or test the fold later:N "
+                                 "[default: none, or the --config job.json's]")
     ] = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -276,7 +289,7 @@ def train(
     selects the best validation epoch and prints the test metrics beside the fold's trivial
     floors. `--config RUN/job.json` reruns a finished run exactly."""
     from bimacs_pipeline.graphs import read_store
-    from taskgraph_models.data import loso_takes
+    from taskgraph_models.data import fold_normalisation, fold_split
     from taskgraph_models.training.identity import check_job, job_record, read_job
     from taskgraph_models.training.trainer import train_run
 
@@ -291,12 +304,8 @@ def train(
     if test_subject is None and ran:
         test_subject = ran["subject"] or None
     store = read_store(shards)
-    tr, te = loso_takes(store, test_subject)
-    norm = (
-        store.meta.normalisation["folds"][test_subject]
-        if test_subject
-        else store.meta.normalisation["all"]
-    )
+    tr, te = fold_split(store, test_subject)
+    norm = fold_normalisation(store, test_subject, tr)
     cfg, overrides = settings.train, settings.model_overrides()
     check_job(out, job_record(store=store, shards=shards, model=name, subject=test_subject,
                               seed=cfg.seed, train=to_dict(cfg), model_overrides=overrides,

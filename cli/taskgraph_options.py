@@ -58,6 +58,24 @@ DeviceOpt = Annotated[
 ]
 
 
+LaterTakesOpt = Annotated[
+    int | None, typer.Option(min=1, help="test every person's last N recordings of each task, "
+                             "fitted on their earlier ones (the fold later:N), instead of "
+                             "leaving a person out")
+]
+
+
+def fold_keys(subject: list[str] | None, later_takes: int | None) -> list[str] | None:
+    """The folds of ``--subject`` and ``--later-takes`` (at most one of them is given)."""
+    if later_takes is None:
+        return subject
+    if subject:
+        fail("--later-takes and --subject: give one (--subject later:N is the same fold)")
+    from taskgraph_models.data import later_fold
+
+    return [later_fold(later_takes)]
+
+
 def model_names(chosen: list[ModelName]) -> list[str]:
     """The chosen names, every registered model for ``all``, in registry order."""
     names = [m.value for m in chosen]

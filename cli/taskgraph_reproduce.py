@@ -489,12 +489,14 @@ def render(
     table: str,
     figure: str | None,
     smoke: bool,
+    code: str | None = None,
 ) -> str:
-    """The published page: the title, the provenance block, the figure, the table."""
+    """The published page: the title, the provenance block, the figure, the table. ``code``:
+    the commit the steps ran (:func:`commit` when the run began; default: now)."""
     rows = [
         ("date", datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")),
         ("machine", machine()),
-        ("commit", commit()),
+        ("commit", code if code is not None else commit()),
         ("command", f"`{command}`"),
         ("wall time", f"{_clock(total)} (the whole run, {_steps(len(commands))})"),
     ]
@@ -583,7 +585,7 @@ def reproduce(
             typer.echo(shell_line(c.argv) + (f" > {_shown(str(c.stdout))}" if c.stdout else ""))
         return
     prepare_out(out, config, smoke)
-    t0 = time.perf_counter()
+    t0, code = time.perf_counter(), commit()  # the code the steps run, not what is there later
     times = run_steps(commands, out, quiet, smoke)
     values = _values(cfg, out, smoke)[0]
     produced = [Path(_fill(p, values)) for p in (cfg.publish.table, cfg.publish.figure) if p]
@@ -601,6 +603,7 @@ def reproduce(
         produced[0].read_text(encoding="utf-8"),
         figure,
         smoke,
+        code,
     )
     targets = [out / "published"]
     if publish and not smoke:

@@ -18,6 +18,7 @@ Object targets use class ``n_objects`` for "no object" (idle); -1 marks unlabell
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 
 import numpy as np
@@ -26,8 +27,82 @@ from torch import Tensor
 
 from bimacs_pipeline.errors import InputError, UnknownNameError
 from bimacs_pipeline.graphs.store import GraphStore
-from bimacs_pipeline.preprocess.standardise import Standardiser
+from bimacs_pipeline.preprocess.standardise import Moments, Standardiser
 from taskgraph_models.batch import IGNORE, history_steps, object_class
+
+#: the fold key of the later-takes protocol, ``later:N``: every person's last N recordings of
+#: each task are the test, their earlier recordings (and those's augmented copies) the training
+#: takes (:func:`later_takes`). Everywhere a held-out subject is named, this key may stand.
+LATER_PREFIX = "later:"
+
+
+def later_fold(n_later: int) -> str:
+    """The fold key ``later:N`` of :func:`later_takes`."""
+    return f"{LATER_PREFIX}{n_later}"
+
+
+def later_count(fold: str | None) -> int | None:
+    """N of a ``later:N`` fold key; None for a subject key (or None)."""
+    if fold is None or not fold.startswith(LATER_PREFIX):
+        return None
+    text = fold[len(LATER_PREFIX) :]
+    if not text.isdigit() or int(text) < 1:
+        raise InputError(f"fold {fold!r}: later:N takes a count N of at least 1")
+    return int(text)
+
+
+def recording_order(take_id: str) -> tuple:
+    """A sort key that orders recordings as they were taken: the numbers in the id compare as
+    numbers (``take_2`` before ``take_10``)."""
+    parts = re.split(r"(\d+)", take_id)  # text at even positions, digits at odd ones
+    return tuple(int(x) if i % 2 else x for i, x in enumerate(parts))
+
+
+def later_takes(store: GraphStore, n_later: int) -> tuple[np.ndarray, np.ndarray]:
+    """Within each person: (train take indices, test take indices). Per (subject, task) the
+    last ``n_later`` recordings in :func:`recording_order` are the test (unaugmented only); the
+    earlier ones and their augmented copies train. Refuses a (subject, task) with no more than
+    ``n_later`` recordings (nothing of it would be fitted on)."""
+    takes = store.meta.takes
+    sources: dict[tuple[str, str], set[str]] = {}
+    for t in takes:
+        sources.setdefault((t["subject_key"], t["task"]), set()).add(t["source_take"])
+    later: set[str] = set()
+    for (subject, task), ids in sorted(sources.items()):
+        if len(ids) <= n_later:
+            raise InputError(f"{later_fold(n_later)}: {subject} has {len(ids)} recording(s) of "
+                             f"{task}; the split needs more than {n_later}")  # fmt: skip
+        later |= set(sorted(ids, key=recording_order)[-n_later:])
+    source = np.array([t["source_take"] for t in takes])
+    aug = np.array([bool(t["augmentation"]) for t in takes])
+    test = np.isin(source, sorted(later))
+    return np.flatnonzero(~test), np.flatnonzero(test & ~aug)
+
+
+def fold_split(store: GraphStore, fold: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """(train, test) take indices of a fold key: a held-out subject (:func:`loso_takes`), a
+    ``later:N`` key (:func:`later_takes`), or None (every take trains)."""
+    n_later = later_count(fold)
+    return loso_takes(store, fold) if n_later is None else later_takes(store, n_later)
+
+
+def fit_normalisation(store: GraphStore, takes: np.ndarray) -> dict:
+    """The standardisation fitted on every valid node centre of ``takes``' frames (what
+    ``build-graphs`` stores per LOSO fold, computed from the store)."""
+    frames = np.isin(store.take_of_frame, takes)  # (F,)
+    centres = store.pos[frames][store.valid[frames]]  # (M, 3) metres
+    return Standardiser.pooled([Moments.of(centres)]).to_dict()
+
+
+def fold_normalisation(store: GraphStore, fold: str | None, train: np.ndarray) -> dict:
+    """A fold's standardisation: a held-out subject's as ``shards.json`` stores it (fitted on
+    the other subjects), a ``later:N`` fold's fitted on its ``train`` takes
+    (:func:`fit_normalisation`), every take's for None."""
+    if fold is None:
+        return store.meta.normalisation["all"]
+    if later_count(fold) is None:
+        return store.meta.normalisation["folds"][fold]
+    return fit_normalisation(store, train)
 
 
 def loso_takes(store: GraphStore, test_subject: str | None) -> tuple[np.ndarray, np.ndarray]:
@@ -44,7 +119,11 @@ def loso_takes(store: GraphStore, test_subject: str | None) -> tuple[np.ndarray,
 
 
 def validation_takes(
-    store: GraphStore, train_takes: np.ndarray, mode: str = "auto", rotate: int | None = None
+    store: GraphStore,
+    train_takes: np.ndarray,
+    mode: str = "auto",
+    rotate: int | None = None,
+    test_takes: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, str]:
     """Split a fold's training takes into (fit takes, validation recordings, description).
 
@@ -60,7 +139,10 @@ def validation_takes(
     * ``take``: per training subject its last recording (sorted ids) is held out, with that
       recording's augmented copies removed from the fit takes;
     * ``auto``: ``subject`` where at least two subjects would remain, else ``take`` where every
-      subject has two recordings or more, else ``none``;
+      subject has two recordings or more, else ``none``; where the ``test_takes`` are of
+      people among the training subjects (a later-takes fold: :func:`later_takes`), ``take``
+      where every subject has two recordings or more, else ``none``, since the test then
+      measures the same people's later recordings;
     * ``none``: no validation (the final epoch is the result).
 
     Validation takes are unaugmented recordings only.
@@ -77,7 +159,9 @@ def validation_takes(
     subjects = sorted(set(keys))
     if mode == "auto":
         per_subject = [len(set(source[(keys == s) & ~aug])) for s in subjects]
-        mode = "subject" if len(subjects) >= 3 else "take" if min(per_subject) >= 2 else "none"
+        tested = {takes[k]["subject_key"] for k in (test_takes if test_takes is not None else [])}
+        by_person = len(subjects) >= 3 and not (tested and tested <= set(subjects))
+        mode = "subject" if by_person else "take" if min(per_subject) >= 2 else "none"
         if mode == "none":
             return train_takes, np.zeros(0, np.int64), "no validation split (one take a subject)"
     if mode == "subject":

@@ -21,7 +21,7 @@ from bimacs_pipeline.errors import InputError
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.vocab import Vocabulary
 from taskgraph_models.bundle import Bundle, BundleError
-from taskgraph_models.data import GraphWindows, loso_takes
+from taskgraph_models.data import GraphWindows, fold_split
 from taskgraph_models.device import resolve_device
 from taskgraph_models.ensemble import load_ensemble
 from taskgraph_models.training.floors import FLOORS, Floor
@@ -82,7 +82,7 @@ def _contenders(
     takes; and the test windows."""
     vocab, window = Vocabulary.from_dict(store.meta.vocabulary), store.meta.window
     ensemble, bundles = load_ensemble(paths, vocab, window)
-    train, test = loso_takes(store, subject)
+    train, test = fold_split(store, subject)
     if not len(test):
         raise InputError(f"{subject}: the shards hold no test takes of this subject")
     check_unseen(store, paths, bundles, test, subject)

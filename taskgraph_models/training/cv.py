@@ -29,7 +29,12 @@ from bimacs_pipeline.errors import InputError
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.vocab import Vocabulary, resolve_task
 from taskgraph_models.bundle import Bundle
-from taskgraph_models.data import GraphWindows, loso_takes
+from taskgraph_models.data import (
+    GraphWindows,
+    fold_normalisation,
+    fold_split,
+    later_count,
+)
 from taskgraph_models.device import resolve_device
 from taskgraph_models.training.bundle_eval import ENSEMBLE_SUFFIX, ensemble_scores
 from taskgraph_models.training.floors import FLOORS, Floor
@@ -42,7 +47,7 @@ from taskgraph_models.training.trainer import TrainConfig, finished, train_run
 def fold_takes(
     store: GraphStore, subject: str, tasks: Sequence[str] | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    train, test = loso_takes(store, subject)
+    train, test = fold_split(store, subject)
     if tasks:
         full = {resolve_task(t) for t in tasks}
         ok = np.array([t["task"] in full for t in store.meta.takes])
@@ -68,7 +73,7 @@ def floor_scores(
         train, test = fold_takes(store, subject, tasks)
         if not len(train) or not len(test):
             continue
-        norm = store.meta.normalisation["folds"][subject]
+        norm = fold_normalisation(store, subject, train)
         train_ds, test_ds = GraphWindows(store, train, norm), GraphWindows(store, test, norm)
         for kind in FLOORS:
             pooled, per_take = evaluate_with_takes(Floor.for_fold(kind, train_ds), test_ds)
@@ -119,8 +124,10 @@ def cv_runs(
 
 
 def run_dir(out: Path, run: CVRun) -> Path:
-    """``OUT/<model>/<subject>/seed<k>`` (the subject's ``/`` becomes ``_``)."""
-    return Path(out) / run.model / run.subject.replace("/", "_") / f"seed{run.seed}"
+    """``OUT/<model>/<subject>/seed<k>`` (the subject's ``/`` and a ``later:N`` fold's ``:``
+    become ``_``)."""
+    fold = run.subject.replace("/", "_").replace(":", "_")
+    return Path(out) / run.model / fold / f"seed{run.seed}"
 
 
 def run_cv_job(
@@ -145,17 +152,21 @@ def run_cv_job(
     if done is not None:
         return done["test"]
     train, test = fold_takes(store, run.subject, tasks)
-    norm = store.meta.normalisation["folds"][run.subject]
+    norm = fold_normalisation(store, run.subject, train)
     res = train_run(store, train, test, run.model, folder, replace(cfg, seed=run.seed), norm,
                     model_overrides, on_step=on_step, on_epoch=on_epoch)  # fmt: skip
     return res.metrics
 
 
-def cv_title(tasks: Sequence[str] | None, n_subjects: int, n_seeds: int) -> str:
-    return (
-        f"LOSO CV ({', '.join(tasks) if tasks else 'all tasks'}; {n_subjects} "
-        f"subjects x {n_seeds} seeds)"
-    )
+def cv_title(tasks: Sequence[str] | None, folds: Sequence[str], n_seeds: int) -> str:
+    """The tables' title: the protocol, the tasks, the folds and the seeds."""
+    what = ", ".join(tasks) if tasks else "all tasks"
+    later = sorted({n for n in map(later_count, folds) if n is not None})
+    if later and len(later) == len(folds):
+        n = "/".join(map(str, later)) + (" recording" if later == [1] else " recordings")
+        return (f"Later takes (each person's last {n} of each task tested, the "
+                f"earlier ones fitted; {what}; {n_seeds} seeds)")  # fmt: skip
+    return f"LOSO CV ({what}; {len(folds)} subjects x {n_seeds} seeds)"
 
 
 def ensemble_scores_cv(
@@ -249,7 +260,7 @@ def aggregate(
         rows, per_take = rows + ens.rows, per_take + ens.per_take
     df = pd.DataFrame(rows)
     if len(df):
-        write_results(df, Path(out), cv_title(tasks, len(subjects), n_seeds), missing,
+        write_results(df, Path(out), cv_title(tasks, subjects, n_seeds), missing,
                       per_take=pd.DataFrame(per_take))  # fmt: skip
     return df
 

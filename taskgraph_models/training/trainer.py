@@ -217,7 +217,8 @@ def train_run(
     device = resolve_device(cfg.device)
     norm = normalisation or store.meta.normalisation["all"]
     fit_takes, val_takes, val_how = validation_takes(
-        store, train_takes, cfg.validation, cfg.seed if cfg.validation_rotate else None
+        store, train_takes, cfg.validation, cfg.seed if cfg.validation_rotate else None,
+        test_takes
     )
     train_ds = GraphWindows(store, fit_takes, norm)
     val_ds = GraphWindows(store, val_takes, norm) if len(val_takes) else None
