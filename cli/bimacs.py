@@ -101,7 +101,9 @@ def ingest(
     allow_missing_labels: Annotated[
         bool, typer.Option(help="ingest takes without ground truth")
     ] = False,
-    jobs: Annotated[int, typer.Option("--jobs", "-j", help="worker processes (0: all cores)")] = 0,
+    jobs: Annotated[
+        int, typer.Option("--jobs", "-j", min=0, max=256, help="worker processes (0: all cores)")
+    ] = 0,
     compression: Annotated[
         Compression, typer.Option(help="the tables' Parquet codec (a finished take keeps its own)")
     ] = Compression.lz4,
@@ -166,12 +168,12 @@ def ingest(
 @app.command()
 def synth(
     out: Annotated[Path, typer.Argument(help="folder to write the release files into")],
-    subjects: Annotated[int, typer.Option(help="subjects")] = 3,
-    takes: Annotated[int, typer.Option(help="takes per subject and task")] = 4,
+    subjects: Annotated[int, typer.Option(min=1, max=100, help="subjects")] = 3,
+    takes: Annotated[int, typer.Option(min=1, max=100, help="takes per subject and task")] = 4,
     tasks: Annotated[
         str, typer.Option(help="comma-separated tasks (full or short names)")
     ] = "cooking,clear_up",
-    seed: Annotated[int, typer.Option(help="random seed")] = 0,
+    seed: Annotated[int, typer.Option(min=0, max=2**32 - 1, help="random seed")] = 0,
     fmt: Annotated[
         ReleaseFormat, typer.Option("--format", help="zip (the KIT release) or dir")
     ] = ReleaseFormat.zip,
@@ -376,9 +378,14 @@ def export_lerobot_cmd(
     fps: Annotated[
         float | None, typer.Option(help="frame rate (takes at other rates are resampled)")
     ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="replace a previous export in --out (never a "
+                           "folder holding anything else)")
+    ] = False,
     quiet: QuietOpt = False,
 ) -> None:
-    """Write the dataset in the LeRobot v3.0 layout: one episode per take."""
+    """Write the dataset in the LeRobot v3.0 layout: one episode per take (into a new or
+    empty --out; a previous export there only with --force)."""
     from bimacs_pipeline.export.lerobot import export_lerobot
 
     with CommandProgress(console, quiet) as prog:
@@ -387,7 +394,7 @@ def export_lerobot_cmd(
         def on_progress(done: int, total: int, take_id: str) -> None:
             prog.update(task, total=total, completed=done, description=f"export {take_id}")
 
-        res = export_lerobot(dataset, out, fps=fps, on_progress=on_progress)
+        res = export_lerobot(dataset, out, fps=fps, on_progress=on_progress, force=force)
     feats = res.info["features"]
     _print_rows(
         f"export-lerobot -> {out} (LeRobot {res.info['codebase_version']})",

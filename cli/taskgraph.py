@@ -210,7 +210,7 @@ def evaluate(
     out: Annotated[
         Path | None, typer.Option(help="write results.csv/json, summary.md, per_take.csv/md")
     ] = None,
-    batch: Annotated[int, typer.Option(help="windows per forward")] = 256,
+    batch: Annotated[int, typer.Option(min=1, max=65536, help="windows per forward")] = 256,
     device: DeviceOpt = Device.auto,
     switches: Annotated[
         bool,
@@ -365,7 +365,7 @@ def finetune(
                      "and test on its others (the checkpoint must have held it out)"),
     ] = None,
     fit_takes: Annotated[
-        int | None, typer.Option(help="with --subject: how many of its recordings finetune")
+        int | None, typer.Option(min=1, help="with --subject: how many of its recordings finetune")
     ] = None,
     quiet: QuietOpt = False,
 ) -> None:

@@ -27,8 +27,8 @@ def promps(
     task: Annotated[
         str, typer.Option(help="tasks whose robot demos to learn from")
     ] = "cooking,clear_up",
-    demos: Annotated[int, typer.Option(help="robot demonstrations per task")] = 15,
-    seed: Annotated[int, typer.Option(help="seed")] = 0,
+    demos: Annotated[int, typer.Option(min=1, max=1000, help="robot demonstrations per task")] = 15,
+    seed: Annotated[int, typer.Option(min=0, max=2**32 - 1, help="seed")] = 0,
     quiet: QuietOpt = False,
 ) -> None:
     """Learn the ProMP library (one per action) from scripted robot demos in the simulation."""
@@ -46,8 +46,8 @@ def promps(
 def robot_demos(
     out: OutOpt,
     task: Annotated[str, typer.Option(help="tasks")] = "cooking,clear_up",
-    n: Annotated[int, typer.Option(help="demonstrations per task")] = 15,
-    seed: Annotated[int, typer.Option(help="seed")] = 0,
+    n: Annotated[int, typer.Option(min=1, max=1000, help="demonstrations per task")] = 15,
+    seed: Annotated[int, typer.Option(min=0, max=2**32 - 1, help="seed")] = 0,
 ) -> None:
     """Scripted robot demonstrations in the simulation, written in the KIT release format
     (ingest them with `bimacs ingest OUT --out DATASET --name robot` for finetuning)."""
@@ -95,13 +95,15 @@ def plan_eval_cmd(
     settings: Settings,
     checkpoint: Annotated[Path | None, typer.Option(help="bundle from `taskgraph export`")] = None,
     task: Annotated[str, typer.Option(help="cooking or clear_up")] = "clear_up",
-    trials: Annotated[int, typer.Option(help="trials")] = 10,
+    trials: Annotated[int, typer.Option(min=1, max=10000, help="trials")] = 10,
     library: Annotated[Path | None, typer.Option(help="ProMP library (default: learn one)")] = None,
     policy: Annotated[
         Policy, typer.Option(help="model (the planner) or an expert reference")
     ] = Policy.model,
-    seed: Annotated[int, typer.Option(help="seed of the scenes")] = 0,
-    max_seconds: Annotated[float, typer.Option(help="trial time limit (simulated s)")] = 60.0,
+    seed: Annotated[int, typer.Option(min=0, max=2**32 - 1, help="seed of the scenes")] = 0,
+    max_seconds: Annotated[
+        float, typer.Option(min=0.1, max=3600.0, help="trial time limit (simulated s)")
+    ] = 60.0,
     quiet: QuietOpt = False,
 ) -> None:
     """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE), with

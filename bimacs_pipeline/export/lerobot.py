@@ -39,7 +39,9 @@ Everything is written under a temporary folder beside ``OUT`` and moved into pla
 
 from __future__ import annotations
 
+import math
 import os
+import re
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -61,6 +63,8 @@ from bimacs_pipeline.preprocess import ResampleConfig, resample
 from bimacs_pipeline.vocab import DEFAULT_VOCABULARY, HANDS, TASK_ID
 
 CODEBASE_VERSION = "v3.0"
+#: the highest ``--fps`` accepted: a resampled take holds fps x duration frames
+MAX_FPS = 1000.0
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 CHUNKS_SIZE = 1000  # files per chunk folder
@@ -197,18 +201,55 @@ def _write_parquet(path: Path, table: pa.Table) -> None:
     pq.write_table(table, path, compression="zstd")
 
 
+#: the files an export writes, relative to its folder (what :func:`foreign_files` accepts)
+_EXPORT_FILE = re.compile(
+    r"meta/(info|stats|bimacs)\.json|meta/tasks\.parquet"
+    r"|(meta/episodes|data)/chunk-\d{3}/file-\d{3}\.parquet"
+)
+
+
+def foreign_files(out: Path) -> list[str]:
+    """What in ``out`` an export did not write: ``[]`` for a finished export of this format
+    (its ``meta/info.json`` of this codebase version and its ``meta/bimacs.json`` marker,
+    every other file one of its layout's), else the paths (relative) that make it foreign."""
+    info, marker = out / "meta" / "info.json", out / "meta" / "bimacs.json"
+    if not info.is_file() or not marker.is_file():
+        return [p.relative_to(out).as_posix() for p in sorted(out.iterdir())][:3] or ["(empty)"]
+    try:
+        version = orjson.loads(info.read_bytes()).get("codebase_version")
+    except (orjson.JSONDecodeError, AttributeError):
+        version = None
+    if version != CODEBASE_VERSION:
+        return ["meta/info.json (not a LeRobot v3.0 export of bimacs)"]
+    files = (p for p in sorted(out.rglob("*")) if not p.is_dir() or p.is_symlink())
+    return [r for r in (p.relative_to(out).as_posix() for p in files)
+            if not _EXPORT_FILE.fullmatch(r)]  # fmt: skip
+
+
 def export_lerobot(
     dataset: str | Path,
     out: str | Path,
     fps: float | None = None,
     on_progress: Callable[[int, int, str], None] | None = None,
+    force: bool = False,
 ) -> ExportResult:
-    """Write ``dataset`` (an ingested dataset folder) to ``out`` in the LeRobot v3.0 layout."""
+    """Write ``dataset`` (an ingested dataset folder) to ``out`` in the LeRobot v3.0 layout.
+
+    ``out`` must be absent or empty; a finished export there (:func:`foreign_files` finds
+    nothing else in it) is replaced with ``force`` only, and any other folder never: the new
+    export is written beside it and renamed into place, so nothing it did not write is lost."""
     dataset, out = Path(dataset), Path(out)
-    if fps is not None and not fps > 0:  # before any take is read
-        raise InputError(f"--fps {fps:g}: a frame rate must be > 0")
-    if out.exists() and any(out.iterdir()) and not (out / "meta" / "info.json").exists():
-        raise BimacsError(f"{out}: exists and is not a LeRobot export; give an empty folder")
+    if fps is not None and not (math.isfinite(fps) and 0 < fps <= MAX_FPS):  # before any read
+        raise InputError(f"--fps {fps:g}: a frame rate must be > 0 and at most {MAX_FPS:g}")
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise InputError(f"{out}: exists and is not a folder; give an empty or new folder")
+    if out.is_dir() and any(out.iterdir()):
+        foreign = foreign_files(out)
+        if foreign:
+            raise InputError(f"{out}: exists and is not a LeRobot export of bimacs (it holds "
+                             f"{', '.join(foreign[:3])}); give an empty or new folder")  # fmt: skip
+        if not force:
+            raise InputError(f"{out}: holds a LeRobot export already; --force replaces it")
     takes, fps, resampled = _load(dataset, fps)
     N = max(t.n_nodes for t in takes)
     feats = features(N)

@@ -8,13 +8,14 @@ lists a half-written take (``take.json`` is written last).
 from __future__ import annotations
 
 import datetime as _dt
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import orjson
 
 from bimacs_pipeline import __version__
-from bimacs_pipeline.errors import FormatVersionError
+from bimacs_pipeline.errors import BimacsError, FormatVersionError, InputError
 from bimacs_pipeline.io import atomic_write_json, inside
 from bimacs_pipeline.schema import INGEST_FORMAT_VERSION
 from bimacs_pipeline.vocab import DEFAULT_VOCABULARY
@@ -84,8 +85,59 @@ class Manifest:
         return inside(self.root, *take["path"].split("/"), take["files"][table]["path"])
 
 
+#: the bounds of a take's record that every reader relies on (a larger value is refused before
+#: anything is allocated for it)
+MAX_FRAMES = 10_000_000  # frames of one take (about 93 hours at 30 fps)
+MAX_FPS = 1000.0
+MAX_INSTANCES = 256  # object instances of one take
+
+
+def manifest_problems(root: Path, data: object) -> list[str]:
+    """What makes a manifest's structure unreadable for the commands that consume it: not an
+    object, no list of takes, a take listed twice, a path that leaves the dataset folder, an
+    fps, ``n_frames`` or instance count out of bounds. ``[]`` for a readable one (the tables'
+    contents are ``bimacs validate``'s)."""
+    if not isinstance(data, dict):
+        return [f"a JSON {type(data).__name__}, expected an object"]
+    takes = data.get("takes")
+    if not isinstance(takes, list):
+        return ["'takes' is not a list"]
+    out: list[str] = []
+    seen_ids: set[str] = set()
+    seen_paths: set[str] = set()
+    for i, t in enumerate(takes):
+        if not isinstance(t, dict):
+            out.append(f"takes[{i}] is not an object")
+            continue
+        name = t.get("take_id", f"takes[{i}]")
+        path, files = t.get("path"), t.get("files")
+        if not isinstance(path, str) or not isinstance(files, dict):
+            out.append(f"{name}: no 'path' string and 'files' object")
+            continue
+        if name in seen_ids or path in seen_paths:
+            out.append(f"{name}: listed twice")
+        seen_ids.add(name)
+        seen_paths.add(path)
+        try:
+            inside(root, *path.split("/"))
+            for f in files.values():
+                inside(root, *path.split("/"), str(f.get("path", "")) if isinstance(f, dict)
+                       else "")  # fmt: skip
+        except BimacsError:
+            out.append(f"{name}: path {path!r} or one of its files lies outside the dataset")
+        fps, n, inst = t.get("fps"), t.get("n_frames"), t.get("instances")
+        if not isinstance(fps, int | float) or not (math.isfinite(fps) and 0 < fps <= MAX_FPS):
+            out.append(f"{name}: fps {fps!r}, expected a number > 0 and at most {MAX_FPS:g}")
+        if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= MAX_FRAMES:
+            out.append(f"{name}: n_frames {n!r}, expected an integer from 1 to {MAX_FRAMES}")
+        if not isinstance(inst, list) or len(inst) > MAX_INSTANCES:
+            out.append(f"{name}: instances is not a list of at most {MAX_INSTANCES} names")
+    return out
+
+
 def read_manifest(root: str | Path) -> Manifest:
-    """Read ``root/manifest.json``; refuse a format version this code cannot read."""
+    """Read ``root/manifest.json``; refuse a format version this code cannot read, and a
+    structure no command can consume (:func:`manifest_problems`, all named in one error)."""
     root = Path(root)
     path = root / MANIFEST
     try:
@@ -94,10 +146,16 @@ def read_manifest(root: str | Path) -> Manifest:
         raise FormatVersionError(f"{path}: no manifest; run `bimacs ingest` first") from None
     except orjson.JSONDecodeError as e:
         raise FormatVersionError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: a JSON {type(data).__name__}, expected an object")
     v = data.get("format_version")
     if v != INGEST_FORMAT_VERSION:
         raise FormatVersionError(
             f"{path}: ingest format version {v}, this toolkit reads "
             f"{INGEST_FORMAT_VERSION}; re-run `bimacs ingest`"
         )
+    problems = manifest_problems(root, data)
+    if problems:
+        more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+        raise InputError(f"{path}: {'; '.join(problems[:3])}{more}")
     return Manifest(root, data)

@@ -22,7 +22,7 @@ import numpy as np
 import orjson
 import pyarrow as pa
 
-from bimacs_pipeline.errors import FormatVersionError
+from bimacs_pipeline.errors import FormatVersionError, InputError
 from bimacs_pipeline.ingest.manifest import MANIFEST, read_manifest
 from bimacs_pipeline.inspect.problems import (
     Validation,
@@ -159,8 +159,8 @@ def validate_dataset(root: str | Path) -> Validation:
     root = Path(root)
     v = Validation(root, "dataset")
     try:
-        manifest = read_manifest(root)
-    except FormatVersionError as e:
+        manifest = read_manifest(root)  # the consumers' structural checks (manifest_problems)
+    except (FormatVersionError, InputError) as e:
         v.add(MANIFEST, str(e).split(": ", 1)[-1])
         return v
     data = manifest.data

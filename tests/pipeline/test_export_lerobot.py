@@ -179,3 +179,79 @@ def test_reads_with_hugging_face_datasets(exported):
     ds = datasets.load_dataset("parquet", data_files=str(exported / LAYOUT[-1]), split="train")
     assert len(ds) == orjson.loads((exported / "meta/info.json").read_bytes())["total_frames"]
     assert len(ds[0]["observation.boxes"]) == 42
+
+
+# --- never delete or overwrite what the export did not write -----------------------------------
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lr_small")
+    generate(root / "rel", SynthConfig(subjects=1, takes=1, fps_15_fraction=0.0, seed=3,
+                                       tasks=("task_1_k_cooking",)))  # fmt: skip
+    ingest([root / "rel"], root / "ds", name="synth", jobs=1)
+    return root / "ds"
+
+
+def _tree(folder) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes()
+            for p in sorted(folder.rglob("*")) if p.is_file()}  # fmt: skip
+
+
+def _export(*args: str):
+    return CliRunner().invoke(app, ["export-lerobot", *args])
+
+
+def test_a_folder_with_an_info_json_and_other_files_is_refused_and_kept(small_dataset, tmp_path):
+    """A folder holding ``meta/info.json`` is not therefore an export: with any other file in
+    it (or without the bimacs marker) it is refused, with or without --force, and untouched."""
+    out = tmp_path / "out"
+    (out / "meta").mkdir(parents=True)
+    (out / "meta" / "info.json").write_text('{"codebase_version": "v3.0"}')
+    (out / "notes.txt").write_text("mine")
+    before = _tree(out)
+    for force in ([], ["--force"]):
+        r = _export(str(small_dataset), "--out", str(out), *force)
+        assert r.exit_code == 2, r.output
+        assert "not a LeRobot export of bimacs" in r.stderr and str(out) in r.stderr
+        assert _tree(out) == before
+
+
+def test_an_ingested_dataset_is_never_an_export_target(small_dataset, tmp_path):
+    """Pointed at an ingested dataset (here one that also holds a meta/info.json), the export
+    refuses and the manifest and every take stay."""
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(small_dataset, ds)
+    (ds / "meta").mkdir()
+    (ds / "meta" / "info.json").write_text('{"codebase_version": "v3.0"}')
+    before = _tree(ds)
+    r = _export(str(small_dataset), "--out", str(ds), "--force")
+    assert r.exit_code == 2 and "manifest.json" in r.stderr, r.output
+    assert _tree(ds) == before
+
+
+def test_a_previous_export_is_replaced_with_force_only(small_dataset, tmp_path):
+    out = tmp_path / "out"
+    assert _export(str(small_dataset), "--out", str(out)).exit_code == 0
+    first = _tree(out)
+    assert "meta/bimacs.json" in first and "data/chunk-000/file-000.parquet" in first
+    r = _export(str(small_dataset), "--out", str(out))
+    assert r.exit_code == 2 and "--force replaces it" in r.stderr and _tree(out) == first
+    r = _export(str(small_dataset), "--out", str(out), "--force")
+    assert r.exit_code == 0, r.output
+    assert set(_tree(out)) == set(first)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporaries left
+    (out / "data" / "extra.csv").write_text("a,b\n")  # a file the export did not write
+    r = _export(str(small_dataset), "--out", str(out), "--force")
+    assert r.exit_code == 2 and "data/extra.csv" in r.stderr
+    assert (out / "data" / "extra.csv").read_text() == "a,b\n"
+
+
+@pytest.mark.parametrize("fps", ["1e6", "inf", "nan", "0", "-30"])
+def test_an_unbounded_or_invalid_fps_is_refused_before_any_read(tmp_path, fps):
+    """Checked before the dataset is read: the dataset here does not even exist."""
+    r = _export(str(tmp_path / "nowhere"), "--out", str(tmp_path / "o"), "--fps", fps)
+    assert r.exit_code == 2 and "--fps" in r.stderr and "at most 1000" in r.stderr, r.output
+    assert not (tmp_path / "o").exists()
