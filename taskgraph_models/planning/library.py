@@ -10,8 +10,8 @@ small per-action table (:data:`DEFAULT_CONDITIONING`):
   planner passes ``Scene.goal_xyz``: where the scene's own primitive would end for that target
   (the pre-grasp point of an approach, the destination of a place, the lifted, stirring or
   pouring pose, the rest pose of a retreat, the current position of a hold or idle). Where no
-  goal is known (None) only the start is conditioned. Until stop 8 only approach and place
-  were end-conditioned; the others drifted from their object (docs/planning.md).
+  goal is known (None) only the start is conditioned. With only approach and place
+  end-conditioned, the others drifted from their object (docs/planning.md, item 4).
 
 A library is saved as ONE JSON file with a format version; loading another version fails with
 :class:`~bimacs_pipeline.errors.FormatVersionError` naming both versions.
@@ -31,6 +31,53 @@ from bimacs_pipeline.errors import BimacsError, FormatVersionError
 from bimacs_pipeline.io import atomic_write_bytes
 from bimacs_pipeline.vocab import ACTIONS
 from taskgraph_models.planning.promp import ProMP
+
+#: the bounds :func:`library_problems` checks (a ProMP's weight covariance is
+#: (n_dims x n_weights_per_dim)^2 floats: 16 x 64 gives 8 MB)
+MAX_DIMS, MAX_WEIGHTS, MAX_DURATION_S = 16, 64, 3600.0
+
+
+def _finite(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and bool(np.isfinite(x))
+
+
+def library_problems(d: dict[str, Any]) -> list[str]:
+    """The fields of a library dict (:meth:`ProMPLibrary.to_dict`) out of their bounds, each
+    named: sizes, dimensions, durations, conditioning dimensions and every ProMP's weights (their
+    shapes from the declared sizes, read before any array is built; finite values)."""
+    out: list[str] = []
+    D, K = d.get("n_dims"), d.get("n_weights_per_dim")
+    if not isinstance(D, int) or not 1 <= D <= MAX_DIMS:
+        return [f"n_dims {D!r}: an integer from 1 to {MAX_DIMS}"]
+    if not isinstance(K, int) or not 2 <= K <= MAX_WEIGHTS:
+        return [f"n_weights_per_dim {K!r}: an integer from 2 to {MAX_WEIGHTS}"]
+    for a, v in (d.get("durations") or {}).items():
+        if not _finite(v) or not 0 < v <= MAX_DURATION_S:
+            out.append(f"durations.{a} {v!r}: seconds > 0 and at most {MAX_DURATION_S:g}")
+    for a, c in (d.get("conditioning") or {}).items():
+        for key in ("start_dims", "end_dims"):
+            dims = c.get(key) if isinstance(c, dict) else None
+            ok = isinstance(dims, list) and all(isinstance(i, int) and 0 <= i < D for i in dims)
+            if dims is not None and not ok:
+                out.append(f"conditioning.{a}.{key} {dims!r}: dimensions from 0 to {D - 1}")
+    for a, p in (d.get("promps") or {}).items():
+        if not isinstance(p, dict):
+            out.append(f"promps.{a}: not an object")
+            continue
+        if p.get("n_dims") != D or p.get("n_weights_per_dim") != K:
+            got = (p.get("n_dims"), p.get("n_weights_per_dim"))
+            out.append(f"promps.{a}: n_dims and n_weights_per_dim {got!r}, the library's are "
+                       f"{D} and {K}")  # fmt: skip
+            continue
+        mean, cov = p.get("weight_mean"), p.get("weight_cov")
+        n = D * K
+        if not isinstance(mean, list) or len(mean) != n or not all(map(_finite, mean)):
+            out.append(f"promps.{a}.weight_mean: {n} finite numbers expected")
+        if (not isinstance(cov, list) or len(cov) != n
+                or not all(isinstance(r, list) and len(r) == n and all(map(_finite, r))
+                           for r in cov)):  # fmt: skip
+            out.append(f"promps.{a}.weight_cov: {n} x {n} finite numbers expected")
+    return out
 
 
 class LibraryError(BimacsError):
@@ -184,6 +231,8 @@ class ProMPLibrary:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str = "<dict>") -> ProMPLibrary:
+        """Inverse of :meth:`to_dict`; a format mismatch or a field out of bounds
+        (:func:`library_problems`, checked before anything is allocated) is refused."""
         if d.get("format") != LIBRARY_FORMAT:
             raise FormatVersionError(f"{where}: not a ProMP library (format {d.get('format')!r})")
         if d.get("format_version") != LIBRARY_FORMAT_VERSION:
@@ -191,6 +240,10 @@ class ProMPLibrary:
                 f"{where}: ProMP library format version {d.get('format_version')!r}, this code "
                 f"reads {LIBRARY_FORMAT_VERSION}"
             )
+        problems = library_problems(d)
+        if problems:
+            more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+            raise LibraryError(f"{where}: {'; '.join(problems[:3])}{more}")
         rules = {
             a: Conditioning(
                 start=c["start"], end=c["end"],

@@ -1,0 +1,77 @@
+"""A ProMP library file is checked field by field before anything is built from it: each
+tampering below is one line naming the file and the field, exit code 2 from ``plan-eval``,
+never a traceback or an allocation sized by the file."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from bimacs_taskgraph_cli.taskgraph import app
+from taskgraph_models.planning.evaluate import build_library
+from taskgraph_models.planning.library import LibraryError, ProMPLibrary, library_problems
+
+
+@pytest.fixture(scope="module")
+def library(tmp_path_factory) -> Path:
+    lib = build_library(["cooking"], 2, seed=0, n_weights_per_dim=6)
+    return lib.save(tmp_path_factory.mktemp("lib") / "promps.json")
+
+
+def _first(d: dict) -> dict:
+    return next(iter(d["promps"].values()))
+
+
+def _durations_inf(d: dict) -> None:
+    d["durations"][next(iter(d["durations"]))] = float("inf")
+
+
+def _huge_weights(d: dict) -> None:
+    _first(d)["n_weights_per_dim"] = 10**6
+
+
+def _end_dims_out(d: dict) -> None:
+    d["conditioning"][next(iter(d["conditioning"]))]["end_dims"] = [0, 1, 99]
+
+
+def _nan_weight(d: dict) -> None:
+    _first(d)["weight_mean"][0] = float("nan")
+
+
+def _library_width(d: dict) -> None:
+    d["n_weights_per_dim"] = 10**6
+
+
+CASES: dict[str, tuple[Callable[[dict], None], str]] = {
+    "durations Infinity": (_durations_inf, "durations."),
+    "a ProMP of 10^6 weights a dimension": (_huge_weights, "n_weights_per_dim"),
+    "end_dims out of range": (_end_dims_out, "end_dims [0, 1, 99]"),
+    "a NaN weight": (_nan_weight, "weight_mean"),
+    "a library of 10^6 weights a dimension": (_library_width, "n_weights_per_dim 1000000"),
+}
+
+
+def test_the_fitted_library_has_no_problem(library):
+    assert library_problems(json.loads(library.read_text())) == []
+    ProMPLibrary.load(library)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_a_tampered_library_is_one_line_naming_the_field(library, tmp_path, case):
+    mutate, field = CASES[case]
+    d = json.loads(library.read_text())
+    mutate(d)
+    bad = tmp_path / "promps.json"
+    bad.write_text(json.dumps(d))  # json writes inf and nan as Infinity and NaN
+    with pytest.raises(LibraryError, match=str(bad)):
+        ProMPLibrary.load(bad)
+    r = CliRunner().invoke(app, ["plan-eval", "--policy", "expert", "--library", str(bad),
+                                 "--task", "cooking", "--trials", "1", "--out",
+                                 str(tmp_path / "o")])  # fmt: skip
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert r.exit_code == 2 and len(lines) == 1, r.output
+    assert str(bad) in lines[0] and field in lines[0] and "internal error" not in lines[0]
