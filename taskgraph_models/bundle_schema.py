@@ -35,6 +35,7 @@ from typing import Annotated, Any, Literal
 import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
+from bimacs_pipeline.config_io import to_dict
 from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.graphs.config import GraphConfig, as_recorded
 from bimacs_pipeline.preprocess.standardise import MIN_STD
@@ -161,6 +162,23 @@ def validate_config(path: Path) -> BundleFileBase:
     if isinstance(gc, dict) and (filled := as_recorded(gc)) != gc:  # written before a key existed
         raw = orjson.dumps({**d, "graph_config": filled})
     try:
-        return bundle_file_schema(d["model"]).model_validate_json(raw)
+        checked = bundle_file_schema(d["model"]).model_validate_json(raw)
     except ValidationError as e:
         raise BundleError(f"{p}: invalid: {describe(e)}") from None
+    missing = sorted(_keys(to_dict(checked.model_config_)) - _keys(d.get("model_config", {})))
+    if missing:  # refused, never defaulted: the bundle was trained with some value of each
+        shown = ", ".join(f"model_config.{k}" for k in missing[:3])
+        more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+        raise BundleError(f"{p}: invalid: {shown}{more}: missing (a bundle records every "
+                          "field of its model config)")  # fmt: skip
+    return checked
+
+
+def _keys(d: Any, prefix: str = "") -> set[str]:
+    """The dotted keys of a nested dict, down to its leaves."""
+    if not isinstance(d, dict):
+        return set()
+    out: set[str] = set()
+    for k, v in d.items():
+        out |= _keys(v, f"{prefix}{k}.") if isinstance(v, dict) and v else {f"{prefix}{k}"}
+    return out

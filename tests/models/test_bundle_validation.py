@@ -88,6 +88,11 @@ CONFIG_CASES = {
     "format version string": (_set("format_version", "3"), r"bundle format version '3'"),
     "extra key": (_set("surprise", 1), r"surprise: unknown key"),
     "extra model key": (_set("model_config", "surprise", 1), r"model_config\.surprise"),
+    "d_mp missing": (_drop("model_config", "d_mp"), r"model_config\.d_mp: missing"),
+    "decoder field missing": (
+        _drop("model_config", "decoder", "scene_drop"),
+        r"model_config\.decoder\.scene_drop: missing",
+    ),
     "vocabulary not a list": (_set("vocabulary", "actions", "idle"), r"vocabulary\.actions"),
     "graph config window": (_set("graph_config", "window", "H", 9), r"graph config window"),
     "graph config zeta string": (
