@@ -96,8 +96,8 @@ class _Common(BaseModel):
     def _seeds(cls, v: int | list[int] | None) -> int | list[int] | None:
         if isinstance(v, int) and not 1 <= v <= 1000:
             raise ValueError("seeds: a count between 1 and 1000, or a list of seeds")
-        if isinstance(v, list) and (not v or len(set(v)) != len(v)):
-            raise ValueError("seeds: a non-empty list without repeats")
+        if isinstance(v, list) and (not v or len(set(v)) != len(v) or len(v) > 1000):
+            raise ValueError("seeds: a non-empty list of at most 1000 seeds without repeats")
         return v
 
     @field_validator("recipe")
@@ -302,6 +302,13 @@ def _parse(path: Path, text: str) -> tuple[Any, dict[tuple, int]]:
         import yaml
 
         try:
+            # an alias repeats a node without its bytes (nested, a few lines expand to
+            # gigabytes): refused before anything is built
+            events = yaml.parse(text)
+            alias = next((e for e in events if isinstance(e, yaml.AliasEvent)), None)
+            if alias is not None:
+                at = f"{path}:{alias.start_mark.line + 1}"
+                raise SweepConfigError(f"{at}: a YAML alias (*name): write every value out")
             data = yaml.safe_load(text)
         except yaml.YAMLError as e:
             mark = getattr(e, "problem_mark", None)
@@ -312,9 +319,16 @@ def _parse(path: Path, text: str) -> tuple[Any, dict[tuple, int]]:
     raise SweepConfigError(f"{path}: a sweep config is .toml, .yaml or .yml")
 
 
+#: the largest sweep config read (a grid of every task, dataset and model is a few kB)
+MAX_CONFIG_BYTES = 1_000_000
+
+
 def load_config(path: Path) -> SweepConfig:
     """Read and validate ``path``; :class:`SweepConfigError` lists every problem with its line."""
     path = Path(path)
+    if path.is_file() and path.stat().st_size > MAX_CONFIG_BYTES:
+        raise SweepConfigError(f"{path}: {path.stat().st_size} bytes, more than a sweep config's "
+                               f"{MAX_CONFIG_BYTES}")  # fmt: skip
     data, where = _parse(path, path.read_text(encoding="utf-8"))
     if not isinstance(data, dict):
         kind = type(data).__name__

@@ -121,3 +121,21 @@ def test_the_shipped_configs_validate():
     for c in configs:
         cfg = load_config(c)
         assert cfg.experiment and cfg.out
+
+
+def test_a_yaml_alias_bomb_is_refused_before_it_expands(tmp_path):
+    """Nine levels of nine aliases each would be 9^9 values: refused at the first alias,
+    naming its line, with nothing built."""
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
+    lines += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, 9)]
+    p = _write(tmp_path, "bomb.yaml", "\n".join(lines) + "\n")
+    with pytest.raises(SweepConfigError, match=rf"{p}:2: a YAML alias"):
+        load_config(p)
+
+
+@pytest.mark.parametrize("seeds", ["1000000000", "[" + ", ".join(map(str, range(1001))) + "]"])
+def test_a_seed_count_or_list_beyond_1000_is_refused(tmp_path, seeds):
+    p = _write(tmp_path, "s.toml", GOOD_TOML.replace("seeds = 2", f"seeds = {seeds}"))
+    with pytest.raises(SweepConfigError, match=r"s\.toml:3: seeds.*1000"):
+        load_config(p)
+
