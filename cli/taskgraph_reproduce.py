@@ -494,7 +494,7 @@ def render(
     """The published page: the title, the provenance block, the figure, the table. ``code``:
     the commit the steps ran (:func:`commit` when the run began; default: now)."""
     rows = [
-        ("date", datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")),
+        ("date", datetime.now(UTC).strftime("%Y-%m-%d")),
         ("machine", machine()),
         ("commit", code if code is not None else commit()),
         ("command", f"`{command}`"),

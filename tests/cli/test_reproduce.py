@@ -179,7 +179,7 @@ def test_a_full_run_publishes_the_table_with_its_provenance_on_top(tmp_path: Pat
     assert page.startswith("# A tiny table\n") and "--smoke" not in page
     head, table = page.split("## The tiny table", 1)  # the table's heading, one level down
     assert table.strip() == TABLE.split("\n", 1)[1].strip()
-    assert re.search(r"^\| date \| \d{4}-\d\d-\d\d \d\d:\d\d UTC \|$", head, re.M), head
+    assert re.search(r"^\| date \| \d{4}-\d\d-\d\d \|$", head, re.M), head
     machine = re.search(r"^\| machine \| (.+) \|$", head, re.M)
     assert machine and re.search(r"\d+ CPUs; torch [\d.]+.*; (no GPU|.+)$", machine[1]), head
     assert f"| command | `taskgraph reproduce {config}` |" in head
