@@ -26,14 +26,14 @@ repeat r + 1), best of ``--repeat``:
 
   The project's own modules are byte-compiled first (:mod:`compileall`, into their
   ``__pycache__``), as any second run of an installed command finds them: an editable install
-  under ``PYTHONDONTWRITEBYTECODE`` (this sandbox sets it) would otherwise recompile them at
-  every start, about 80 ms of each command;
+  under ``PYTHONDONTWRITEBYTECODE`` would otherwise recompile them at every start, about 80 ms
+  of each command;
 * with ``--baseline BIN``: the same two commands with the ``bimacs`` of another checkout's
-  environment (``BIN/bimacs``, e.g. the main branch before a change), in the same interleaved
+  environment (``BIN/bimacs``, e.g. the code before a change), in the same interleaved
   loop, so that before and after see the same load.
 
 The ratio is raw seconds / ingest seconds (higher is faster; 1.0 = ingest takes as long as
-merely reading and decoding). The issue's targets: KIT zips >= 1.6 with 2 cores and >= 0.7 with
+merely reading and decoding). The targets: KIT zips >= 1.6 with 2 cores and >= 0.7 with
 one; the unpacked ZED folder's whole process within 2x of its raw time (ratio >= 0.5).
 
 ``raw`` runs on one core and ``-j 2`` on two, so a ``-j 2`` ratio also measures how much of a
@@ -197,7 +197,6 @@ def main() -> None:
         if f"{name}-folder" in wanted:
             with tarfile.open(tar) as t:
                 t.extractall(unpacked / name, filter="data")
-    load = os.getloadavg()
     scaling: list[float] = []
     pool = mp.get_context("fork").Pool(2)
     table = Table(title=f"ingest vs raw read + decode ({os.cpu_count()} cores)")
@@ -239,8 +238,6 @@ def main() -> None:
         f"ingest's zip reader inflates with {inflater}",
         f"two CPU-bound processes ran at {min(scaling):.2f}-{max(scaling):.2f}x one "
         f"({len(scaling)} checks, one before each repeat of each input; 2.00 = two free cores)",
-        f"load average before the run {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}; "
-        f"after {' '.join(f'{x:.1f}' for x in os.getloadavg())}",
     ]
     for line in notes:
         print(line)

@@ -71,7 +71,6 @@ def main() -> None:
     args = p.parse_args()
     import pandas as pd
 
-    load = os.getloadavg()[0]
     tmp = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
     try:
         sh = shards(tmp)
@@ -84,8 +83,7 @@ def main() -> None:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print(f"8 jobs ({args.model}, {args.epochs} epochs x {args.steps} steps, batch 128, "
-          f"1 torch thread each); load average (1 min) before: {load:.2f}, after: "
-          f"{os.getloadavg()[0]:.2f}")  # fmt: skip
+          "1 torch thread each)")  # fmt: skip
     for k, v in times.items():
         print(f"{k:16s} {v:7.1f} s")
     print(f"speedup 2 vs 1 Ray workers: {times['ray, 1 worker'] / times['ray, 2 workers']:.2f}x"

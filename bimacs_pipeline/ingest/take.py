@@ -45,7 +45,7 @@ class TakeOptions:
     allow_missing_labels: bool = False
     #: the tables' Parquet codec. lz4 by default: these tables are build-graphs' input, and
     #: lz4 encodes them in 30 % less time than zstd, for files 36 % larger (docs/performance.md,
-    #: stop 19).
+    #: "Why lz4").
     #: Not part of :meth:`key`: it changes the bytes, not what they hold, so a finished take
     #: is not rewritten for another codec
     compression: str = "lz4"

@@ -383,7 +383,7 @@ def test_motion_report_of_the_floors_on_real_recordings(real_store):
     """zed/subject_3 held out: hold position's report is its own hold row (no displacement, so
     no gain or direction); constant velocity's agrees with its metric, and points against the
     true displacement one step ahead (the motion reverses within a stride, docs/training.md,
-    stop 10), so that only a negative gain would fit it."""
+    "Scoring bundles, and seed ensembles"), so that only a negative gain would fit it."""
     from taskgraph_models.training.motion_report import motion_report
 
     subject = "zed/subject_3"

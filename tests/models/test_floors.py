@@ -39,7 +39,7 @@ def test_repeat_and_hold_floor_equal_a_direct_count(real_store):
     err = (b["motion"].numpy() - b["pos"].numpy()[:, :, -1:]) * test.std  # metres
     direct = math.sqrt(((err**2).sum(-1) * mask).sum() / mask.sum())
     assert m["motion_rmse_m"] == pytest.approx(direct, rel=1e-5)
-    # the real recordings' floor is high: what the issue measured for zed/subject_3
+    # the real recordings' floor is high: zed/subject_3's repeat-current a_{t+1} and hold RMSE
     assert m["a_next"] == pytest.approx(0.903, abs=2e-3)
     assert m["motion_rmse_m"] == pytest.approx(0.107, abs=2e-3)
 

@@ -14,9 +14,10 @@ from tests._synth import synth_shards
 
 TINY = {"d_mp": 16, "decoder": {"d_ff": 16, "mlp_hidden": 16, "motion_hidden": 8}}
 
-# re-pinned at stop 11 for the copy gate (DecoderConfig.copy_gate): every object prediction
-# mixes in the current object. a_{t+1}, o_{t+1} and the horizon of this 20-step run held; a_F,
-# o_F and the motion moved (stage 2 and the motion decoder see the gated predictions).
+# pinned with the copy gate (DecoderConfig.copy_gate): every object prediction mixes in the
+# current object. Against the pins without it, a_{t+1}, o_{t+1} and the horizon of this 20-step
+# run held; a_F, o_F and the motion moved (stage 2 and the motion decoder see the gated
+# predictions).
 PINNED = {
     "mpnn": {
         "a_next": 0.938811,

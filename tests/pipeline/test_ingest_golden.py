@@ -13,8 +13,8 @@ the goldens were written with and, per table, a digest of its decoded content
 where the installed pyarrow is the goldens' own.
 
 The content digests were computed under pyarrow 26.0.1 from an ingest whose bytes equalled the
-e7e3cb9 goldens. At stop 19 the tables' default codec became lz4 (it was zstd): the sizes and
-sha256 were then rewritten from an lz4 ingest under pyarrow 27.0.0, after checking that every
+e7e3cb9 goldens. When the tables' default codec became lz4 (it was zstd), the sizes and sha256
+were rewritten from an lz4 ingest under pyarrow 27.0.0, after checking that every
 table's content digest was unchanged, so the bytes are pinned for that writer and codec and the
 content still for the e7e3cb9 ingest.
 """

@@ -1,4 +1,4 @@
-"""The stop-10 fast paths against the ways they replace, on hostile input too.
+"""The msgspec fast paths against the ways they replace, on hostile input too.
 
 * frame files decoded by msgspec into typed structs (``parse._objects_streamed``,
   ``parse._relations_streamed``) against the orjson whole-take path that names bad files: where

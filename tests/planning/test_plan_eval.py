@@ -120,7 +120,7 @@ def test_expert_choices_with_promp_motions(library, tmp_path):
 
 # Pinned results: the refactoring of the simulator into ``tabletop_sim`` changed no trial outcome,
 # no robot demonstration byte and no ProMP. Written before the refactoring, on the old code. The
-# library's pin was its bytes, then (stop 10, when numpy 2.4.6 moved the last bits while every
+# library's pin was its bytes, then (when numpy 2.4.6 moved the last bits while every
 # pinned trial, to 6 digits, still held) its floats at 10 significant digits, which a later
 # fresh install broke through the near-zero covariances; it is now (structure digest, float
 # sums) of _library_fingerprint, the sums compared with a tolerance.
@@ -141,11 +141,11 @@ PINNED_TRIALS = {
     ("clear_up", "expert_promp", 5): "expert_promp,clear_up,0,1.0,0.0,,12,False,"
     "13.466666666666667\nexpert_promp,clear_up,1,1.0,0.0,,16,False,13.466666666666667\n",
 }
-# re-pinned for intended changes: issue 13's models and training (copy skip, residual motion,
+# re-pinned for intended changes: the models and training (copy skip, residual motion,
 # beta_MSE on metres, validation); the one Standardiser (float32 centres standardised as
 # offline, RMSEs moved in their 8th digit); the planner deciding on the next segment with the
 # rollout's error variance in the ProMP distance and goal-conditioned ProMPs; the copy gate
-# (stop 11: the motion RMSEs moved, successes and queries did not). The seams must not move it.
+# (the motion RMSEs moved, successes and queries did not). The seams must not move it.
 PINNED_MODEL_TRIALS = (
     HEAD
     + "mpnn,cooking,0,0.0,0.0,0.0359658923341801,32,False,8.0\n"
