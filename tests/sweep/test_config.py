@@ -74,6 +74,10 @@ def test_toml_and_yaml_give_the_same_config_and_defaults_merge(tmp_path):
         ("seeds = 2", "seeds = 0", 3, ["seeds", "between 1 and 1000"]),
         ('tasks = ["cooking"]', 'tasks = ["cookin"]', 11, ["experiment[0].tasks", "'cookin'"]),
         ("[train]\nepochs = 3", "[train]\nepochs = 3\nseed = 4", 7, ["train.seed", "itself"]),
+        ("[train]\nepochs = 3", "[train]\nepochs = -3", 6,
+         ["train.epochs", "greater than or equal to 1"]),
+        ("[train]\nepochs = 3", "[train]\nepochs = 3\nbatch_size = 0", 7, ["train.batch_size"]),
+        ("[train]\nepochs = 3", "[train]\nepochs = 3\nwarmup = -5", 7, ["train.warmup"]),
     ],
 )
 def test_toml_errors_name_file_line_and_key(tmp_path, old, new, line, words):
