@@ -25,6 +25,7 @@ from bimacs_pipeline.errors import BimacsError, FormatVersionError
 from bimacs_pipeline.graphs.format import (
     HDF5_FILE,
     HDF5_TAKE_GROUP,
+    META_FILE,
     PARQUET_DIR,
     SHARD_FORMAT_VERSION,
     ShardLayout,
@@ -128,10 +129,23 @@ def _read_hdf5(folder: Path, meta: ShardMeta) -> list[dict[str, np.ndarray]]:
                 f"{layout.hdf5}: root attribute format_version {v}, shards.json and this toolkit "
                 f"say {SHARD_FORMAT_VERSION}; {rebuild_hint(folder)}"
             )
+        held: list[str] = []  # every take group of the file (a group holding an "action" array)
+        f["takes"].visititems(lambda name, obj: held.append(name) if (
+            isinstance(obj, h5py.Group) and "action" in obj) else None)  # fmt: skip
+        _check_listed(layout.hdf5, folder, len(held), meta)
         for t in meta.takes:
             g = f[HDF5_TAKE_GROUP.format(take_id=t["take_id"])]
             out.append({k: g[k][()] for k in g if k != "instances"})
     return out
+
+
+def _check_listed(file: Path, folder: Path, held: int, meta: ShardMeta) -> None:
+    """Refuse a ``shards.json`` whose take list is not the shard files' (cut or extended after
+    the build): the store would silently hold other takes than the files."""
+    listed = len(meta.takes)
+    if held != listed or len({t["take_id"] for t in meta.takes}) != listed:
+        raise BimacsError(f"{folder / META_FILE}: lists {listed} take graphs, {file} holds "
+                          f"{held} (or a take twice); {rebuild_hint(folder)}")  # fmt: skip
 
 
 def read_table(folder: Path, table: str) -> pa.Table:
@@ -152,6 +166,7 @@ def read_table(folder: Path, table: str) -> pa.Table:
 
 def _read_parquet(folder: Path, meta: ShardMeta) -> list[dict[str, np.ndarray]]:
     takes = read_table(folder, "takes").to_pandas()
+    _check_listed(ShardLayout(folder).table_dir("takes"), folder, len(takes), meta)
     frames = read_table(folder, "frames")
     nodes = read_table(folder, "nodes")
     edges = read_table(folder, "edges")
