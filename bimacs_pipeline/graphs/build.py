@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from bimacs_pipeline.errors import BimacsError
+from bimacs_pipeline.errors import BimacsError, InputError
 from bimacs_pipeline.graphs.config import GraphConfig
 from bimacs_pipeline.graphs.format import META_FILE, SHARD_FORMAT_VERSION, ShardMeta
 from bimacs_pipeline.graphs.store import shard_problems
@@ -148,6 +148,9 @@ def build_graphs(
         for i, rec in enumerate(manifest.takes):
             take = load_take(manifest, rec)
             n_in = take.n_nodes
+            if n_in == 0:  # ingest refuses such a take; a dataset from before it may hold one
+                raise InputError(f"{manifest.root / rec['path']}: no object instance in the "
+                                 "take: re-ingest it (ingest refuses it) or remove it")  # fmt: skip
             take = preprocess(take, cfg.preprocess)
             inferred = False
             if cfg.infer_targets and _needs_targets(take):

@@ -89,6 +89,13 @@ class CanonicalTake:
     stats: dict[str, object]
 
 
+def refuse_empty(raw: RawDetections, where: str) -> None:
+    """A take none of whose frames lists an object has nothing to build a graph of."""
+    if not len(raw.frame):
+        raise IngestError(where.format(frame=0), f"no object in any of the take's "
+                          f"{raw.n_frames} frames (every frame file is an empty list)")  # fmt: skip
+
+
 def canonicalise(
     raw: RawDetections,
     profile: SourceProfile,
@@ -97,6 +104,7 @@ def canonicalise(
 ) -> CanonicalTake:
     """Build the ``objects`` (dense, canonical) and ``detections`` (raw) tables of one take."""
     T, E = raw.n_frames, len(raw.frame)
+    refuse_empty(raw, where)
     # classes and instances, resolved per distinct raw spelling (few), not per entry
     cls_codes, cls_names = _factorize(raw.class_name)
     cls_canon = [class_of(c, profile) for c in cls_names]
