@@ -93,6 +93,10 @@ class WindowSpec:
             raise ValueError(f"window sizes must be integers in 1..{MAX_WINDOW}, got {bad}")
 
 
+#: the speed factors accepted (a copy played at s holds n_frames / s frames)
+SPEED_RANGE = (0.25, 4.0)
+
+
 @dataclass(frozen=True)
 class GraphConfig:
     """Everything that decides the content of a graph shard."""
@@ -113,10 +117,13 @@ class GraphConfig:
     targets: TargetConfig = field(default_factory=TargetConfig)
 
     def __post_init__(self) -> None:
-        bad = [s for s in self.speeds
-               if isinstance(s, bool) or not isinstance(s, numbers.Real) or not s > 0]  # fmt: skip
-        if bad:  # refused here, before a build resamples anything
-            raise ValueError(f"speed factors must be numbers > 0, got {list(self.speeds)}")
+        lo, hi = SPEED_RANGE
+        bad = [s for s in self.speeds if isinstance(s, bool)
+               or not isinstance(s, numbers.Real) or not lo <= s <= hi]  # fmt: skip
+        if bad or len(self.speeds) > 8:  # refused here, before a build resamples anything
+            raise ValueError(f"speed factors must be at most 8 numbers from {lo:g} to {hi:g} (a "
+                             f"copy at speed s holds 1/s times the frames), got "
+                             f"{list(self.speeds)}")  # fmt: skip
 
     def to_dict(self) -> dict:
         return to_dict(self)

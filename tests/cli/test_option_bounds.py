@@ -72,3 +72,15 @@ def test_a_value_under_the_bound_is_one_usage_line(cli, name, param):
     lines = [x for x in r.stderr.splitlines() if x.strip()]
     assert r.exit_code == 2 and len(lines) == 1, r.output
     assert param.opts[0] in lines[0] or "Invalid value" in lines[0], lines
+
+
+@pytest.mark.parametrize("speeds", ["0.0001", "1e6", "0", "nan", ",".join(["1.1"] * 9)])
+def test_speed_factors_are_bounded_before_any_take_is_read(tmp_path, speeds):
+    """A copy at speed s holds 1/s times the take's frames: 0.0001 grew memory past 4 GB; the
+    dataset here does not even exist, so the check comes first."""
+    r = CliRunner().invoke(bimacs.app, ["build-graphs", str(tmp_path / "nowhere"), "--out",
+                                        str(tmp_path / "sh"), "--speeds", speeds])  # fmt: skip
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert r.exit_code == 2 and len(lines) == 1, r.output
+    assert "speed factors must be at most 8 numbers from 0.25 to 4" in lines[0]
+    assert not (tmp_path / "sh").exists()
