@@ -30,14 +30,18 @@ import torch
 from pydantic import Field
 
 from bimacs_pipeline.config_io import to_dict
-from bimacs_pipeline.errors import BimacsError
+from bimacs_pipeline.errors import BimacsError, InputError
+from bimacs_pipeline.graphs.config import WindowSpec
 from bimacs_pipeline.graphs.store import GraphStore
 from bimacs_pipeline.io import atomic_write_json
 from bimacs_pipeline.vocab import Vocabulary
 from taskgraph_models.bundle import CONFIG, Bundle, load_optimizer_state, read_config
+from taskgraph_models.bundle_schema import MAX_PARAMETERS
 from taskgraph_models.data import GraphWindows, validation_takes
 from taskgraph_models.device import DEVICE_PATTERN, resolve_device, to_device
 from taskgraph_models.models import build_model, make_config
+from taskgraph_models.models.configuration import ModelConfig
+from taskgraph_models.models.registry import count_parameters
 from taskgraph_models.training.floors import (
     duration_survival,
     floor_metrics,
@@ -190,6 +194,20 @@ def scaled(batch: dict[str, torch.Tensor], sigma: float,
     return batch | {"pos": pos_s, "motion": motion_s}
 
 
+def sized_config(model_name: str, vocab: Vocabulary, window: WindowSpec,
+                 overrides: dict | None) -> ModelConfig:
+    """The model's config with ``overrides``, refused (naming them) when it would build more
+    parameters than a bundle loads (``MAX_PARAMETERS``, counted on the meta device, which
+    allocates nothing): a width inside its own bound can still make a model of gigabytes."""
+    config = make_config(model_name, vocab, window=window, **(overrides or {}))
+    with torch.device("meta"):
+        n = count_parameters(build_model(model_name, config=config))["total"]
+    if n > MAX_PARAMETERS:
+        raise InputError(f"model {model_name} with {overrides or {}}: {n:,} parameters, more "
+                         f"than the {MAX_PARAMETERS:,} a bundle loads")  # fmt: skip
+    return config
+
+
 def train_run(
     store: GraphStore,
     train_takes: np.ndarray,
@@ -246,7 +264,8 @@ def train_run(
     elif init_from is not None:
         model = Bundle.from_pretrained(init_from, vocab, window).model
     else:
-        model = build_model(model_name, vocab, window=window, **(model_overrides or {}))
+        model = build_model(model_name, config=sized_config(model_name, vocab, window,
+                                                             model_overrides))  # fmt: skip
         if model.decoder.cfg.successor_prior:  # from the fit takes only, never validation
             model.decoder.init_successor_prior(torch.as_tensor(successor_log_prior(train_ds)))
         if model.decoder.cfg.timing_prior:  # the same: the fit takes' durations and successors
