@@ -285,8 +285,14 @@ class ZipSource(Source):
                 self.describe(name),
                 f"member expands {size / max(csize, 1):.0f} times (limit {rules.MAX_EXPANSION})",
             )
-        if method not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or flags & 0x1:
-            with self._zipfile().open(name) as f:  # bzip2, lzma, encrypted: the slow reader
+        if flags & 0x1:
+            raise IngestError(self.describe(name), "an encrypted zip member: give the release "
+                              "unencrypted")  # fmt: skip
+        if method not in _ZIP_METHODS:
+            raise IngestError(self.describe(name), f"zip compression method {method} is not "
+                              "supported (stored, deflate, bzip2 and lzma are)")  # fmt: skip
+        if method not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            with self._zipfile().open(name) as f:  # bzip2, lzma: the standard library's reader
                 return f.read(rules.MAX_MEMBER_BYTES + 1)
         return read_member(self._mapping(), entry, name)
 
@@ -299,6 +305,10 @@ class ZipSource(Source):
         if isinstance(entries, ZipEntries):
             return entries.hints(names)
         return super().digest_hints(names)
+
+
+#: the zip compression methods a member may use (Python's zipfile reads these)
+_ZIP_METHODS = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA)
 
 
 class TarSource(Source):

@@ -1,0 +1,52 @@
+"""A zip member ingest cannot read as data (the encryption flag set, an unknown compression
+method) fails its take with one message naming the archive, the member and why: never an
+"unexpected RuntimeError" with a traceback in the manifest."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+from bimacs_pipeline.ingest.manifest import read_manifest
+from bimacs_pipeline.ingest.run import ingest
+from bimacs_pipeline.synth import SynthConfig, generate
+
+ZIP = "bimacs_derived_data_3d_objects.zip"
+
+
+@pytest.fixture(scope="module")
+def release(tmp_path_factory):
+    rel = tmp_path_factory.mktemp("zipm") / "rel"
+    generate(rel, SynthConfig(subjects=1, takes=1, fps_15_fraction=0.0, seed=8,
+                              tasks=("task_1_k_cooking",)))  # fmt: skip
+    return rel
+
+
+def _flag_encrypted(data: bytearray) -> None:
+    for sig, flag_at in ((b"PK\x01\x02", 8), (b"PK\x03\x04", 6)):  # central and local header
+        i = data.find(sig)
+        data[i + flag_at] |= 1
+
+
+def _unknown_method(data: bytearray) -> None:
+    for sig, method_at in ((b"PK\x01\x02", 10), (b"PK\x03\x04", 8)):
+        i = data.find(sig)
+        data[i + method_at : i + method_at + 2] = (99).to_bytes(2, "little")
+
+
+@pytest.mark.parametrize("damage,words", [
+    (_flag_encrypted, "an encrypted zip member"),
+    (_unknown_method, "zip compression method 99 is not supported"),
+])  # fmt: skip
+def test_an_unreadable_member_fails_its_take_in_one_message(release, tmp_path, damage, words):
+    rel = tmp_path / "rel"
+    shutil.copytree(release, rel)
+    data = bytearray((rel / ZIP).read_bytes())
+    damage(data)
+    (rel / ZIP).write_bytes(bytes(data))
+    ingest([rel], tmp_path / "ds", name="synth", jobs=1)
+    (failed,) = read_manifest(tmp_path / "ds").data["failed"]
+    msg = failed["error"]
+    assert msg.startswith(f"{rel / ZIP}:") and "3d_objects/frame_0.json: " + words in msg, msg
+    assert "unexpected" not in msg and "Traceback" not in msg and "\n" not in msg
