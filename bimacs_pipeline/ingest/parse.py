@@ -107,6 +107,9 @@ def loads(data: bytes, where: str | Callable[[], str], orjson_failed: bool = Fal
             pass
     try:
         return json.loads(data)  # accepts NaN / Infinity literals
+    except RecursionError:  # orjson stops at 1024 levels; the standard library recurses
+        what = "JSON nested too deeply (a frame file is a list of flat objects)"
+        raise IngestError(where if isinstance(where, str) else where(), what) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         what = "empty file" if not data.strip() else f"invalid or truncated JSON ({e})"
         raise IngestError(where if isinstance(where, str) else where(), what) from None

@@ -1,5 +1,6 @@
-"""A zip member ingest cannot read as data (the encryption flag set, an unknown compression
-method) fails its take with one message naming the archive, the member and why: never an
+"""A member ingest cannot read as data (the encryption flag set, an unknown compression
+method, JSON nested past any reader's depth) fails its take with one message naming the archive,
+the member and why: never an
 "unexpected RuntimeError" with a traceback in the manifest."""
 
 from __future__ import annotations
@@ -50,3 +51,21 @@ def test_an_unreadable_member_fails_its_take_in_one_message(release, tmp_path, d
     msg = failed["error"]
     assert msg.startswith(f"{rel / ZIP}:") and "3d_objects/frame_0.json: " + words in msg, msg
     assert "unexpected" not in msg and "Traceback" not in msg and "\n" not in msg
+
+
+def test_a_deeply_nested_frame_file_fails_its_take_naming_it(release, tmp_path):
+    """200,000 nested lists: orjson refuses them, the standard library's reader would recurse
+    past Python's limit; the take fails naming the file, in one line."""
+    import zipfile
+
+    rel = tmp_path / "rel"
+    shutil.copytree(release, rel)
+    with zipfile.ZipFile(release / ZIP) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    with zipfile.ZipFile(rel / ZIP, "w") as z:
+        for n, data in members.items():
+            z.writestr(n, b"[" * 200_000 + b"]" * 200_000 if n.endswith("frame_3.json") else data)
+    ingest([rel], tmp_path / "ds", name="synth", jobs=1)
+    (failed,) = read_manifest(tmp_path / "ds").data["failed"]
+    assert failed["error"].endswith("3d_objects/frame_3.json: JSON nested too deeply (a frame "
+                                    "file is a list of flat objects)"), failed["error"]  # fmt: skip
