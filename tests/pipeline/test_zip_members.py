@@ -1,7 +1,6 @@
 """A member ingest cannot read as data (the encryption flag set, an unknown compression
-method, JSON nested past any reader's depth) fails its take with one message naming the archive,
-the member and why: never an
-"unexpected RuntimeError" with a traceback in the manifest."""
+method, JSON nested past any reader's depth) fails its take with one message naming the
+archive, the member and why: never an "unexpected" error with a traceback in the manifest."""
 
 from __future__ import annotations
 
