@@ -332,11 +332,11 @@ def shell_line(argv: list[str]) -> str:
 # --- the work folder -------------------------------------------------------------------------
 
 
-def prepare_out(out: Path, config: Path, smoke: bool) -> None:
+def prepare_out(out: Path, config: Path, smoke: bool) -> bool:
     """Make ``out`` ready: a --smoke run starts from an empty folder (a previous smoke folder
     of the same config is cleared; any other non-empty folder is refused); a full run keeps
     what it finds (its commands skip finished work) unless a smoke run or another config
-    wrote it."""
+    wrote it. Returns whether the run continues one that this config began there."""
     marker = out / MARKER
     mine = {"config": str(config.resolve()), "smoke": smoke}
     if out.exists() and any(out.iterdir()):
@@ -358,8 +358,13 @@ def prepare_out(out: Path, config: Path, smoke: bool) -> None:
             )
         elif smoke:
             shutil.rmtree(out)
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            marker.write_text(json.dumps(mine) + "\n")
+            return True
     out.mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps(mine) + "\n")
+    return False
 
 
 # --- running ---------------------------------------------------------------------------------
@@ -490,6 +495,7 @@ def render(
     figure: str | None,
     smoke: bool,
     code: str | None = None,
+    continued: bool = False,
 ) -> str:
     """The published page: the title, the provenance block, the figure, the table. ``code``:
     the commit the steps ran (:func:`commit` when the run began; default: now)."""
@@ -498,7 +504,10 @@ def render(
         ("machine", machine()),
         ("commit", code if code is not None else commit()),
         ("command", f"`{command}`"),
-        ("wall time", f"{_clock(total)} (the whole run, {_steps(len(commands))})"),
+        ("wall time", f"{_clock(total)} " + (
+            f"(this invocation, {_steps(len(commands))}; it continued an earlier run in the same "
+            "folder, whose finished work it skipped)" if continued
+            else f"(the whole run, {_steps(len(commands))})")),
     ]
     head = [f"# {cfg.title}", ""]
     if smoke:
@@ -584,7 +593,7 @@ def reproduce(
         for c in commands:
             typer.echo(shell_line(c.argv) + (f" > {_shown(str(c.stdout))}" if c.stdout else ""))
         return
-    prepare_out(out, config, smoke)
+    continued = prepare_out(out, config, smoke)
     t0, code = time.perf_counter(), commit()  # the code the steps run, not what is there later
     times = run_steps(commands, out, quiet, smoke)
     values = _values(cfg, out, smoke)[0]
@@ -604,6 +613,7 @@ def reproduce(
         figure,
         smoke,
         code,
+        continued,
     )
     targets = [out / "published"]
     if publish and not smoke:

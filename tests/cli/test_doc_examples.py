@@ -70,6 +70,9 @@ NOT_RUN: dict[tuple[str, str], str] = {
     ("docs/results.md", "taskgraph reproduce configs/reproduce/mixed_loso.toml"):
         "a full reproduce run trains for hours on CPU; tests/cli/test_reproduce.py runs its smoke "
         "form",
+    ("docs/results.md", "taskgraph reproduce configs/reproduce/later_takes.toml"):
+        "a full reproduce run trains for hours on CPU; tests/cli/test_reproduce.py runs its smoke "
+        "form",
     ("docs/results.md", "taskgraph reproduce configs/reproduce/encoders.toml"):
         "a full reproduce run trains for hours on CPU; tests/cli/test_reproduce.py runs its smoke "
         "form",

@@ -193,6 +193,10 @@ def test_a_full_run_publishes_the_table_with_its_provenance_on_top(tmp_path: Pat
     assert (tmp_path / "w" / "published" / "tiny.md").read_text() == page
     code, lines = _run(str(config), "--publish-to", str(target), "--out", str(tmp_path / "w"))
     assert code == 0, lines
+    again = (target / "tiny.md").read_text()  # it says that it measured only its own part
+    assert re.search(r"^\| wall time \| \d+:\d\d:\d\d \(this invocation, 2 steps; it "
+                     r"continued an earlier run in the same folder, whose finished work it "
+                     r"skipped\) \|$", again, re.M), again  # fmt: skip
 
 
 def test_no_publish_keeps_the_page_in_the_work_folder(tmp_path: Path) -> None:
