@@ -108,6 +108,7 @@ def plan_eval_cmd(
 ) -> None:
     """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE), with
     the recipe's planner settings (every PlannerConfig field is an option)."""
+    from bimacs_pipeline.vocab import DEFAULT_VOCABULARY
     from taskgraph_models.bundle import Bundle
     from taskgraph_models.planning.evaluate import build_library, plan_eval
     from taskgraph_models.planning.library import ProMPLibrary
@@ -118,7 +119,9 @@ def plan_eval_cmd(
     if policy == "model":
         if checkpoint is None:
             raise typer.BadParameter("--checkpoint is required with --policy model")
-        bundle = Bundle.from_pretrained(checkpoint)
+        # the simulator speaks the toolkit's vocabulary: a bundle recording another order of
+        # the same names would read every action and object id as another one
+        bundle = Bundle.from_pretrained(checkpoint, expect_vocabulary=DEFAULT_VOCABULARY)
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task(f"plan-eval {task}: trials", total=trials)
         plan_eval(task, trials, lib, out, bundle, cfg=settings.planner, seed=seed,

@@ -75,3 +75,31 @@ def test_a_tampered_library_is_one_line_naming_the_field(library, tmp_path, case
     lines = [x for x in r.stderr.splitlines() if x.strip()]
     assert r.exit_code == 2 and len(lines) == 1, r.output
     assert str(bad) in lines[0] and field in lines[0] and "internal error" not in lines[0]
+
+
+def test_plan_eval_refuses_a_bundle_whose_vocabulary_is_reordered(library, tmp_path):
+    """Same names, another order: every id would mean another action or object in the
+    simulator, which speaks the toolkit's vocabulary; the bundle is refused naming its file."""
+    import dataclasses
+
+    from bimacs_pipeline.graphs.config import GraphConfig, WindowSpec
+    from bimacs_pipeline.preprocess.standardise import Standardiser
+    from bimacs_pipeline.vocab import DEFAULT_VOCABULARY
+    from taskgraph_models.bundle import Bundle
+    from taskgraph_models.models import build_model
+
+    window = WindowSpec(H=4, S=5, P=3, n_past=4)
+    model = build_model("decoder_only", d_mp=16, window=window, decoder={"d_ff": 16})
+    norm = Standardiser(mean=(0.0, 0.0, -1.0), std=(0.3, 0.3, 0.3))
+    actions = DEFAULT_VOCABULARY.actions
+    swapped = dataclasses.replace(DEFAULT_VOCABULARY, actions=(actions[1], actions[0],
+                                                              *actions[2:]))  # fmt: skip
+    Bundle("decoder_only", model, swapped, norm, GraphConfig(window)).save_pretrained(
+        tmp_path / "b")  # fmt: skip
+    args = ["plan-eval", "--policy", "model", "--checkpoint", str(tmp_path / "b"), "--library",
+            str(library), "--task", "cooking", "--trials", "1", "--out", str(tmp_path / "o")]
+    r = CliRunner().invoke(app, args)
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert r.exit_code == 2 and len(lines) == 1, r.output
+    assert str(tmp_path / "b") in lines[0] and "vocabulary differs" in lines[0]
+    assert not (tmp_path / "o" / "trials.csv").exists()
