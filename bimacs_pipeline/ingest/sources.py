@@ -322,6 +322,7 @@ class TarSource(Source):
         self._members: tuple[dict[str, bytes], dict[str, str]] | None = None  # bytes, hints
         self._all: list[str] = []  # every wanted name, as often as the archive holds it
         self._oversize: dict[str, int] = {}  # member -> size, over the limit: never read
+        self._links: dict[str, str] = {}  # member -> what the link points at: never followed
 
     def __getstate__(self) -> dict:
         return {**super().__getstate__(), "_members": None}  # bytes travel with the tasks
@@ -338,6 +339,13 @@ class TarSource(Source):
                     raw = tar.fileobj  # members are read in archive order: seeks go forward
                     assert raw is not None
                     for member in tar:
+                        if (member.issym() or member.islnk()) and member.name.endswith(
+                                _WANTED_SUFFIXES):  # listed, so its take names it; never read
+                            name = member.name.removeprefix("./")
+                            self._all.append(name)
+                            self._links[name] = member.linkname
+                            hints[name], blobs[name] = f"tar-link:{member.linkname}", b""
+                            continue
                         if member.isfile() and member.name.endswith(_WANTED_SUFFIXES):
                             name = member.name.removeprefix("./")
                             self._all.append(name)
@@ -371,13 +379,19 @@ class TarSource(Source):
     def _read(self, name: str) -> bytes:
         if name in self._oversize:
             self._too_big(name, self._oversize[name])
+        self._load()
+        if name in self._links:
+            to = self._links[name]
+            raise IngestError(self.describe(name), f"a link in the archive (to {to!r}), not a "
+                              "file: archive the file itself")  # fmt: skip
         return self._load()[0][name]
 
     def digest_hint(self, name: str) -> str:
         return self._load()[1][name]
 
     def held(self, name: str) -> bytes | None:
-        return None if name in self._oversize else self._load()[0][name]
+        self._load()
+        return None if name in self._oversize or name in self._links else self._members[0][name]
 
 
 def open_source(path: str | Path) -> Source:

@@ -68,3 +68,30 @@ def test_a_deeply_nested_frame_file_fails_its_take_naming_it(release, tmp_path):
     (failed,) = read_manifest(tmp_path / "ds").data["failed"]
     assert failed["error"].endswith("3d_objects/frame_3.json: JSON nested too deeply (a frame "
                                     "file is a list of flat objects)"), failed["error"]  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", ["symlink", "hardlink"])
+def test_a_link_member_of_a_tar_fails_its_take_as_a_link(tmp_path, kind):
+    """A frame file archived as a link (to another frame, or outside the archive) is refused as
+    a link, naming the member and where it points; it is never followed nor called missing."""
+    import io
+    import tarfile
+
+    rel = tmp_path / "rel"
+    generate(rel, SynthConfig(subjects=1, takes=1, fps_15_fraction=0.0, seed=8,
+                              tasks=("task_1_k_cooking",), format="dir"))  # fmt: skip
+    tar_path = tmp_path / "release.tar"
+    with tarfile.open(tar_path, "w") as tar:
+        for p in sorted(rel.rglob("*")):
+            name = p.relative_to(tmp_path).as_posix()
+            if p.is_file() and name.endswith("3d_objects/frame_2.json"):
+                info = tarfile.TarInfo(name)
+                info.type = tarfile.SYMTYPE if kind == "symlink" else tarfile.LNKTYPE
+                info.linkname = "/etc/passwd" if kind == "symlink" else name.replace("_2", "_1")
+                tar.addfile(info)
+            elif p.is_file():
+                tar.addfile(tar.gettarinfo(p, name), io.BytesIO(p.read_bytes()))
+    ingest([tar_path], tmp_path / "ds", source="kit", name="synth", jobs=1)
+    (failed,) = read_manifest(tmp_path / "ds").data["failed"]
+    assert "3d_objects/frame_2.json: a link in the archive (to " in failed["error"], failed
+    assert "missing" not in failed["error"]
