@@ -88,6 +88,10 @@ class PreprocessConfig:
                         f"{where}.{name}: a mapping of {sorted(known)} expected, got {over[name]!r}"
                     )
                 stages[name] = replace(cur, **over[name])
+        for k in ("enable", "disable"):
+            names = over.get(k, ())
+            if not isinstance(names, list | tuple) or not all(isinstance(x, str) for x in names):
+                raise ValueError(f"{where}.{k}: a list of stage names expected, got {names!r}")
         switch = {k: set(over.get(k, ())) for k in ("enable", "disable")}
         if unknown := sorted((switch["enable"] | switch["disable"]) - set(STAGES)):
             raise ValueError(f"{where}: unknown stages {unknown}; known: {list(STAGES)}")

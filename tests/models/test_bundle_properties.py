@@ -127,6 +127,7 @@ def _load_or_refuse(path: Path) -> Bundle | None:
 @example(mutation=("delete", 0, None, False))
 @example(mutation=("extra", 0, 1, False))
 @example(mutation=("set", 2, -(2**63) - 1, False))  # an integer orjson cannot write
+@example(mutation=("set", 325, None, False))  # a profile's enable list set to null
 @example(mutation=("set", 1, [], False))  # "model": [] (was a TypeError: unhashable)
 def test_mutated_config_loads_or_is_a_bundle_error(run, mutation):
     run_dir, d, paths, weights = run

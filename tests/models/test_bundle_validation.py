@@ -99,6 +99,10 @@ CONFIG_CASES = {
         _set("graph_config", "relation_settings", "default_zeta_m", "x"),
         r"graph_config\.relation_settings\.default_zeta_m",
     ),
+    "profile stages null": (
+        _set("graph_config", "preprocess", "by_profile", "zed", "enable", None),
+        r"by_profile\['zed'\]\.enable: a list of stage names",
+    ),
     "checksum malformed": (_set("sha256", "model.safetensors", "abc"), r"sha256"),
     "metrics string": (_set("metrics", "a_next", "high"), r"metrics\.a_next"),
 }
