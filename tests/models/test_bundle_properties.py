@@ -7,6 +7,8 @@ library writes JSON (``NaN`` literals) and as orjson does (NaN as null). Mutatio
 ``model.safetensors``: truncation and bit flips, with the recorded checksum left alone (then
 only a checksum error is acceptable) or rewritten to match (a deliberate tamper: the
 safetensors reader must still fail cleanly). Every case that once failed stays an ``@example``.
+The examples are derandomised (the same on every run, so that a failure reproduces), as the
+ingest property suites' are; a wider search is the same test with more ``max_examples``.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from bimacs_pipeline.io import sha256_file
 from taskgraph_models.bundle import Bundle, BundleError, load_optimizer_state
 from tests._tiny_bundle import tiny_run
 
-SETTINGS = settings(max_examples=40, deadline=None, database=None,
+SETTINGS = settings(max_examples=40, deadline=None, database=None, derandomize=True,
                     suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
 MAX_SECONDS = 5.0  # a refusal is a validation, not an allocation
 MAX_RSS_GROWTH_KIB = 500_000
