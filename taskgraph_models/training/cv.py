@@ -194,18 +194,6 @@ def ensemble_scores_cv(
     return scored
 
 
-def ensemble_rows(
-    store: GraphStore,
-    runs: Sequence[CVRun],
-    out: Path,
-    tasks: Sequence[str] | None = None,
-    device: str = "cpu",
-) -> list[dict]:
-    """One row per (model, held-out subject) with two or more finished ``runs``: the seed
-    ensemble of their ``final/`` bundles on the fold's test takes (seed -1)."""
-    return ensemble_scores_cv(store, runs, out, tasks, device).rows
-
-
 def run_take_rows(
     store: GraphStore,
     runs: Sequence[CVRun],
@@ -246,7 +234,7 @@ def aggregate(
     device: str = "cpu",
 ) -> pd.DataFrame:
     """The floors of every fold, then one row per finished run (and, with ``ensemble``, per
-    fold's seed ensemble: :func:`ensemble_rows`); writes the tables and the plot (``missing``:
+    fold's seed ensemble: :func:`ensemble_scores_cv`); writes the tables and the plot (``missing``:
     runs without a result, listed in the summary), and the same rows per test take
     (``per_take.csv``, ``per_take.md``: :func:`floor_scores`, :func:`run_take_rows`,
     :func:`ensemble_scores_cv`). Returns the pooled rows."""
@@ -294,7 +282,7 @@ def cross_validate(
 ) -> pd.DataFrame:
     """Run (or resume) every fold and seed of every model, one after another in this process;
     write the tables and the plot (``taskgraph sweep`` runs the same grid on an executor).
-    ``ensemble``: add each fold's seed ensemble (:func:`ensemble_rows`). Every run folder
+    ``ensemble``: add each fold's seed ensemble (:func:`ensemble_scores_cv`). Every run folder
     records its job (``shards``, the folder the store was read from, ``recipe`` and
     ``settings`` go into it) and a folder holding another job is refused
     (:mod:`.identity`)."""
