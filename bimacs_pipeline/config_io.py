@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 import typing
 from typing import Any, TypeVar
 
@@ -46,3 +47,47 @@ def from_dict(cls: type[C], d: dict[str, Any]) -> C:
             value = frozenset(value)
         kwargs[key] = value
     return cls(**kwargs)
+
+
+# --- the line of each key of a config file ---------------------------------------------------
+
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
+_KEY = re.compile(r"^\s*([A-Za-z0-9_\-.\"' ]+?)\s*=")
+
+
+def toml_lines(text: str) -> dict[tuple, int]:
+    """Where each table and key of a TOML file starts: path -> 1-based line (tomllib keeps no
+    positions), for errors that name the line. Array-of-tables headers count their index, like
+    the parsed data; a sub-table of an array of tables belongs to its latest element."""
+    where: dict[tuple, int] = {}
+    counts: dict[tuple, int] = {}
+    current: tuple = ()
+    for n, line in enumerate(text.splitlines(), 1):
+        if m := _HEADER.match(line):
+            parts = tuple(p.strip().strip("\"'") for p in m[2].split("."))
+            # a sub-table of an array of tables belongs to its latest element
+            path: tuple = ()
+            for p in parts[:-1]:
+                path += (p,)
+                if path in counts:
+                    path += (counts[path] - 1,)
+            path += (parts[-1],)
+            if m[1] == "[[":
+                counts[path] = counts.get(path, 0) + 1
+                where.setdefault(path, n)
+                path += (counts[path] - 1,)
+            current = path
+            where.setdefault(current, n)
+        elif m := _KEY.match(line):
+            keys = tuple(k.strip().strip("\"'") for k in m[1].split("."))
+            where.setdefault(current + keys, n)
+    return where
+
+
+def dotted(loc: tuple) -> str:
+    """A key path as written in errors: ``experiment[0].train.lr``; ``(top level)`` for ()."""
+    out = ""
+    for p in loc:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "(top level)"
+

@@ -35,6 +35,7 @@ import pydantic
 import typer
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
+from bimacs_pipeline.config_io import dotted, toml_lines
 from bimacs_pipeline.errors import BimacsError
 from bimacs_taskgraph_cli.errors import console, fail
 from bimacs_taskgraph_cli.progress import CommandProgress, QuietOpt
@@ -198,36 +199,9 @@ def _check_text(text: str, known: set[str], lists: set[str], loc: tuple) -> None
 
 # --- reading, with the line of each key ----------------------------------------------------
 
-_HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z0-9_.\-]+)\s*\]\]?")
-_KEY = re.compile(r"^\s*([A-Za-z0-9_\-]+)\s*=")
-
-
-def _toml_lines(text: str) -> dict[tuple, int]:
-    """Where the tables and keys of a TOML file start (tomllib keeps no positions): path ->
-    1-based line; an ``[[array]]`` header counts its index, like the parsed data."""
-    where: dict[tuple, int] = {}
-    counts: dict[str, int] = {}
-    current: tuple = ()
-    for n, line in enumerate(text.splitlines(), 1):
-        if m := _HEADER.match(line):
-            name = m[2]
-            if m[1] == "[[":
-                counts[name] = counts.get(name, 0) + 1
-                current = (name, counts[name] - 1)
-            else:
-                current = tuple(name.split("."))
-            where.setdefault(current, n)
-        elif m := _KEY.match(line):
-            where.setdefault((*current, m[1]), n)
-    return where
-
-
 def _at(path: Path, where: dict[tuple, int], loc: tuple) -> str:
     line = next((where[loc[:k]] for k in range(len(loc), 0, -1) if loc[:k] in where), None)
-    dotted = ""
-    for p in loc:
-        dotted += f"[{p}]" if isinstance(p, int) else (f".{p}" if dotted else str(p))
-    return f"{path}{f':{line}' if line else ''}: {dotted or '(top level)'}"
+    return f"{path}{f':{line}' if line else ''}: {dotted(loc)}"
 
 
 def load_config(path: Path) -> ReproduceConfig:
@@ -240,7 +214,7 @@ def load_config(path: Path) -> ReproduceConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ReproduceConfigError(f"{path}: not valid TOML: {e}") from None
-    where = _toml_lines(text)
+    where = toml_lines(text)
     try:
         return ReproduceConfig.model_validate(data)
     except pydantic.ValidationError as e:
@@ -452,21 +426,14 @@ def machine() -> str:
 
 def commit() -> str | None:
     """The checked-out commit, marked where the tree has uncommitted changes; None without git."""
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=REPO, check=True, capture_output=True,
+                              text=True).stdout  # fmt: skip
+
     try:
-        head = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=REPO,
-            check=True,
-            capture_output=True,
-            text=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=REPO,
-            check=True,
-            capture_output=True,
-            text=True,
-        ).stdout
+        head = git("rev-parse", "--short", "HEAD").strip()
+        dirty = git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.CalledProcessError):
         return None
     return f"{head}{' (with uncommitted changes)' if dirty.strip() else ''}"

@@ -38,6 +38,7 @@ from typing import Any, Literal
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from bimacs_pipeline.config_io import dotted, toml_lines
 from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.vocab import resolve_task
 from taskgraph_models.models import MODELS, make_config
@@ -225,38 +226,6 @@ def resolved(cfg: SweepConfig, e: Experiment) -> Resolved:
 
 # --- reading, with line numbers ------------------------------------------------------------
 
-_HEADER = re.compile(r"^\s*(\[\[?)\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
-_KEY = re.compile(r"^\s*([A-Za-z0-9_\-.\"' ]+?)\s*=")
-
-
-def _toml_lines(text: str) -> dict[tuple, int]:
-    """Where each table and key of a TOML file starts: path -> 1-based line (tomllib keeps no
-    positions). Array-of-tables headers count their index, like the parsed data."""
-    where: dict[tuple, int] = {}
-    counts: dict[tuple, int] = {}
-    current: tuple = ()
-    for n, line in enumerate(text.splitlines(), 1):
-        if m := _HEADER.match(line):
-            parts = tuple(p.strip().strip("\"'") for p in m[2].split("."))
-            # a sub-table of an array of tables belongs to its latest element
-            path: tuple = ()
-            for p in parts[:-1]:
-                path += (p,)
-                if path in counts:
-                    path += (counts[path] - 1,)
-            path += (parts[-1],)
-            if m[1] == "[[":
-                counts[path] = counts.get(path, 0) + 1
-                where.setdefault(path, n)
-                path += (counts[path] - 1,)
-            current = path
-            where.setdefault(current, n)
-        elif m := _KEY.match(line):
-            keys = tuple(k.strip().strip("\"'") for k in m[1].split("."))
-            where.setdefault(current + keys, n)
-    return where
-
-
 def _yaml_lines(text: str) -> dict[tuple, int]:
     import yaml
 
@@ -285,17 +254,10 @@ def _line(where: dict[tuple, int], loc: tuple) -> int | None:
     return 1
 
 
-def _dotted(loc: tuple) -> str:
-    out = ""
-    for p in loc:
-        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
-    return out or "(top level)"
-
-
 def _parse(path: Path, text: str) -> tuple[Any, dict[tuple, int]]:
     if path.suffix == ".toml":
         try:
-            return tomllib.loads(text), _toml_lines(text)
+            return tomllib.loads(text), toml_lines(text)
         except tomllib.TOMLDecodeError as e:
             raise SweepConfigError(f"{path}: not valid TOML: {e}") from None
     if path.suffix in (".yaml", ".yml"):
@@ -349,7 +311,7 @@ def load_config(path: Path) -> SweepConfig:
                 loc += (m[1],)
                 msg = msg[m.end():]
             line = _line(where, loc)
-            problems.append(f"{path}:{line or '?'}: {_dotted(loc)}: {msg}")
+            problems.append(f"{path}:{line or '?'}: {dotted(loc)}: {msg}")
         raise SweepConfigError("; ".join(problems)) from None
 
 
@@ -364,15 +326,15 @@ def with_overrides(cfg: SweepConfig, given: dict[str, Any], recipe: str | None,
     if recipe is not None:
         named(recipe)  # an unknown name is the recipe's own error
     train, model, decoder, top = {}, {}, {}, {}
-    for dotted, value in given.items():
-        section, _, key = dotted.partition(".")
+    for name, value in given.items():
+        section, _, key = name.partition(".")
         if section in ("train", "decoder", "model") and key:
-            v = check_value(section, key, value, f"{where} {dotted}={value}")
+            v = check_value(section, key, value, f"{where} {name}={value}")
             {"train": train, "decoder": decoder, "model": model}[section][key] = v
-        elif dotted in ("seeds", "ensemble"):
-            top[dotted] = value
+        elif name in ("seeds", "ensemble"):
+            top[name] = value
         else:
-            raise SettingsError(f"{where} {dotted}={value}: a sweep takes train.KEY, "
+            raise SettingsError(f"{where} {name}={value}: a sweep takes train.KEY, "
                                 "decoder.KEY, model.KEY, seeds and ensemble")  # fmt: skip
     bad = sorted(set(train) & set(JOB_FIELDS))
     if bad:
