@@ -12,16 +12,14 @@ from typer.testing import CliRunner
 import bimacs_pipeline.ingest.canonical as canonical
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.run import ingest
-from bimacs_pipeline.synth import SynthConfig, generate
 from bimacs_taskgraph_cli.bimacs import app
+from tests._synth import synth_release
 
 
 @pytest.fixture(scope="module")
 def release(tmp_path_factory):
     """Two people, one cooking take each; subject_1's object and relation frames all ``[]``."""
-    rel = tmp_path_factory.mktemp("empty") / "rel"
-    generate(rel, SynthConfig(subjects=2, takes=1, fps_15_fraction=0.0, seed=6,
-                              tasks=("task_1_k_cooking",)))  # fmt: skip
+    rel = synth_release(tmp_path_factory.mktemp("empty") / "rel", 2, 1, 6)
     for kind in ("3d_objects", "spatial_relations"):
         src = rel / f"bimacs_derived_data_{kind}.zip"
         members = {}

@@ -17,6 +17,7 @@ from bimacs_pipeline.ingest.run import ingest
 from bimacs_pipeline.synth import SynthConfig, generate
 from bimacs_pipeline.vocab import HANDS
 from bimacs_taskgraph_cli.bimacs import app
+from tests._synth import synth_dataset
 
 BOX = ["x0", "x1", "y0", "y1", "z0", "z1"]
 LAYOUT = (
@@ -186,11 +187,7 @@ def test_reads_with_hugging_face_datasets(exported):
 
 @pytest.fixture(scope="module")
 def small_dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("lr_small")
-    generate(root / "rel", SynthConfig(subjects=1, takes=1, fps_15_fraction=0.0, seed=3,
-                                       tasks=("task_1_k_cooking",)))  # fmt: skip
-    ingest([root / "rel"], root / "ds", name="synth", jobs=1)
-    return root / "ds"
+    return synth_dataset(tmp_path_factory.mktemp("lr_small"), 1, 1, 3)
 
 
 def _tree(folder) -> dict[str, bytes]:

@@ -13,18 +13,13 @@ import orjson
 import pytest
 from typer.testing import CliRunner
 
-from bimacs_pipeline.ingest.run import ingest
-from bimacs_pipeline.synth import SynthConfig, generate
 from bimacs_taskgraph_cli.bimacs import app
+from tests._synth import synth_dataset
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("mf")
-    generate(root / "rel", SynthConfig(subjects=1, takes=2, fps_15_fraction=0.0, seed=4,
-                                       tasks=("task_1_k_cooking",)))  # fmt: skip
-    ingest([root / "rel"], root / "ds", name="synth", jobs=1)
-    return root / "ds"
+    return synth_dataset(tmp_path_factory.mktemp("mf"), 1, 2, 4)
 
 
 def _path_out(m: dict) -> None:

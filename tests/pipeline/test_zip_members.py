@@ -10,17 +10,14 @@ import pytest
 
 from bimacs_pipeline.ingest.manifest import read_manifest
 from bimacs_pipeline.ingest.run import ingest
-from bimacs_pipeline.synth import SynthConfig, generate
+from tests._synth import synth_release
 
 ZIP = "bimacs_derived_data_3d_objects.zip"
 
 
 @pytest.fixture(scope="module")
 def release(tmp_path_factory):
-    rel = tmp_path_factory.mktemp("zipm") / "rel"
-    generate(rel, SynthConfig(subjects=1, takes=1, fps_15_fraction=0.0, seed=8,
-                              tasks=("task_1_k_cooking",)))  # fmt: skip
-    return rel
+    return synth_release(tmp_path_factory.mktemp("zipm") / "rel", 1, 1, 8)
 
 
 def _flag_encrypted(data: bytearray) -> None:
@@ -77,9 +74,7 @@ def test_a_link_member_of_a_tar_fails_its_take_as_a_link(tmp_path, kind):
     import io
     import tarfile
 
-    rel = tmp_path / "rel"
-    generate(rel, SynthConfig(subjects=1, takes=1, fps_15_fraction=0.0, seed=8,
-                              tasks=("task_1_k_cooking",), format="dir"))  # fmt: skip
+    rel = synth_release(tmp_path / "rel", 1, 1, 8, fmt="dir")
     tar_path = tmp_path / "release.tar"
     with tarfile.open(tar_path, "w") as tar:
         for p in sorted(rel.rglob("*")):
