@@ -302,8 +302,8 @@ def cross_validate(
         folder = run_dir(out, run)
         if on_run:
             on_run(*run, "skipped" if finished(folder) is not None else "training")
-        metrics = run_cv_job(store, run, folder, cfg, tasks, model_overrides, on_step,
-                             job=jobs[run])  # fmt: skip
+        # its record was checked and written above, with every other folder's
+        metrics = run_cv_job(store, run, folder, cfg, tasks, model_overrides, on_step)
         if on_run:
             on_run(*run, "done")
         results.append((run, metrics))
