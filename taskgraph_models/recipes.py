@@ -11,10 +11,10 @@ unknown or out-of-range key is one error naming it.
 
 Two recipes are declared:
 
-* ``default``: the best recipe measured on the shared real recordings (``docs/results.md``,
-  "The default recipe"): the measured training defaults with a 0.05 m scene translation, decoder
-  dropout 0.1, scene drop 0.5 and the timing prior, four seeds per fold reported as their seed
-  ensemble beside the members.
+* ``default``: the best recipe measured on the shared real recordings (``docs/recipes.md``,
+  "The evidence for default"): the measured training defaults with a 0.05 m scene translation,
+  decoder dropout 0.1, scene drop 0.5, the timing prior and the successor prior, four seeds per
+  fold reported as their seed ensemble beside the members.
 * ``paper``: the paper read literally (section V-A and IV-D): class-weighted cross-entropy,
   beta_MSE on standardised coordinates, a constant rate, 20 epochs, the last epoch, no
   validation; the paper's decoder (no copy skip or gate, absolute motion targets, gradient
@@ -113,12 +113,15 @@ RECIPES: dict[str, Recipe] = {
     r.name: r
     for r in (
         Recipe(
-            "default", 1,
+            "default", 2,
             "the best measured recipe: scene translation 0.05 m, decoder dropout 0.1, scene "
-            "drop 0.5, timing prior; four seeds per fold scored as their ensemble",
-            "docs/results.md, 'The default recipe' (the mixed real LOSO, four seeds per fold)",
+            "drop 0.5, timing prior, successor prior; four seeds per fold scored as their "
+            "ensemble",
+            "docs/recipes.md, 'The evidence for default' (validation people of the mixed real "
+            "LOSO); docs/results.md, 'The default recipe' (its test rows)",
             Settings(recipe="default", train=TrainConfig(translate_m=0.05),
-                     decoder={"dropout": 0.1, "scene_drop": 0.5, "timing_prior": True},
+                     decoder={"dropout": 0.1, "scene_drop": 0.5, "timing_prior": True,
+                              "successor_prior": True},
                      seeds=4, ensemble=True),
         ),
         Recipe(

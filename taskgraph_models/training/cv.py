@@ -222,6 +222,27 @@ def run_take_rows(
     return rows
 
 
+def validation_rows(runs: Sequence[CVRun], out: Path) -> list[dict]:
+    """The rows a recipe choice may read (``validation.csv``): per finished run its selected
+    epoch's scores on its validation takes, and beside it every floor fitted on its fit takes
+    and scored on the same validation takes (``floor:<kind>``, with the run's seed, as the
+    validation takes may differ by seed). A run without validation gives no row."""
+    rows = []
+    for r in runs:
+        done = finished(run_dir(out, r)) or {}
+        history, epoch = done.get("history") or [], done.get("best_epoch")
+        entry = next((h for h in history if h.get("epoch") == epoch and "val" in h), None)
+        if entry is None:
+            continue
+        row = {"subject": r.subject, "seed": r.seed, "validation": done.get("validation", ""),
+               "epoch": epoch}  # fmt: skip
+        val = {k: v for k, v in entry["val"].items() if k != "loss"}
+        rows.append({"model": r.model, **row, **val, "loss": entry["val"].get("loss")})
+        for kind, m in (done.get("val_floors") or {}).items():
+            rows.append({"model": f"{FLOOR_PREFIX}{kind}", **row, **m})
+    return rows
+
+
 def aggregate(
     store: GraphStore,
     results: Sequence[tuple[CVRun, dict[str, float]]],
@@ -249,7 +270,8 @@ def aggregate(
     df = pd.DataFrame(rows)
     if len(df):
         write_results(df, Path(out), cv_title(tasks, subjects, n_seeds), missing,
-                      per_take=pd.DataFrame(per_take))  # fmt: skip
+                      per_take=pd.DataFrame(per_take),
+                      validation=pd.DataFrame(validation_rows(runs, out)))  # fmt: skip
     return df
 
 

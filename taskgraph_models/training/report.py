@@ -167,12 +167,15 @@ def write_results(
     title: str = "",
     missing: Sequence[str] = (),
     per_take: pd.DataFrame | None = None,
+    validation: pd.DataFrame | None = None,
 ) -> dict[str, Path]:
     """``results.csv`` (one row per run), ``results.json``, ``summary.md``, ``results.png``;
     ``missing`` names runs without a result (a sweep's failed jobs), listed in the summary.
     With ``per_take`` (one row per model row and take) also ``per_take.csv``, ``per_take.md``
     (:func:`per_take_markdown`) and the summary's section on the takes under a floor
-    (:func:`takes_under_floor`)."""
+    (:func:`takes_under_floor`). With ``validation`` (the runs' validation rows, each run's
+    floors on its validation takes: ``cv.validation_rows``) also ``validation.csv`` and
+    ``validation.md`` (:func:`validation_markdown`)."""
     out.mkdir(parents=True, exist_ok=True)
     summary = summarise(rows)
     paths = {
@@ -192,9 +195,26 @@ def write_results(
         paths["per_take_csv"], paths["per_take_md"] = out / "per_take.csv", out / "per_take.md"
         write_report(per_take, out, "per_take", f"{title}: per take" if title else "Per take",
                      per_take_markdown)  # fmt: skip
+    if validation is not None and len(validation):
+        paths["validation_csv"] = out / "validation.csv"
+        paths["validation_md"] = out / "validation.md"
+        write_report(validation, out, "validation",
+                     f"{title}: validation" if title else "Validation", validation_markdown)
+        md += ("\nChoices of recipe read `validation.md` (each run's validation takes, beside "
+               "the floors on them); the tables above are test rows.\n")  # fmt: skip
     atomic_write_bytes(paths["markdown"], md.encode())
     bar_chart(summary, paths["png"], title)
     return paths
+
+
+def validation_markdown(rows: pd.DataFrame) -> str:
+    """The validation rows (``cv.validation_rows``) as the summary's tables: mean ± std over
+    folds and seeds of each model's selected epoch and of each floor on the same validation
+    takes, and the cells where a model is not above the best floor."""
+    note = ("Each run scored on its own validation takes at its selected epoch; the floors "
+            "fitted on its fit takes and scored on the same validation takes. A choice of "
+            "recipe reads these rows, never the test rows.")  # fmt: skip
+    return note + "\n\n" + markdown(summarise(rows))
 
 
 #: how far (a fraction for accuracies, metres for the RMSE) a model's metric on a take may fall

@@ -81,7 +81,8 @@ def test_the_recipes_are_what_they_say():
     an ensemble; paper: the paper's training, decoder and planner."""
     d = RECIPES["default"].settings
     assert d.train == TrainConfig(translate_m=0.05) and d.train.device == "auto"
-    assert dict(d.decoder) == {"dropout": 0.1, "scene_drop": 0.5, "timing_prior": True}
+    assert dict(d.decoder) == {"dropout": 0.1, "scene_drop": 0.5, "timing_prior": True,
+                               "successor_prior": True}
     assert (d.seeds, d.ensemble) == (4, True)
     p = RECIPES["paper"].settings
     assert p.train == TrainConfig.paper()

@@ -366,3 +366,40 @@ def test_floors_per_take_on_a_real_held_out_subject(real_store):
         for m in ("a_next", "motion_rmse_m"):
             assert mine[m].min() <= pooled[m] <= mine[m].max()
         assert mine["motion_rmse_m"].max() > mine["motion_rmse_m"].min()
+
+
+def test_cv_writes_the_validation_rows_a_choice_reads(tmp_path):
+    """``validation.csv`` holds each run's selected epoch on its validation takes and every floor
+    fitted on its fit takes and scored on the same validation takes, recomputed here from the
+    takes the run names; ``validation.md`` compares them; no test score is among them."""
+    shards = synth_shards(tmp_path, 2, 2, 5)
+    store = read_store(shards)
+    out = tmp_path / "cv"
+    cfg = replace(TINY_CFG, epochs=2)
+    cross_validate(store, ["decoder_only"], out, seeds=(0, 1), cfg=cfg,
+                   model_overrides=TINY_MODEL)  # fmt: skip
+    val = pd.read_csv(out / "validation.csv")
+    subjects = store.meta.split["subjects"]
+    assert len(val) == len(subjects) * 2 * (1 + len(FLOORS))  # folds x seeds x (run, floors)
+    ids = {t["take_id"]: k for k, t in enumerate(store.meta.takes)}
+    for subject in subjects:
+        for seed in (0, 1):
+            folder = run_dir(out, CVRun("decoder_only", subject, seed))
+            done = orjson.loads((folder / "metrics.json").read_bytes())
+            mine = val[(val["subject"] == subject) & (val["seed"] == seed)].set_index("model")
+            picked = next(h for h in done["history"] if h["epoch"] == done["best_epoch"])
+            assert mine.loc["decoder_only", "epoch"] == done["best_epoch"]
+            _same(mine.loc["decoder_only"], picked["val"], METRICS)
+            assert mine.loc["decoder_only", "a_future"] != done["test"]["a_future"] or (
+                mine.loc["decoder_only", "motion_rmse_m"] != done["test"]["motion_rmse_m"])
+            prov = orjson.loads((folder / "final" / "config.json").read_bytes())["provenance"]
+            fit = np.array([ids[t] for t in prov["shards"]["take_ids"]])
+            held = np.array([ids[t] for t in prov["shards"]["validation_take_ids"]])
+            norm = store.meta.normalisation["folds"][subject]
+            fit_ds, val_ds = GraphWindows(store, fit, norm), GraphWindows(store, held, norm)
+            for kind in FLOORS:
+                _same(mine.loc[f"floor:{kind}"], evaluate(Floor.for_fold(kind, fit_ds), val_ds),
+                      METRICS)  # fmt: skip
+    md = (out / "validation.md").read_text()
+    assert "never the test rows" in md and "| floor:timing_hold |" in md
+    assert "Choices of recipe read `validation.md`" in (out / "summary.md").read_text()
