@@ -31,6 +31,7 @@ from bimacs_taskgraph_cli.taskgraph_options import (
     EpochNotes,
     Executor,
     ExecutorOpt,
+    JobsOpt,
     LaterTakesOpt,
     ModelName,
     OutOpt,
@@ -118,13 +119,16 @@ def cv(
     later_takes: LaterTakesOpt = None,
     quiet: QuietOpt = False,
     executor: ExecutorOpt = Executor.local,
+    jobs: JobsOpt = None,
     address: AddressOpt = None,
 ) -> None:
     """Leave-one-subject-out cross-validation over subjects and seeds with the recipe's
     settings (default: the best measured), beside the trivial floors of every fold and, with
     several seeds, each fold's seed ensemble; tables and a plot. `--later-takes N`: one fold
-    instead, testing every person's last N recordings of each task."""
+    instead, testing every person's last N recordings of each task. Locally, as many runs
+    at a time as the cores hold (`--jobs`), each in its own process."""
     from bimacs_pipeline.graphs import read_store
+    from taskgraph_models.sweep.local import local_workers
     from taskgraph_models.training.cv import cross_validate, n_runs
 
     subject = fold_keys(subject, later_takes)
@@ -134,6 +138,12 @@ def cv(
         return cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
                               overrides, quiet, settings)  # fmt: skip
     store = read_store(shards)
+    per_job = cfg.threads or 1
+    workers = local_workers(n_runs(store, names, seeds, task, subject), per_job, jobs)
+    if workers > 1:  # the grid as a local sweep: one process per run, `workers` at a time
+        return cv_on_executor(shards, out, names, seeds, cfg, task, subject, executor, address,
+                              overrides, quiet, settings, workers=workers,
+                              cpus=per_job)  # fmt: skip
     with CommandProgress(console, quiet) as prog:
         bar = prog.add_task("cv: runs", total=n_runs(store, names, seeds, task, subject))
         label = ["cv"]

@@ -43,8 +43,14 @@ class Executor(StrEnum):
 
 
 ExecutorOpt = Annotated[
-    Executor, typer.Option(help="local: one job after another here; ray: jobs in parallel on "
-                           "Ray (pip install -e '.\\[ray]'), see docs/sweeps.md")
+    Executor, typer.Option(help="local: the jobs on this machine (--jobs at a time); ray: "
+                           "jobs on Ray (pip install -e '.\\[ray]'), see docs/sweeps.md")
+]
+JobsOpt = Annotated[
+    int | None, typer.Option(
+        "--jobs", min=1, max=256, metavar="INT",
+        help="local runs at once, each in its own process (default: as many as the cores "
+             "hold at each run's threads, cv's --threads or 1; env TASKGRAPH_JOBS)")
 ]
 AddressOpt = Annotated[
     str | None, typer.Option(help="Ray cluster to join (default: start one on this machine)")

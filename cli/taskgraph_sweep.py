@@ -14,6 +14,7 @@ from bimacs_taskgraph_cli.taskgraph_options import (
     AddressOpt,
     Executor,
     ExecutorOpt,
+    JobsOpt,
     console,
     print_summary,
 )
@@ -26,20 +27,23 @@ if TYPE_CHECKING:
 def cv_on_executor(shards: Path, out: Path, names: list[str], seeds: int, cfg: TrainConfig,
                    task: list[str] | None, subject: list[str] | None, executor: Executor,
                    address: str | None, overrides: dict | None = None, quiet: bool = False,
-                   settings: Settings | None = None) -> None:  # fmt: skip
-    """``taskgraph cv --executor ray``: the same grid as one sweep, with the job records the
-    local cv writes; the tables (and, with the settings' ``ensemble``, each fold's seed
+                   settings: Settings | None = None, workers: int | None = None,
+                   cpus: int = 1) -> None:  # fmt: skip
+    """``taskgraph cv --executor ray``, or locally with several runs at once (``workers``, each
+    with ``cpus`` torch threads): the same grid as one sweep, with the job records the
+    in-process cv writes; the tables (and, with the settings' ``ensemble``, each fold's seed
     ensemble) where cv puts them. Like cv it always resumes (finished runs are skipped)."""
     from taskgraph_models.sweep.jobs import cv_sweep
     from taskgraph_models.sweep.monitor import Monitor
     from taskgraph_models.sweep.run import run_sweep
 
     s = settings or Settings()
-    plan = cv_sweep(shards, out, names, range(seeds), cfg, task, subject, overrides,
+    plan = cv_sweep(shards, out, names, range(seeds), cfg, task, subject, overrides, cpus=cpus,
                     gpus=1.0 if cfg.device == "cuda" else 0.0, recipe_name=s.recipe,
                     settings=s.to_dict(), ensemble=s.ensemble)  # fmt: skip
     monitor = Monitor([j.id for j in plan.jobs], console, quiet=quiet)
-    report = run_sweep(plan, executor.value, resume=True, address=address, monitor=monitor)
+    report = run_sweep(plan, executor.value, resume=True, address=address, monitor=monitor,
+                       workers=workers)  # fmt: skip
     report_sweep(report, out, [out])
 
 
@@ -60,6 +64,7 @@ def sweep(
     config: Annotated[Path, typer.Argument(help="sweep config (.toml, .yaml); see configs/")],
     settings_args: SettingsArgs,
     executor: ExecutorOpt = Executor.local,
+    jobs: JobsOpt = None,
     address: AddressOpt = None,
     resume: Annotated[
         bool, typer.Option(help="skip finished jobs and resume the others from their last epoch")
@@ -83,5 +88,6 @@ def sweep(
     console.print(f"{len(plan.jobs)} jobs in {len(plan.experiments)} experiment(s) -> {plan.out}",
                   soft_wrap=True)  # fmt: skip
     monitor = Monitor([j.id for j in plan.jobs], console, quiet=quiet)
-    report = run_sweep(plan, executor.value, resume=resume, address=address, monitor=monitor)
+    report = run_sweep(plan, executor.value, resume=resume, address=address, monitor=monitor,
+                       workers=jobs)  # fmt: skip
     report_sweep(report, plan.out, [e.out for e in plan.experiments])

@@ -1,10 +1,13 @@
 """Where a model runs: the device named on the command line, and batches moved onto it.
 
 Shared by training and planning (planning never imports training). CPU is the tested default;
-on CUDA, batches are pinned and copied non-blocking.
+on CUDA, batches are pinned and copied non-blocking, and the training step runs under bfloat16
+autocast (:func:`autocast`).
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import torch
 from torch import Tensor
@@ -31,3 +34,17 @@ def to_device(batch: dict[str, Tensor], device: str | torch.device) -> dict[str,
     if torch.device(device).type == "cpu":
         return batch
     return {k: v.pin_memory().to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def autocast(device: str | torch.device,
+             enabled: bool | None = None) -> contextlib.AbstractContextManager:  # fmt: skip
+    """The mixed precision a training step on ``device`` runs under: bfloat16 autocast on CUDA
+    (the float32 weights and optimizer stay; the losses are computed in float32 where autocast
+    says), none on the CPU unless ``enabled`` asks for it (CPU bfloat16 is slower than float32 on
+    most CPUs: ``benchmarks/train_step.py --variants bf16``)."""
+    kind = torch.device(device).type
+    if enabled is None:
+        enabled = kind == "cuda"
+    if not enabled:
+        return contextlib.nullcontext()
+    return torch.autocast(kind, dtype=torch.bfloat16)

@@ -4,6 +4,7 @@ their default graph shards."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import tarfile
 from collections import defaultdict
@@ -21,6 +22,12 @@ _FRAME = re.compile(
     r"(subject_?\d+)/([^/]+)/(take_\d+)/(3d_objects|spatial_relations)/frame_(\d+)\.json$"
 )
 _GT = re.compile(r"(subject_?\d+)/([^/]+)/(take_\d+)\.json$")
+
+
+# The suite runs on two pytest workers already: the grids its tests train (tiny, seconds each)
+# run one after another inside each test's process, as `--jobs 1` would, unless a test asks for
+# more (tests/sweep/test_local_workers.py runs them in worker processes). Subprocesses inherit it.
+os.environ.setdefault("TASKGRAPH_JOBS", "1")
 
 
 def require_real() -> None:

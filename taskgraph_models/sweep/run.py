@@ -71,9 +71,11 @@ def run_sweep(
     address: str | None = None,
     num_cpus: int | None = None,
     monitor: Monitor | None = None,
+    workers: int | None = None,
 ) -> SweepReport:
     """Run (or resume) every job of ``sweep`` and aggregate; a failed job is reported, not
-    raised (``SweepReport.failed``)."""
+    raised (``SweepReport.failed``). ``workers``: local jobs at once (None: as many as the
+    cores hold, :func:`~.local.local_workers`)."""
     if executor not in ("local", "ray"):
         raise ValueError(f"unknown executor {executor!r}; local or ray")
     prepare(sweep, resume)
@@ -85,7 +87,7 @@ def run_sweep(
         for jid in outcomes:
             monitor.event(jid, "skipped")
         if executor == "local":
-            outcomes |= run_local(pending, sweep.max_failures, monitor)
+            outcomes |= run_local(pending, sweep.max_failures, monitor, workers)
         else:
             try:
                 from taskgraph_models.sweep.ray_executor import run_ray

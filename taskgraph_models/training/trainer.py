@@ -16,7 +16,6 @@ step, so a resumed run sees exactly the batches and rates an uninterrupted one w
 
 from __future__ import annotations
 
-import contextlib
 import shutil
 import time
 from collections.abc import Callable
@@ -38,7 +37,7 @@ from bimacs_pipeline.vocab import Vocabulary
 from taskgraph_models.bundle import CONFIG, Bundle, load_optimizer_state, read_config
 from taskgraph_models.bundle_schema import MAX_PARAMETERS
 from taskgraph_models.data import GraphWindows, validation_takes
-from taskgraph_models.device import DEVICE_PATTERN, resolve_device, to_device
+from taskgraph_models.device import DEVICE_PATTERN, autocast, resolve_device, to_device
 from taskgraph_models.models import build_model, make_config
 from taskgraph_models.models.configuration import ModelConfig
 from taskgraph_models.models.registry import count_parameters
@@ -284,11 +283,7 @@ def train_run(
         steps_per_epoch = min(steps_per_epoch, cfg.max_steps_per_epoch)
     total_steps = steps_per_epoch * cfg.epochs
     val_floors = floor_metrics(train_ds, val_ds) if val_ds is not None else {}
-    autocast = (
-        torch.autocast("cuda", dtype=torch.bfloat16)
-        if device.type == "cuda"
-        else contextlib.nullcontext()
-    )
+    mixed = autocast(device)  # bfloat16 on CUDA, none on the CPU
     shards = {
         "take_ids": [store.meta.takes[k]["take_id"] for k in fit_takes],
         "validation_take_ids": [store.meta.takes[k]["take_id"] for k in val_takes],
@@ -326,7 +321,7 @@ def train_run(
             if cfg.translate_m:
                 batch = translated(batch, cfg.translate_m / train_ds.std, rng)
             batch = to_device(batch, device)
-            with autocast:
+            with mixed:
                 out = model(batch)
                 loss = loss_fn(out, batch).total
             value = loss.item()
