@@ -12,6 +12,10 @@ without doing anything. An error becomes one line on stderr:
 * anything else is a bug, exit code 3: ``error: internal error: <Type>: <message> (run
   `<program> --debug <command> ...` for the traceback)``.
 
+A reader that closes the output early (``taskgraph reproduce --help | head``) ends the command
+quietly with exit code 141 (128 + SIGPIPE, what a shell reports for such a command), not a bug
+line (where click meets the closed pipe first, its own quiet exit, code 1).
+
 ``<program> --debug <command> ...`` lets the exception through instead (its traceback). There is
 deliberately no catch-all for ``ValueError`` or ``KeyError``: a library raise site that knows
 the file turns the user's part into a ``BimacsError`` naming it, and what is left is a bug.
@@ -19,6 +23,8 @@ the file turns the user's part into a ``BimacsError`` naming it, and what is lef
 
 from __future__ import annotations
 
+import os
+import sys
 from typing import Any, ClassVar, NoReturn
 
 import typer
@@ -89,6 +95,20 @@ def internal_line(e: BaseException, command: str) -> str:
             f"(run `{command} ...` for the traceback)")  # fmt: skip
 
 
+#: the exit code of a command whose reader closed its output (128 + SIGPIPE)
+PIPE_CLOSED = 141
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's last flush into the closed pipe
+    raises nothing more (Python's documented handling of SIGPIPE)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # a test runner's stdout has no descriptor
+        pass
+
+
 class Commands(TyperGroup):
     """A command group reporting every command's errors as the module docstring says; a
     subclass names its ``program`` and its callback takes the ``--debug`` flag."""
@@ -114,6 +134,9 @@ class Commands(TyperGroup):
             raise
         except USAGE_ERROR as e:
             self._usage(e)
+        except BrokenPipeError:
+            _silence_stdout()
+            raise typer.Exit(PIPE_CLOSED) from None
         except Exception as e:
             if ctx.params.get("debug"):
                 raise

@@ -9,6 +9,7 @@ in :data:`MISSING` or a place in :data:`NO_INPUT`)."""
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -220,6 +221,32 @@ def test_what_counts_as_the_users(cli, error, code, text, monkeypatch):
     lines = _lines(r.stderr)
     assert r.exit_code == code, r.output
     assert len(lines) == 1 and lines[0].startswith(text), r.stderr
+
+
+@pytest.mark.parametrize("cli", list(APPS))
+def test_a_closed_output_ends_quietly_with_the_pipe_code(cli, monkeypatch):
+    """`... | head` closing the pipe is no bug: exit code 141, nothing on stderr."""
+    name = next(n for c, n in COMMANDS if c == cli and (c, n) in MISSING)
+    _raising(monkeypatch, cli, name, BrokenPipeError(32, "Broken pipe"))
+    r = _invoke(cli, [name, *_required(cli, name)])
+    assert r.exit_code == 141 and not _lines(r.stderr), r.output
+
+
+def test_help_into_a_closed_pipe_is_quiet():
+    """The real thing: a command's help written into a pipe whose reader has gone (closed
+    before the command has imported, so its first write meets the closed pipe)."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-m", "bimacs_taskgraph_cli.taskgraph", "cv",
+                          "--help"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)  # fmt: skip
+    p.stdout.close()
+    err = p.stderr.read()
+    # 141 from the commands' handler; 1 where typer's click meets the pipe first (its own
+    # quiet handling of EPIPE); never the bug line
+    assert p.wait(timeout=120) in (1, 141), err
+    assert "internal error" not in err and "Traceback" not in err and "Broken" not in err, err
 
 
 def test_usage_errors_of_the_global_options_and_unknown_commands_are_one_line():
