@@ -9,7 +9,6 @@ in :data:`MISSING` or a place in :data:`NO_INPUT`)."""
 from __future__ import annotations
 
 import functools
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
