@@ -24,7 +24,7 @@ from typer.testing import CliRunner
 
 from bimacs_taskgraph_cli.progress import PLAIN_LINE
 from bimacs_taskgraph_cli.taskgraph import app
-from bimacs_taskgraph_cli.taskgraph_reproduce import (
+from bimacs_taskgraph_cli.reproduce_config import (
     PUBLISH_ROOT,
     REPO,
     ReproduceConfigError,
