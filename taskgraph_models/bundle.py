@@ -128,6 +128,17 @@ def _mismatch(config: ModelConfig, vocabulary: Vocabulary, graph_config: GraphCo
     return out
 
 
+
+def _foreign_entries(path: Path) -> list[str]:
+    """The entries of ``path`` that a bundle never holds (a file at ``path`` is one); empty for
+    a missing or empty folder, or a bundle."""
+    if not path.exists():
+        return []
+    if not path.is_dir():
+        return [f"a file ({path.name})"]
+    own = {CONFIG, WEIGHTS, OPTIMIZER, CARD}
+    return sorted(e.name for e in path.iterdir() if e.name not in own)
+
 @dataclass
 class Bundle:
     """A model, its name, vocabulary, standardiser and graph config; ``config`` and ``window``
@@ -164,8 +175,16 @@ class Bundle:
     def save_pretrained(self, path: Path, optimizer: torch.optim.Optimizer | None = None) -> Path:
         """Write the folder atomically (a temporary folder, then a rename); with ``optimizer``
         a training checkpoint. ``config.json`` records the weight files' sha256. Weights (or
-        optimizer state) holding NaN or infinity are refused, and nothing is written."""
+        optimizer state) holding NaN or infinity are refused, and nothing is written. An
+        existing ``path`` is replaced only where it is a bundle (every entry one of a bundle's
+        files) or empty: a folder holding anything else is refused, never deleted."""
         path = Path(path)
+        if foreign := _foreign_entries(path):
+            raise BundleError(
+                f"{path}: not replaced: it holds {', '.join(foreign[:3])}"
+                f"{' ...' if len(foreign) > 3 else ''}, which no bundle writes; give a new "
+                "folder (or an earlier bundle, which is replaced)"
+            )
         state = {k: v.detach().contiguous() for k, v in self.model.state_dict().items()}
         opt_state = optimizer.state_dict() if optimizer is not None else None
         opt_tensors = _optimizer_tensors(opt_state) if opt_state is not None else {}

@@ -180,3 +180,29 @@ def test_training_divergence_exits_non_zero(inputs, tmp_path):
     assert r.exit_code == 2, r.output
     assert "at epoch 0 step" in lines[-1] and "Traceback" not in r.output, r.output
     assert not (tmp_path / "r" / "final").exists()
+
+
+def test_export_replaces_a_bundle_but_never_a_foreign_folder(inputs, tmp_path):
+    """`export --out` into a folder holding anything a bundle does not write is refused, the
+    folder untouched; into an earlier bundle (a rerun) or an empty folder it writes."""
+    run = inputs["run"]
+    runner = CliRunner()
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    (foreign / "config.json").write_text("{}")
+    r = runner.invoke(app, ["export", "--checkpoint", str(run / "final"), "--out", str(foreign)])
+    assert r.exit_code == 2, r.output
+    assert "notes.txt" in r.output and "not replaced" in r.output
+    assert sorted(p.name for p in foreign.iterdir()) == ["config.json", "notes.txt"]
+    assert (foreign / "notes.txt").read_text() == "keep me"
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    r = runner.invoke(app, ["export", "--checkpoint", str(run / "final"), "--out", str(a_file)])
+    assert r.exit_code == 2 and a_file.read_text() == "x", r.output
+    empty, bundle = tmp_path / "empty", tmp_path / "bundle"
+    empty.mkdir()
+    for out in (empty, bundle, bundle):  # the second into `bundle` replaces the first
+        r = runner.invoke(app, ["export", "--checkpoint", str(run / "final"), "--out", str(out)])
+        assert r.exit_code == 0, r.output
+        assert (out / "config.json").exists() and (out / "model.safetensors").exists()
