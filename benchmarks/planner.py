@@ -4,8 +4,11 @@
 
 The scene is a simulated clear-up table; the model has the paper's size (untrained weights:
 latency does not depend on them); the ProMP library is learnt from robot demonstrations.
-Target: a query (both hands) within 30 ms and under 3x one forward, so that planning keeps up
-with a 30 fps camera.
+Also timed: the online graph update of one frame (``Planner.observe``: the frame's boxes into
+the history, its relations computed), and the update followed by the query, what a control loop
+runs per decision. Targets: the query within 30 ms and under 3x one forward (a 30 fps camera);
+the update and the query together within 10 ms on one core and under 2x one forward (a 100 Hz
+control loop).
 """
 
 from __future__ import annotations
@@ -69,11 +72,22 @@ def main() -> None:
             t0 = time.perf_counter()
             model(batch)
             fwd.append(time.perf_counter() - t0)
+    pairs = [(0, hands[0]), (1, hands[1])]
+    upd, both = [], []
     for _ in range(args.repeat):
         t0 = time.perf_counter()
-        planner.query_hands(scene, [(0, hands[0]), (1, hands[1])])
+        planner.query_hands(scene, pairs)
         qry.append(time.perf_counter() - t0)
+        boxes = state.boxes()
+        t0 = time.perf_counter()
+        planner.observe(boxes)
+        upd.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        planner.observe(boxes)
+        planner.query_hands(scene, pairs)
+        both.append(time.perf_counter() - t0)
     f, q = statistics.median(fwd) * 1e3, statistics.median(qry) * 1e3
+    u, b = statistics.median(upd) * 1e3, statistics.median(both) * 1e3
     table = Table(
         title=f"planner latency, {args.model}, {args.threads} thread(s), "
         f"N={len(state.instances)} nodes, H=P=10"
@@ -86,6 +100,9 @@ def main() -> None:
         f"{q:.1f}",
     )
     table.add_row("query / forward", f"{q / f:.2f}x")
+    table.add_row("one online graph update (observe one frame: history, relations)", f"{u:.2f}")
+    table.add_row("update + query, both hands", f"{b:.1f}")
+    table.add_row("(update + query) / forward", f"{b / f:.2f}x")
     Console().print(table)
     if args.markdown is not None:
         from _markdown import write_markdown
