@@ -157,6 +157,12 @@ class MultiStageDecoder(nn.Module):
         motion = {"motion": self.motion(q, q_mask, enc, batch)}
         return out | self.horizon(q, q_mask, enc, batch) | motion
 
+    def segment_logits(self, enc: Encoded, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Stages 1 and 2 alone (``next_*``, ``future_*`` logits, as :meth:`forward` gives
+        them): what a caller that needs no horizon and no motion runs (the planner's segment
+        decision), without the two attention decoders."""
+        return self.stages(pool_time(enc.g_u, enc.hist_mask), batch)[0]
+
     def stages(
         self, g_bar: Tensor, batch: dict[str, Tensor]
     ) -> tuple[dict[str, Tensor], Tensor, Tensor]:

@@ -241,7 +241,7 @@ class Planner:
         """(2, A, O + 1) p(a_F) p(o_F) per hand from a forward on the current state
         (``state``: :meth:`_encoded`, computed here when not given)."""
         base, enc = state or self._encoded()
-        out = self.model.decoder(enc, base)
+        out = self.model.decoder.segment_logits(enc, base)  # stages 1-2: no horizon, no motion
         self.forwards += 1
         pa = out["future_action"][0].softmax(-1).double().cpu().numpy()  # (2, A)
         po = out["future_object"][0].softmax(-1).double().cpu().numpy()  # (2, O + 1)

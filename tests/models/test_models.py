@@ -84,6 +84,26 @@ def test_forward_shapes(name: str) -> None:
 
 
 @pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("priors", [False, True])
+def test_segment_logits_are_the_forward_stages(name: str, priors: bool) -> None:
+    """The planner's shortcut (stages 1 and 2 without the attention decoders) gives the full
+    forward's next and future logits exactly, with or without the decoder's priors."""
+    b = random_batch()
+    over = {"decoder": {"successor_prior": True, "timing_prior": True}} if priors else {}
+    model = build_model(name, config=make_config(name, **over)).eval()
+    if priors:
+        A, O1 = V.n_actions, V.n_object_classes
+        g = torch.Generator().manual_seed(0)
+        model.decoder.init_successor_prior(torch.randn(A, O1, A, generator=g))
+    with torch.no_grad():
+        full = model(b)
+        seg = model.decoder.segment_logits(model.encode(b), b)
+    assert set(seg) == {"next_action", "next_object", "future_action", "future_object"}
+    for k, v in seg.items():
+        assert torch.equal(v, full[k]), k
+
+
+@pytest.mark.parametrize("name", NAMES)
 def test_backward_gives_finite_gradients_to_every_parameter(name: str) -> None:
     model = build_model(name)
     b = random_batch()
