@@ -94,6 +94,9 @@ class Publish(BaseModel):
     table: str = Field(pattern=r"\.md$")
     #: the figure the steps produce (PNG), or none
     figure: str | None = Field(None, pattern=r"\.png$")
+    #: a full run also writes the table's first Markdown table, its provenance and the figure
+    #: into the README, between ``<!-- reproduce:NAME -->`` and ``<!-- /reproduce:NAME -->``
+    readme: bool = False
 
 
 class ReproduceConfig(BaseModel):

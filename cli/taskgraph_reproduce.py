@@ -30,6 +30,7 @@ from typing import Annotated, BinaryIO
 import typer
 
 from bimacs_pipeline.errors import BimacsError
+from bimacs_pipeline.io import atomic_write_bytes
 from bimacs_taskgraph_cli.errors import console, fail
 from bimacs_taskgraph_cli.progress import CommandProgress, QuietOpt
 from bimacs_taskgraph_cli.reproduce_config import (
@@ -250,6 +251,49 @@ def render(
     return "\n".join(head) + "\n" + _demoted(table)
 
 
+def first_table(markdown: str) -> str:
+    """The first Markdown table of ``markdown`` and the note line right after it, if any."""
+    lines = markdown.splitlines()
+    start = next((i for i, line in enumerate(lines) if line.startswith("|")), None)
+    if start is None:
+        return ""
+    end = start
+    while end < len(lines) and lines[end].startswith("|"):
+        end += 1
+    rest = [lines[end + 1]] if end + 1 < len(lines) and not lines[end] and lines[end + 1
+            ].startswith("(") else []  # fmt: skip
+    return "\n".join(lines[start:end] + (["", *rest] if rest else []))
+
+
+def readme_block(cfg: ReproduceConfig, command: str, page: Path, figure: Path | None,
+                 readme: Path, code: str | None, table: str) -> str:  # fmt: skip
+    """What a full run writes into the README between its markers: the title with its date,
+    machine and commit, the table's first table, the figure, a link to the full page."""
+    def rel(p: Path) -> str:
+        return Path(os.path.relpath(p, readme.parent)).as_posix()
+
+    name = cfg.publish.name
+    day = datetime.now(UTC).strftime("%Y-%m-%d")
+    lines = [f"<!-- reproduce:{name} (written by `{command}`; do not edit by hand) -->",
+             f"**{cfg.title}** ({day}; {machine()}; commit {code or 'unknown'}; "
+             f"the full page: [{rel(page)}]({rel(page)}))", "", first_table(table)]  # fmt: skip
+    if figure is not None:
+        lines += ["", f"![{name}]({rel(figure)})"]
+    return "\n".join([*lines, f"<!-- /reproduce:{name} -->"])
+
+
+def update_readme(readme: Path, name: str, block: str) -> None:
+    """Replace the README's block between ``<!-- reproduce:NAME`` and ``<!-- /reproduce:NAME -->``
+    with ``block``, atomically; a README without both markers is an error naming them."""
+    text = readme.read_text(encoding="utf-8") if readme.is_file() else ""
+    found = re.search(rf"<!-- reproduce:{re.escape(name)}\b.*?<!-- /reproduce:{re.escape(name)}"
+                      r" -->", text, flags=re.S)  # fmt: skip
+    if found is None:
+        fail(f"{readme}: no <!-- reproduce:{name} --> ... <!-- /reproduce:{name} --> block to "
+             "write the table into; add both markers where it belongs", 1)  # fmt: skip
+    atomic_write_bytes(readme, (text[:found.start()] + block + text[found.end():]).encode())
+
+
 def command_line(config: Path, smoke: bool = False) -> str:
     """``taskgraph reproduce CONFIG``, the config relative to the repository where it is in it."""
     path = config.resolve()
@@ -283,6 +327,10 @@ def reproduce(
     ] = True,
     publish_to: Annotated[
         Path | None, typer.Option(help="folder a full run publishes into (default: docs/results)")
+    ] = None,
+    readme: Annotated[
+        Path | None, typer.Option(help="README a full run of a config with publish.readme "
+                                       "writes its table into (default: the repository's)")
     ] = None,
     dry_run: Annotated[
         bool, typer.Option("--dry-run", help="print the commands and run nothing")
@@ -332,6 +380,12 @@ def reproduce(
         if figure:
             shutil.copyfile(produced[1], folder / figure)
     where = targets[-1] / f"{name}.md"
+    if cfg.publish.readme and len(targets) > 1:
+        readme = (readme or REPO / "README.md").absolute()
+        shown_fig = targets[-1] / figure if figure else None
+        update_readme(readme, name, readme_block(cfg, command_line(config, smoke), where,
+                                                 shown_fig, readme, code,
+                                                 produced[0].read_text(encoding="utf-8")))
     what = "smoke run" if smoke else "run"
     note = "" if len(targets) > 1 else " (not published)"
     console.print(

@@ -23,7 +23,6 @@ import pytest
 from typer.testing import CliRunner
 
 from bimacs_taskgraph_cli.progress import PLAIN_LINE
-from bimacs_taskgraph_cli.taskgraph import app
 from bimacs_taskgraph_cli.reproduce_config import (
     PUBLISH_ROOT,
     REPO,
@@ -31,6 +30,7 @@ from bimacs_taskgraph_cli.reproduce_config import (
     load_config,
     plan,
 )
+from bimacs_taskgraph_cli.taskgraph import app
 
 CONFIGS = sorted((REPO / "configs" / "reproduce").glob("*.toml"))
 #: configs whose smoke form takes over a minute here (marked slow; they run all the same)
@@ -79,7 +79,7 @@ def _png() -> bytes:
 TABLE = "# The tiny table\n\n| a | b |\n|---|---:|\n| x | 1 |\n"
 
 
-def _tiny(tmp_path: Path, extra: str = "") -> Path:
+def _tiny(tmp_path: Path, extra: str = "", publish: str = "") -> Path:
     """A config of two python steps: one sleeps 1.2 s; one writes a table and a PNG (the
     PNG's bytes are in ``tmp_path/fig.bin``)."""
     (tmp_path / "fig.bin").write_bytes(_png())
@@ -105,6 +105,7 @@ run = ["python", "-c", "{write}", "{tmp_path}/table.md", "{tmp_path}/fig.bin",
 name = "tiny"
 table = "{{out}}/t.md"
 figure = "{{out}}/f.png"
+{publish}
 """)
     return cfg
 
@@ -124,6 +125,15 @@ def test_every_config_parses_and_plans_both_forms(config: Path, tmp_path: Path) 
         assert not any(re.search(r"\{\w+\}", a) for a in c.argv), c
     assert [c.argv for c in full] != [c.argv for c in smoke]
     assert cfg.publish.name == config.stem
+
+
+def test_the_readme_has_a_block_for_every_config_that_writes_one() -> None:
+    readme = (REPO / "README.md").read_text()
+    writers = [c.stem for c in CONFIGS if load_config(c).publish.readme]
+    assert {"mixed_loso", "robot_table2"} <= set(writers)
+    for name in writers:
+        assert readme.count(f"<!-- reproduce:{name}") == 1, name
+        assert readme.count(f"<!-- /reproduce:{name} -->") == 1, name
 
 
 def test_the_folder_holds_the_configs_the_docs_list() -> None:
@@ -197,6 +207,37 @@ def test_a_full_run_publishes_the_table_with_its_provenance_on_top(tmp_path: Pat
     assert re.search(r"^\| wall time \| \d+:\d\d:\d\d \(this invocation, 2 steps; it "
                      r"continued an earlier run in the same folder, whose finished work it "
                      r"skipped\) \|$", again, re.M), again  # fmt: skip
+
+
+def test_a_full_run_writes_its_table_into_the_readme_block(tmp_path: Path) -> None:
+    """With publish.readme a full run replaces the README's block between its markers (and
+    nothing else) with the first table, the figure and links relative to the README; a smoke
+    run leaves it; a README without the markers fails the run naming them."""
+    config = _tiny(tmp_path, publish="readme = true")
+    target, readme = tmp_path / "docs" / "results", tmp_path / "README.md"
+    before, after = "# Project\n\nIntro.\n\n", "\n\n## More\n\nText.\n"
+    readme.write_text(before + "<!-- reproduce:tiny -->\nold table\n<!-- /reproduce:tiny -->"
+                      + after)  # fmt: skip
+    args = ["--publish-to", str(target), "--readme", str(readme), "--out", str(tmp_path / "w")]
+    code, lines = _run(str(config), "--smoke", *args[2:4], "--out", str(tmp_path / "s"))
+    assert code == 0, lines
+    assert "old table" in readme.read_text()  # a smoke run never writes it
+    code, lines = _run(str(config), *args)
+    assert code == 0, lines
+    text = readme.read_text()
+    assert text.startswith(before) and text.endswith(after) and "old table" not in text
+    block = text[len(before):-len(after)]
+    assert block.startswith("<!-- reproduce:tiny (written by `taskgraph reproduce ")
+    assert block.endswith("<!-- /reproduce:tiny -->")
+    assert "| a | b |\n|---|---:|\n| x | 1 |" in block
+    assert "[docs/results/tiny.md](docs/results/tiny.md)" in block
+    assert "![tiny](docs/results/tiny.png)" in block and "**A tiny table**" in block
+    code, lines = _run(str(config), *args)  # a rerun replaces its own block again
+    assert code == 0 and readme.read_text().count("<!-- reproduce:tiny") == 1, lines
+    readme.write_text("# No markers\n")
+    code, lines = _run(str(config), *args)
+    assert code == 1 and "<!-- reproduce:tiny -->" in " ".join(lines), lines
+    assert readme.read_text() == "# No markers\n"
 
 
 def test_no_publish_keeps_the_page_in_the_work_folder(tmp_path: Path) -> None:
