@@ -7,14 +7,16 @@ these arrays, so memory per training sample does not grow with H or P.
 A read verifies first: every file it reads must have the sha256 that the build recorded in
 ``shards.json["report"]["sha256"]`` (folders built before checksums were recorded have none and
 are read as they are); a changed file is a :class:`BimacsError` naming it, never arrays built
-from changed bytes.
+from changed bytes. ``shards.json`` itself must hold what the readers of a store rely on
+(:func:`meta_problems`, :func:`split_problems`): else a :class:`BimacsError` naming it.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, TypeGuard
 
 import h5py
 import numpy as np
@@ -22,6 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bimacs_pipeline.errors import BimacsError, FormatVersionError
+from bimacs_pipeline.graphs.config import WindowSpec
 from bimacs_pipeline.graphs.format import (
     HDF5_FILE,
     HDF5_TAKE_GROUP,
@@ -32,7 +35,8 @@ from bimacs_pipeline.graphs.format import (
     ShardMeta,
     rebuild_hint,
 )
-from bimacs_pipeline.io import reading, sha256_file
+from bimacs_pipeline.io import inside, reading, sha256_file
+from bimacs_pipeline.vocab import DEFAULT_VOCABULARY, TASKS
 
 
 @dataclass
@@ -134,7 +138,14 @@ def _read_hdf5(folder: Path, meta: ShardMeta) -> list[dict[str, np.ndarray]]:
             isinstance(obj, h5py.Group) and "action" in obj) else None)  # fmt: skip
         _check_listed(layout.hdf5, folder, len(held), meta)
         for t in meta.takes:
-            g = f[HDF5_TAKE_GROUP.format(take_id=t["take_id"])]
+            try:
+                g = f[HDF5_TAKE_GROUP.format(take_id=t["take_id"])]
+            except (KeyError, ValueError):  # no such group, or a name HDF5 cannot hold
+                g = None
+            if not isinstance(g, h5py.Group) or "action" not in g:
+                raise BimacsError(f"{folder / META_FILE}: lists the take graph {t['take_id']!r}, "
+                                  f"{layout.hdf5} holds none of that id; "
+                                  f"{rebuild_hint(folder)}")  # fmt: skip
             out.append({k: g[k][()] for k in g if k != "instances"})
     return out
 
@@ -166,7 +177,11 @@ def read_table(folder: Path, table: str) -> pa.Table:
 
 def _read_parquet(folder: Path, meta: ShardMeta) -> list[dict[str, np.ndarray]]:
     takes = read_table(folder, "takes").to_pandas()
-    _check_listed(ShardLayout(folder).table_dir("takes"), folder, len(takes), meta)
+    table = ShardLayout(folder).table_dir("takes")
+    _check_listed(table, folder, len(takes), meta)
+    if takes["take_id"].tolist() != [t["take_id"] for t in meta.takes]:
+        raise BimacsError(f"{folder / META_FILE}: its take graphs are not those of {table} (in "
+                          f"order); {rebuild_hint(folder)}")  # fmt: skip
     frames = read_table(folder, "frames")
     nodes = read_table(folder, "nodes")
     edges = read_table(folder, "edges")
@@ -217,7 +232,7 @@ def shard_problems(folder: Path, meta: ShardMeta, prefix: str | None = None) -> 
             continue
         path = folder / rel
         if not path.is_file():
-            out.append(f"{path}: missing")
+            out.append(f"{path}: missing (recorded in shards.json)")
         elif sha256_file(path) != want:
             out.append(f"{path}: sha256 differs from the one recorded in shards.json")
     return out
@@ -234,6 +249,88 @@ def verify_shards(folder: Path, meta: ShardMeta, prefix: str | None = None) -> N
         )
 
 
+def _finite3(v: object) -> TypeGuard[list[float]]:
+    """Whether ``v`` is a list of three finite numbers."""
+    return (
+        isinstance(v, list)
+        and len(v) == 3
+        and all(
+            isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v
+        )
+    )
+
+
+def _standardiser_problem(d: object) -> bool:
+    """Whether ``d`` is no standardisation (a mean and a std of three finite numbers, std > 0)."""
+    if not isinstance(d, dict):
+        return True
+    mean, std = d.get("mean"), d.get("std")
+    return not (_finite3(mean) and _finite3(std) and all(x > 0 for x in std))
+
+
+def meta_problems(folder: Path, meta: ShardMeta) -> list[str]:
+    """What of ``shards.json`` the readers of a store rely on and ``meta`` lacks: the toolkit's
+    vocabulary, the window, the recorded files (``report.sha256``: names inside the folder, sha256
+    strings), every take graph's ids and task. ``[]`` for metadata as the build writes it."""
+    out: list[str] = []
+    if meta.vocabulary != DEFAULT_VOCABULARY.to_dict():  # the tables' ids index this one
+        out.append("vocabulary differs from this toolkit's (bimacs_pipeline/vocab.py)")
+    if not isinstance(meta.window, WindowSpec):
+        out.append(f"config.window {meta.config['window']!r} is not a window (H, S, P, n_past)")
+    report = meta.report
+    recorded = report.get("sha256", {}) if isinstance(report, dict) else None
+    if not isinstance(recorded, dict):
+        out.append("report.sha256 is not an object of file names and sha256 strings")
+    else:
+        for rel, digest in recorded.items():
+            try:
+                inside(folder, *rel.split("/"))
+            except BimacsError:
+                out.append(f"report.sha256: the file {rel!r} lies outside the shard folder")
+            if not isinstance(digest, str):
+                out.append(f"report.sha256: {rel!r} has no sha256 string")
+    if not isinstance(meta.takes, list):
+        return [*out, "takes is not a list"]
+    for k, t in enumerate(meta.takes):
+        if not isinstance(t, dict):
+            out.append(f"takes[{k}] is not an object")
+            continue
+        for key in ("take_id", "source_take", "augmentation", "subject_key", "task"):
+            if not isinstance(t.get(key), str):
+                out.append(f"takes[{k}].{key} {t.get(key)!r} is not a string")
+        task_id = t.get("task_id")
+        if not isinstance(task_id, int) or isinstance(task_id, bool) or not (
+                0 <= task_id < len(TASKS)):  # fmt: skip
+            out.append(f"takes[{k}].task_id {task_id!r}: an integer from 0 to {len(TASKS) - 1}")
+    return out
+
+
+def split_problems(meta: ShardMeta) -> list[str]:
+    """What of ``shards.json``'s split and standardisation the folds rely on and ``meta``
+    lacks, once its take list has passed :func:`meta_problems` and matches the shard files: the
+    split's subjects are the take graphs' subject keys, and each standardisation (all takes',
+    each fold's) is a mean and a std of three finite numbers, std > 0."""
+    out: list[str] = []
+    split = meta.split
+    subjects = split.get("subjects") if isinstance(split, dict) else None
+    keys = sorted({t["subject_key"] for t in meta.takes})
+    if subjects != keys:
+        out.append(f"split.subjects {subjects!r} are not the take graphs' subject keys {keys}")
+        subjects = []
+    norm = meta.normalisation
+    folds = norm.get("folds") if isinstance(norm, dict) else None
+    if not isinstance(norm, dict) or _standardiser_problem(norm.get("all")):
+        out.append("normalisation.all is not a mean and a std of 3 finite numbers (std > 0)")
+    if not isinstance(folds, dict):
+        out.append("normalisation.folds is not an object")
+    else:
+        out += [f"normalisation.folds.{s} is not a mean and a std of 3 finite numbers (std > 0)"
+                for s, d in folds.items() if _standardiser_problem(d)]  # fmt: skip
+        if len(subjects) > 1:  # every fold has training takes: each has its standardisation
+            out += [f"normalisation.folds has no {s!r}" for s in subjects if s not in folds]
+    return out
+
+
 def read_store(
     folder: str | Path, fmt: Literal["hdf5", "parquet"] = "hdf5", verify: bool = True
 ) -> GraphStore:
@@ -241,7 +338,18 @@ def read_store(
     ``verify`` the files read are checked against their recorded sha256 first."""
     folder = Path(folder)
     meta = ShardMeta.read(folder)
+    _refuse(folder, meta_problems(folder, meta))
     if verify:
         verify_shards(folder, meta, HDF5_FILE if fmt == "hdf5" else PARQUET_DIR)
     per_take = _read_hdf5(folder, meta) if fmt == "hdf5" else _read_parquet(folder, meta)
+    _refuse(folder, split_problems(meta))  # the take list is the files' by now
     return _assemble(meta, per_take)
+
+
+def _refuse(folder: Path, problems: list[str]) -> None:
+    """``problems`` of ``folder``'s ``shards.json`` as one :class:`BimacsError` (none: nothing)."""
+    if problems:
+        more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+        raise BimacsError(
+            f"{folder / META_FILE}: {'; '.join(problems[:3])}{more}; {rebuild_hint(folder)}"
+        )

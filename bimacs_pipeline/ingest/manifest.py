@@ -92,17 +92,44 @@ MAX_FPS = 1000.0
 MAX_INSTANCES = 256  # object instances of one take
 
 
+def _record_problem(root: Path, path: str, rec: dict) -> str | None:
+    """Why a take's record differs from its ``take.json`` (the manifest lists each take's
+    ``take.json`` as ingest wrote it with its tables, plus its ``path``), or None when it is
+    that record."""
+    rel = f"{path}/take.json"
+    try:
+        own = orjson.loads(root.joinpath(*path.split("/"), "take.json").read_bytes())
+    except OSError as e:
+        return f"{rel}: {e.strerror or e}; re-run `bimacs ingest`"
+    except orjson.JSONDecodeError:
+        return f"{rel}: not valid JSON"
+    if not isinstance(own, dict):
+        return f"{rel}: not an object"
+    keys = sorted({*own, *rec} - {"path"})
+    differ = [k for k in keys if k not in own or k not in rec or own[k] != rec[k]]
+    if differ:
+        return (f"the record differs from {rel} (written with the take's tables) in "
+                f"{', '.join(differ[:3])}; re-run `bimacs ingest`")  # fmt: skip
+    return None
+
+
 def manifest_problems(root: Path, data: object) -> list[str]:
     """What makes a manifest's structure unreadable for the commands that consume it: not an
     object, no list of takes, a take listed twice, a path that leaves the dataset folder, an
-    fps, ``n_frames`` or instance count out of bounds. ``[]`` for a readable one (the tables'
-    contents are ``bimacs validate``'s)."""
+    fps, ``n_frames`` or instance count out of bounds, a take's record that is not its
+    ``take.json``, a list of failed takes that is not one. ``[]`` for a readable one (the
+    tables' contents are ``bimacs validate``'s)."""
     if not isinstance(data, dict):
         return [f"a JSON {type(data).__name__}, expected an object"]
     takes = data.get("takes")
     if not isinstance(takes, list):
         return ["'takes' is not a list"]
     out: list[str] = []
+    failed = data.get("failed", [])
+    if not isinstance(failed, list) or not all(
+        isinstance(f, dict) and isinstance(f.get("take_id"), str) for f in failed
+    ):
+        out.append("'failed' is not a list of objects with a 'take_id' string")
     seen_ids: set[str] = set()
     seen_paths: set[str] = set()
     for i, t in enumerate(takes):
@@ -110,6 +137,9 @@ def manifest_problems(root: Path, data: object) -> list[str]:
             out.append(f"takes[{i}] is not an object")
             continue
         name = t.get("take_id", f"takes[{i}]")
+        if not isinstance(name, str):
+            out.append(f"takes[{i}]: take_id {name!r} is not a string")
+            name = f"takes[{i}]"
         path, files = t.get("path"), t.get("files")
         if not isinstance(path, str) or not isinstance(files, dict):
             out.append(f"{name}: no 'path' string and 'files' object")
@@ -125,6 +155,7 @@ def manifest_problems(root: Path, data: object) -> list[str]:
                        else "")  # fmt: skip
         except BimacsError:
             out.append(f"{name}: path {path!r} or one of its files lies outside the dataset")
+            path = None
         fps, n, inst = t.get("fps"), t.get("n_frames"), t.get("instances")
         if not isinstance(fps, int | float) or not (math.isfinite(fps) and 0 < fps <= MAX_FPS):
             out.append(f"{name}: fps {fps!r}, expected a number > 0 and at most {MAX_FPS:g}")
@@ -132,6 +163,8 @@ def manifest_problems(root: Path, data: object) -> list[str]:
             out.append(f"{name}: n_frames {n!r}, expected an integer from 1 to {MAX_FRAMES}")
         if not isinstance(inst, list) or len(inst) > MAX_INSTANCES:
             out.append(f"{name}: instances is not a list of at most {MAX_INSTANCES} names")
+        if path is not None and (problem := _record_problem(root, path, t)) is not None:
+            out.append(f"{name}: {problem}")
     return out
 
 

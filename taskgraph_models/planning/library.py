@@ -20,6 +20,7 @@ A library is saved as ONE JSON file with a format version; loading another versi
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -30,7 +31,7 @@ import numpy as np
 from bimacs_pipeline.errors import BimacsError, FormatVersionError
 from bimacs_pipeline.io import atomic_write_bytes
 from bimacs_pipeline.vocab import ACTIONS
-from taskgraph_models.planning.promp import ProMP
+from taskgraph_models.planning.promp import PROMP_FORMAT_VERSION, ProMP
 
 #: the bounds :func:`library_problems` checks (a ProMP's weight covariance is
 #: (n_dims x n_weights_per_dim)^2 floats: 16 x 64 gives 8 MB)
@@ -38,13 +39,20 @@ MAX_DIMS, MAX_WEIGHTS, MAX_DURATION_S = 16, 64, 3600.0
 
 
 def _finite(x: Any) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and bool(np.isfinite(x))
+    """Whether ``x`` is a finite number (an integer beyond a float's range is not)."""
+    if not isinstance(x, int | float) or isinstance(x, bool):
+        return False
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
 
 
 def library_problems(d: dict[str, Any]) -> list[str]:
     """The fields of a library dict (:meth:`ProMPLibrary.to_dict`) out of their bounds, each
-    named: sizes, dimensions, durations, conditioning dimensions and every ProMP's weights (their
-    shapes from the declared sizes, read before any array is built; finite values)."""
+    named: sizes, dimensions, durations, conditioning dimensions and every ProMP's format
+    version, parameters and weights (their shapes from the declared sizes, read before any
+    array is built; finite values)."""
     out: list[str] = []
     D, K = d.get("n_dims"), d.get("n_weights_per_dim")
     if not isinstance(D, int) or not 1 <= D <= MAX_DIMS:
@@ -64,11 +72,25 @@ def library_problems(d: dict[str, Any]) -> list[str]:
         if not isinstance(p, dict):
             out.append(f"promps.{a}: not an object")
             continue
+        if p.get("format_version") != PROMP_FORMAT_VERSION:
+            out.append(f"promps.{a}: ProMP format version {p.get('format_version')!r}, this "
+                       f"code reads {PROMP_FORMAT_VERSION}")  # fmt: skip
+            continue
         if p.get("n_dims") != D or p.get("n_weights_per_dim") != K:
             got = (p.get("n_dims"), p.get("n_weights_per_dim"))
             out.append(f"promps.{a}: n_dims and n_weights_per_dim {got!r}, the library's are "
                        f"{D} and {K}")  # fmt: skip
             continue
+        for key in ("basis_width", "ridge", "sigma_w", "jitter"):
+            if not _finite(p.get(key)):
+                out.append(f"promps.{a}.{key} {p.get(key)!r}: a finite number")
+        sigma_y = p.get("sigma_y")
+        if not _finite(sigma_y) and not (isinstance(sigma_y, list) and len(sigma_y) == D
+                                         and all(map(_finite, sigma_y))):  # fmt: skip
+            out.append(f"promps.{a}.sigma_y: a finite number, or {D} of them")
+        n_demos = p.get("n_demos")
+        if not isinstance(n_demos, int) or isinstance(n_demos, bool) or n_demos < 0:
+            out.append(f"promps.{a}.n_demos {n_demos!r}: a count of demonstrations")
         mean, cov = p.get("weight_mean"), p.get("weight_cov")
         n = D * K
         if not isinstance(mean, list) or len(mean) != n or not all(map(_finite, mean)):

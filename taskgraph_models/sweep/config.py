@@ -101,6 +101,20 @@ class _Common(BaseModel):
             raise ValueError("seeds: a non-empty list of at most 1000 seeds without repeats")
         return v
 
+    @field_validator("subjects")
+    @classmethod
+    def _subjects(cls, v: list[str] | None) -> list[str] | None:
+        if v is not None and len(set(v)) != len(v):
+            raise ValueError("held-out subjects without repeats (each is one fold)")
+        return v
+
+    @field_validator("model")
+    @classmethod
+    def _decoder_table(cls, v: dict[str, Any]) -> dict[str, Any]:
+        if "decoder" in v and not isinstance(v["decoder"], dict):
+            raise ValueError(f"decoder: a table of decoder settings, not {v['decoder']!r}")
+        return v
+
     @field_validator("recipe")
     @classmethod
     def _known_recipe(cls, v: str | None) -> str | None:
@@ -159,12 +173,19 @@ class Experiment(_Common):
         return v
 
 
+#: the most experiments of a sweep (each reads its shards when the sweep is planned)
+MAX_EXPERIMENTS = 100
+#: the most runs a sweep plans per held-out subject: over its experiments, models x seeds x the
+#: listed subjects (where the experiment lists them; else every subject of its shards)
+MAX_RUNS = 10_000
+
+
 class SweepConfig(_Common):
     """The whole file: defaults for every experiment, then ``[[experiment]]`` tables."""
 
     out: str | None = None
     max_failures: int = Field(2, ge=0)  # retries of a job before it counts as failed
-    experiment: list[Experiment] = Field(min_length=1)
+    experiment: list[Experiment] = Field(min_length=1, max_length=MAX_EXPERIMENTS)
 
     @model_validator(mode="after")
     def _unique_names_and_models(self) -> SweepConfig:
@@ -177,6 +198,16 @@ class SweepConfig(_Common):
                     make_config(model, **copy.deepcopy(self.model | e.model))
                 except (TypeError, ValueError) as err:
                     raise ValueError(f"experiment[{i}].model: {err}") from None
+        runs = 0
+        for e in self.experiment:
+            r = resolved(self, e)
+            if e.kind == "cv":
+                runs += len(r.models) * len(r.seeds) * max(len(r.subjects or ()), 1)
+            else:  # finetune: target only and finetuned per seed
+                runs += 2 * len(r.seeds)
+        if runs > MAX_RUNS:
+            raise ValueError(f"{runs} runs (models x seeds x listed subjects, over the "
+                             f"experiments), more than a sweep's {MAX_RUNS}")  # fmt: skip
         return self
 
 

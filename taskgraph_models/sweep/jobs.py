@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from bimacs_pipeline.config_io import from_dict, to_dict
-from bimacs_pipeline.errors import BimacsError
+from bimacs_pipeline.errors import BimacsError, UnknownNameError
 from bimacs_pipeline.graphs import read_store
 from taskgraph_models.recipes import recipe
 from taskgraph_models.sweep.config import Resolved, SweepConfig, resolved
@@ -174,11 +174,16 @@ def plan_sweep(cfg: SweepConfig, config_path: Path, out: Path | None = None) -> 
             raise BimacsError(f"{config_path}: no `out` in the config; pass --out")
         out = base / cfg.out
     out = Path(out).resolve()
-    exps = [plan_experiment(e.name, out / e.name, base / e.shards, e.tasks, resolved(cfg, e))
-            if e.kind == "cv" else
-            plan_finetune(e.name, out / e.name, base / e.shards, base / e.checkpoint,
-                          resolved(cfg, e))
-            for e in cfg.experiment]  # fmt: skip
+    exps = []
+    for e in cfg.experiment:
+        try:
+            exps.append(
+                plan_experiment(e.name, out / e.name, base / e.shards, e.tasks, resolved(cfg, e))
+                if e.kind == "cv" else
+                plan_finetune(e.name, out / e.name, base / e.shards, base / e.checkpoint,
+                              resolved(cfg, e)))  # fmt: skip
+        except UnknownNameError as err:  # a held-out subject the experiment's shards lack
+            raise UnknownNameError(f"{config_path}: experiment {e.name!r}: {err}") from None
     return Sweep(out, exps, cfg.max_failures)
 
 

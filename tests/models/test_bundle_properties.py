@@ -30,8 +30,9 @@ from hypothesis import strategies as st
 from bimacs_pipeline.io import sha256_file
 from taskgraph_models.bundle import Bundle, BundleError, load_optimizer_state
 from tests._tiny_bundle import tiny_run
+from tests.properties._examples import examples
 
-SETTINGS = settings(max_examples=40, deadline=None, database=None, derandomize=True,
+SETTINGS = settings(max_examples=examples(40), deadline=None, database=None, derandomize=True,
                     suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
 MAX_SECONDS = 5.0  # a refusal is a validation, not an allocation
 MAX_RSS_GROWTH_KIB = 500_000
