@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.text import Text
 
 from bimacs_taskgraph_cli.progress import CommandProgress, QuietOpt
 from bimacs_taskgraph_cli.settings_options import settings_options
@@ -109,12 +110,19 @@ def plan_eval_cmd(
     """Planner trials in the simulated tabletop: Table II (success, infeasibility, RMSE), with
     the recipe's planner settings (every PlannerConfig field is an option)."""
     from bimacs_pipeline.vocab import DEFAULT_VOCABULARY
+    from tabletop_sim import get_task
     from taskgraph_models.bundle import Bundle
     from taskgraph_models.planning.evaluate import build_library, plan_eval
     from taskgraph_models.planning.library import ProMPLibrary
 
     policy = policy.value
     lib = ProMPLibrary.load(library) if library else build_library(["cooking", "clear_up"], 15)
+    if policy != "expert" and (missing := [a for a in get_task(task).primitives if a not in lib]):
+        console.print(Text("warning: ", style="yellow") + Text(
+            f"{library or 'the learnt library'}: no primitive for {', '.join(missing)}, which "
+            f"the robot executes in {task}; the planner gives such candidates no motion score "
+            "and cannot execute them, so the trials measure the library's gaps"),
+            soft_wrap=True)  # fmt: skip
     bundle = None
     if policy == "model":
         if checkpoint is None:

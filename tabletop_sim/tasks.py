@@ -43,6 +43,9 @@ class TableTask:
 
     name: str = ""
     clutter: bool = False  # cooking: an untouched cup and cereals box near the camera
+    #: the actions the robot executes in this task (its scripted expert's primitives): a ProMP
+    #: library for planning the task needs one per name
+    primitives: tuple[str, ...] = ()
 
     @property
     def short(self) -> str:
@@ -89,6 +92,7 @@ class Cooking(TableTask):
     hold bowl, approach / lift bottle, pour into the bowl, place bottle, retreat."""
 
     name = resolve_task("cooking")
+    primitives = ("approach", "hold", "idle", "lift", "place", "pour", "retreat", "stir")
     SUBTASKS = (
         "bowl held",
         "whisk stirred in bowl",
@@ -161,6 +165,7 @@ class ClearUp(TableTask):
     object goes to the arm on its side (x < 0: right) unless only the other arm reaches it."""
 
     name = resolve_task("clear_up")
+    primitives = ("approach", "idle", "lift", "place", "retreat")
 
     def _arrange(self, state: TabletopState) -> None:
         box = next(o for o in state.objects.values() if o.cls == "box")

@@ -103,3 +103,38 @@ def test_plan_eval_refuses_a_bundle_whose_vocabulary_is_reordered(library, tmp_p
     assert r.exit_code == 2 and len(lines) == 1, r.output
     assert str(tmp_path / "b") in lines[0] and "vocabulary differs" in lines[0]
     assert not (tmp_path / "o" / "trials.csv").exists()
+
+
+def test_the_tasks_primitives_are_what_their_robot_executes():
+    """Each task's declared primitives are exactly the actions of its scripted demonstrations
+    (what a library for the task must hold)."""
+    import numpy as np
+
+    from bimacs_pipeline.vocab import ACTIONS
+    from tabletop_sim import get_task
+    from taskgraph_models.planning.evaluate import robot_demonstrations
+
+    for name in ("cooking", "clear_up"):
+        recs = robot_demonstrations(name, 3, np.random.default_rng(0))
+        used = {ACTIONS[p.action] for r in recs for p in r.primitives}
+        assert used == set(get_task(name).primitives), name
+
+
+def test_a_library_lacking_a_tasks_primitive_is_warned_of(library, tmp_path):
+    """A cooking library without its approach and retreat primitives, for cooking trials with
+    the expert's choices on the library's motions: one warning line naming the file and what it
+    lacks; the whole library gives none."""
+    d = json.loads(library.read_text())
+    for a in ("approach", "retreat"):
+        d["promps"].pop(a, None)
+        d["durations"].pop(a, None)
+        d["conditioning"].pop(a, None)
+    part = tmp_path / "partial.json"
+    part.write_text(json.dumps(d))
+    args = ["plan-eval", "--policy", "expert_promp", "--task", "cooking", "--trials", "1"]
+    r = CliRunner().invoke(app, [*args, "--library", str(part), "--out", str(tmp_path / "o")])
+    warned = [x for x in r.stderr.splitlines() if x.startswith("warning:")]
+    assert len(warned) == 1 and str(part) in warned[0], r.output
+    assert "approach, retreat" in warned[0] and "cooking" in warned[0]
+    r = CliRunner().invoke(app, [*args, "--library", str(library), "--out", str(tmp_path / "p")])
+    assert r.exit_code == 0 and "warning:" not in r.stderr, r.output
