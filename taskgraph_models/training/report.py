@@ -93,6 +93,48 @@ def markdown(summary: pd.DataFrame) -> str:
     return "\n\n".join(parts) + "\n"
 
 
+def _fold_cell(m: str, v: float, best: dict[str, float], judged: bool) -> str:
+    """A per-fold cell: % or metres, in italics where ``judged`` and not above ``best[m]``."""
+    text = f"{v:.3f}" if m == "motion_rmse_m" else f"{100 * v:.1f}"
+    above = v < best[m] if m == "motion_rmse_m" else v > best[m]
+    return f"_{text}_" if judged and not above else text
+
+
+def per_fold_markdown(rows: pd.DataFrame) -> str:
+    """Per held-out subject (fold): the best floor of each metric (``best floor``) and each
+    model row's mean over its seeds (an ensemble row as it is), every cell not above that
+    fold's best floor in italics; "" with fewer than two folds or no floor rows."""
+    if "subject" not in rows or rows["subject"].nunique() < 2:
+        return ""
+    metrics = [m for m in METRICS if m in rows]
+    is_floor = rows["model"].astype(str).str.startswith(FLOOR_PREFIX)
+    if not is_floor.any():
+        return ""
+    head = "| held out | row | " + " | ".join(LABELS[m] for m in metrics) + " |"
+    lines = [head, "|---|---" + "|---:" * len(metrics) + "|"]
+    models = list(dict.fromkeys(rows.loc[~is_floor, "model"]))
+    for subject, fold in rows.groupby("subject", sort=False):
+        fl = fold[fold["model"].astype(str).str.startswith(FLOOR_PREFIX)]
+        best = {m: fl[m].min() if m == "motion_rmse_m" else fl[m].max() for m in metrics}
+
+        lines.append(f"| {subject} | best floor | "
+                     + " | ".join(_fold_cell(m, best[m], best, False) for m in metrics)
+                     + " |")  # fmt: skip
+        for model in models:
+            mine = fold[fold["model"] == model]
+            if mine.empty:
+                continue
+            mean = mine[metrics].mean()
+            n = len(mine)
+            name = model if n == 1 else f"{model} (mean of {n} seeds)"
+            lines.append(f"| | {name} | "
+                         + " | ".join(_fold_cell(m, mean[m], best, True) for m in metrics)
+                         + " |")  # fmt: skip
+    note = ("(accuracies in %, RMSE in metres; best floor: each metric's best of the fold's "
+            "floors; italics: not above it)")  # fmt: skip
+    return "**Per held-out person**\n\n" + "\n".join(lines) + "\n\n" + note + "\n"
+
+
 def bar_chart(summary: pd.DataFrame, path: Path, title: str = "") -> Path:
     """Grouped bars per metric, one bar per model, std as error bars (cf. the paper's Fig. 4)."""
     import matplotlib
@@ -187,6 +229,8 @@ def write_results(
     atomic_write_bytes(paths["csv"], rows.to_csv(index=False).encode())
     atomic_write_bytes(paths["json"], rows.to_json(orient="records", indent=2).encode())
     md = (f"# {title}\n\n" if title else "") + markdown(summary)
+    if fold := per_fold_markdown(rows):
+        md += "\n" + fold
     if missing:
         md += (f"\n**Missing ({len(missing)} runs without a result; the means above leave "
                "them out):**\n\n" + "".join(f"- {m}\n" for m in missing))  # fmt: skip

@@ -403,3 +403,33 @@ def test_cv_writes_the_validation_rows_a_choice_reads(tmp_path):
     md = (out / "validation.md").read_text()
     assert "never the test rows" in md and "| floor:timing_hold |" in md
     assert "Choices of recipe read `validation.md`" in (out / "summary.md").read_text()
+
+
+def test_the_summary_has_each_fold_beside_its_best_floor():
+    """Per held-out person: each metric's best floor of that fold, each model's mean over its
+    seeds and the ensemble as it is, cells not above the fold's best floor in italics."""
+    from taskgraph_models.training.report import per_fold_markdown
+
+    base = dict.fromkeys(METRICS, 0.5) | {"motion_rmse_m": 0.1}
+    rows = pd.DataFrame([
+        {"model": "floor:repeat_hold", "subject": "p/a", "seed": -1, **base},
+        {"model": "floor:timing_hold", "subject": "p/a", "seed": -1, **base, "a_future": 0.8},
+        {"model": "mpnn", "subject": "p/a", "seed": 0, **base, "a_future": 0.7, "a_next": 0.6},
+        {"model": "mpnn", "subject": "p/a", "seed": 1, **base, "a_future": 0.9, "a_next": 0.6},
+        {"model": "mpnn:ensemble", "subject": "p/a", "seed": -1, **base, "a_future": 0.95,
+         "motion_rmse_m": 0.05},
+        {"model": "floor:repeat_hold", "subject": "p/b", "seed": -1, **base},
+        {"model": "mpnn", "subject": "p/b", "seed": 0, **base, "motion_rmse_m": 0.2},
+    ])  # fmt: skip
+    md = per_fold_markdown(rows)
+    lines = [x for x in md.splitlines() if x.startswith("|")]
+    cells = {(i, j): c.strip() for i, x in enumerate(lines) for j, c in enumerate(x.split("|"))}
+    col = {m: 3 + k for k, m in enumerate(m for m in METRICS)}  # | held out | row | metrics
+    assert cells[(2, 1)] == "p/a" and cells[(2, 2)] == "best floor"
+    assert cells[(2, col["a_future"])] == "80.0"  # the fold's best floor, not the first
+    assert cells[(3, 2)] == "mpnn (mean of 2 seeds)" and cells[(3, col["a_future"])] == "_80.0_"
+    assert cells[(3, col["a_next"])] == "60.0"  # above the floors' 50.0
+    assert cells[(4, 2)] == "mpnn:ensemble" and cells[(4, col["a_future"])] == "95.0"
+    assert cells[(4, col["motion_rmse_m"])] == "0.050" and cells[(4, col["o_next"])] == "_50.0_"
+    assert cells[(5, 1)] == "p/b" and cells[(6, col["motion_rmse_m"])] == "_0.200_"
+    assert per_fold_markdown(rows[rows["subject"] == "p/a"]) == ""  # one fold: no section
