@@ -292,7 +292,7 @@ def test_cli_decoder_options_reach_the_checkpoint(tiny_shards, tmp_path):
     dec = orjson.loads((tmp_path / "p" / "final" / "config.json").read_bytes())
     assert dec["model_config"]["decoder"]["scene_drop"] == 0.5  # the default recipe
     assert dec["model_config"]["decoder"]["dropout"] == 0.1
-    assert dec["model_config"]["decoder"]["successor_prior"] is False
+    assert dec["model_config"]["decoder"]["successor_prior"] is True  # recipe version 2
     assert dec["model_config"]["decoder"]["timing_prior"] is True
     r = CliRunner().invoke(app, ["train", *base, "--out", str(tmp_path / "q"), "--recipe",
                                  "paper"])  # fmt: skip

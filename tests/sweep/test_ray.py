@@ -108,11 +108,14 @@ def test_a_stopped_sweep_is_restored_and_resumes_from_the_last_epoch(shards, clu
                          text=True)  # fmt: skip
     plan = plan_sweep(load_config(cfg), cfg)
     lasts = [plan.out / "cooking" / j.id.removeprefix("cooking/") / "last" for j in plan.jobs]
-    deadline = time.monotonic() + 120
-    while not any((d / "config.json").exists() for d in lasts) and time.monotonic() < deadline:
+    t0 = time.monotonic()
+    while not any((d / "config.json").exists() for d in lasts):
         assert p.poll() is None, p.stdout.read()
+        if time.monotonic() - t0 > 600:  # a loaded host: say so rather than test nothing
+            p.kill()
+            pytest.fail(f"no job finished an epoch within 600 s:\n{p.communicate()[0]}")
         time.sleep(0.2)
-    print(f"sweep started, first epoch after {120 - (deadline - time.monotonic()):.1f} s")
+    print(f"sweep started, first epoch after {time.monotonic() - t0:.1f} s")
     p.send_signal(signal.SIGINT)
     out, _ = p.communicate(timeout=120)
     unfinished = [d.parent for d in lasts if not (d.parent / "final").exists()]
