@@ -59,6 +59,10 @@ def library_problems(d: dict[str, Any]) -> list[str]:
         return [f"n_dims {D!r}: an integer from 1 to {MAX_DIMS}"]
     if not isinstance(K, int) or not 2 <= K <= MAX_WEIGHTS:
         return [f"n_weights_per_dim {K!r}: an integer from 2 to {MAX_WEIGHTS}"]
+    vocab = d.get("vocabulary", list(ACTIONS))
+    if not (isinstance(vocab, list) and all(isinstance(a, str) for a in vocab)
+            and len(set(vocab)) == len(vocab) and len(vocab) <= len(ACTIONS)):  # fmt: skip
+        out.append(f"vocabulary: a list of distinct action names, at most {len(ACTIONS)}")
     for a, v in (d.get("durations") or {}).items():
         if not _finite(v) or not 0 < v <= MAX_DURATION_S:
             out.append(f"durations.{a} {v!r}: seconds > 0 and at most {MAX_DURATION_S:g}")

@@ -125,6 +125,7 @@ def _load_or_refuse(path: Path) -> ProMPLibrary | None:
 
 @SETTINGS
 @given(mutation=MUTATION)
+@example(mutation=("set", 2729, [], False))  # a vocabulary entry that is a list
 @example(mutation=("set", 0, float("nan"), False))
 @example(mutation=("delete", 0, None, True))
 @example(mutation=("extra", 0, 1, False))  # an unknown top-level key
