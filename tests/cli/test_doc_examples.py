@@ -91,9 +91,6 @@ NOT_RUN: dict[tuple[str, str], str] = {
         "the Table II bundles take 30-60 min of CPU each (scripts/robot_table2.sh)",
     ("docs/results.md", "for m in lagamtzis transformer decoder_only; do"):
         "the measured real-data runs of docs/results.md take hours on CPU",
-    ("docs/results.md", "for F in optitrack/subject_0 optitrack/subject_1 zed/subject_2 "
-                        "zed/subject_3; do"):
-        "the measured real-data runs of docs/results.md take hours on CPU",
     ("docs/sweeps.md", "make demo  # demo_out/shards: 3 subjects, cooking + clear_up"):
         "12 training jobs and a Ray start take minutes here; tests/sweep/test_local.py runs "
         "sweep, --resume and its table on tiny shards",
