@@ -14,26 +14,23 @@ ingest property suites' are; a wider search is the same test with more ``max_exa
 from __future__ import annotations
 
 import json
-import resource
 import shutil
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
 import orjson
 import pytest
 import torch
-from hypothesis import HealthCheck, example, given, settings
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from bimacs_pipeline.io import sha256_file
 from taskgraph_models.bundle import Bundle, BundleError, load_optimizer_state
 from tests._tiny_bundle import tiny_run
-from tests.properties._examples import examples
+from tests.properties._shared import budget_start, derandomised, examples, within_budget
 
-SETTINGS = settings(max_examples=examples(40), deadline=None, database=None, derandomize=True,
-                    suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+SETTINGS = derandomised(examples(40))
 MAX_SECONDS = 5.0  # a refusal is a validation, not an allocation
 MAX_RSS_GROWTH_KIB = 500_000
 
@@ -113,15 +110,14 @@ def _write(config: dict, file: Path, stdlib: bool) -> None:
 def _load_or_refuse(path: Path) -> Bundle | None:
     """The bundle, or None after a BundleError that names a file of ``path`` in one line;
     any other exception fails the test. Fast and without a large allocation either way."""
-    rss, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter()
+    start = budget_start()
     try:
         return Bundle.from_pretrained(path)
     except BundleError as e:
         assert str(path) in str(e) and "\n" not in str(e), str(e)
         return None
     finally:
-        assert time.perf_counter() - t0 < MAX_SECONDS
-        assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss < MAX_RSS_GROWTH_KIB
+        within_budget(start, MAX_SECONDS, MAX_RSS_GROWTH_KIB)
 
 
 @SETTINGS

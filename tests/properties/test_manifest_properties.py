@@ -21,26 +21,22 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import tempfile
-import time
 from pathlib import Path
-from typing import Any
 
 import orjson
 import pytest
-from hypothesis import HealthCheck, example, given, settings
+from hypothesis import example, given
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from bimacs_taskgraph_cli.bimacs import app
 from tests._synth import synth_dataset
-from tests.properties._examples import examples
+from tests.properties._shared import budget_start, derandomised, examples, key_paths, within_budget
 
 MAX_EXAMPLES = examples(40)  # PROPERTY_EXAMPLES=N: a wider search, the same test
-SETTINGS = settings(max_examples=MAX_EXAMPLES, deadline=None, database=None, derandomize=True,
-                    suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+SETTINGS = derandomised(MAX_EXAMPLES)
 MAX_SECONDS = 20.0  # per command: a refusal is a check, a build of two short takes a second
 MAX_RSS_GROWTH_KIB = 500_000
 
@@ -56,19 +52,8 @@ class _Dataset(tuple):
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> _Dataset:
     ds = synth_dataset(tmp_path_factory.mktemp("mprop"), 2, 1, 5)
     m = orjson.loads((ds / "manifest.json").read_bytes())
-    return _Dataset((ds, m, _paths(m)))
+    return _Dataset((ds, m, key_paths(m)))
 
-
-def _paths(d: Any, prefix: tuple = ()) -> list[tuple]:
-    """Every key path of the JSON tree (lists: their first four items)."""
-    out = [prefix] if prefix else []
-    if isinstance(d, dict):
-        for k, v in d.items():
-            out += _paths(v, (*prefix, k))
-    elif isinstance(d, list):
-        for i, v in enumerate(d[:4]):
-            out += _paths(v, (*prefix, i))
-    return out
 
 
 VALUES = st.one_of(
@@ -148,10 +133,9 @@ def _lines(text: str) -> list[str]:
 
 def _run(args: list[str], ds: Path) -> int:
     """Run one ``bimacs`` command; assert the outcomes of the module docstring; its exit code."""
-    rss, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter()
+    start = budget_start()
     r = CliRunner().invoke(app, args)
-    assert time.perf_counter() - t0 < MAX_SECONDS
-    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss < MAX_RSS_GROWTH_KIB
+    within_budget(start, MAX_SECONDS, MAX_RSS_GROWTH_KIB)
     assert "Traceback" not in r.output and "internal error" not in r.output, r.output
     assert r.exit_code in ((0, 1, 2) if args[0] == "validate" else (0, 2)), r.output
     if r.exit_code == 1:  # validate's findings: its table, then its summary line

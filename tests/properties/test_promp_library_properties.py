@@ -16,25 +16,21 @@ reproduces); a wider search is the same test with a larger :data:`MAX_EXAMPLES`.
 from __future__ import annotations
 
 import json
-import resource
 import tempfile
-import time
 from pathlib import Path
-from typing import Any
 
 import orjson
 import pytest
-from hypothesis import HealthCheck, example, given, settings
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from bimacs_pipeline.errors import BimacsError
 from taskgraph_models.planning.evaluate import build_library
 from taskgraph_models.planning.library import ProMPLibrary
-from tests.properties._examples import examples
+from tests.properties._shared import budget_start, derandomised, examples, key_paths, within_budget
 
 MAX_EXAMPLES = examples(100)  # PROPERTY_EXAMPLES=N: a wider search, the same test
-SETTINGS = settings(max_examples=MAX_EXAMPLES, deadline=None, database=None, derandomize=True,
-                    suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+SETTINGS = derandomised(MAX_EXAMPLES)
 MAX_SECONDS = 5.0  # a refusal is a check, a load of a few ProMPs a few milliseconds
 MAX_RSS_GROWTH_KIB = 300_000
 
@@ -51,19 +47,8 @@ def library(tmp_path_factory: pytest.TempPathFactory) -> _Library:
     lib = build_library(["cooking"], 2, seed=0, n_weights_per_dim=6)
     path = lib.save(tmp_path_factory.mktemp("lprop") / "promps.json")
     d = json.loads(path.read_bytes())
-    return _Library((path, d, _paths(d)))
+    return _Library((path, d, key_paths(d)))
 
-
-def _paths(d: Any, prefix: tuple = ()) -> list[tuple]:
-    """Every key path of the JSON tree (lists: their first four items)."""
-    out = [prefix] if prefix else []
-    if isinstance(d, dict):
-        for k, v in d.items():
-            out += _paths(v, (*prefix, k))
-    elif isinstance(d, list):
-        for i, v in enumerate(d[:4]):
-            out += _paths(v, (*prefix, i))
-    return out
 
 
 VALUES = st.one_of(
@@ -112,15 +97,14 @@ def _bytes(d: dict, orjson_style: bool) -> bytes:
 def _load_or_refuse(path: Path) -> ProMPLibrary | None:
     """The library, or None after a one-line BimacsError naming ``path``; any other exception
     fails the test. Fast and without a large allocation either way."""
-    rss, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter()
+    start = budget_start()
     try:
         return ProMPLibrary.load(path)
     except BimacsError as e:
         assert str(path) in str(e) and "\n" not in str(e), str(e)
         return None
     finally:
-        assert time.perf_counter() - t0 < MAX_SECONDS
-        assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss < MAX_RSS_GROWTH_KIB
+        within_budget(start, MAX_SECONDS, MAX_RSS_GROWTH_KIB)
 
 
 @SETTINGS

@@ -16,16 +16,13 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import tempfile
-import time
 from pathlib import Path
-from typing import Any
 
 import orjson
 import pytest
-from hypothesis import HealthCheck, example, given, settings
+from hypothesis import example, given
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
@@ -33,11 +30,10 @@ from bimacs_pipeline.errors import BimacsError
 from bimacs_pipeline.graphs import GraphStore, read_store
 from bimacs_taskgraph_cli.taskgraph import app
 from tests._synth import synth_shards
-from tests.properties._examples import examples
+from tests.properties._shared import budget_start, derandomised, examples, key_paths, within_budget
 
 MAX_EXAMPLES = examples(60)  # PROPERTY_EXAMPLES=N: a wider search, the same test
-SETTINGS = settings(max_examples=MAX_EXAMPLES, deadline=None, database=None, derandomize=True,
-                    suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+SETTINGS = derandomised(MAX_EXAMPLES)
 MAX_SECONDS = 20.0  # per read: a refusal is a check, a read of two short takes a second
 MAX_RSS_GROWTH_KIB = 500_000
 
@@ -53,19 +49,8 @@ class _Shards(tuple):
 def shards(tmp_path_factory: pytest.TempPathFactory) -> _Shards:
     sh = synth_shards(tmp_path_factory.mktemp("sprop"), 2, 1, 5)
     meta = orjson.loads((sh / "shards.json").read_bytes())
-    return _Shards((sh, meta, _paths(meta)))
+    return _Shards((sh, meta, key_paths(meta)))
 
-
-def _paths(d: Any, prefix: tuple = ()) -> list[tuple]:
-    """Every key path of the JSON tree (lists: their first four items)."""
-    out = [prefix] if prefix else []
-    if isinstance(d, dict):
-        for k, v in d.items():
-            out += _paths(v, (*prefix, k))
-    elif isinstance(d, list):
-        for i, v in enumerate(d[:4]):
-            out += _paths(v, (*prefix, i))
-    return out
 
 
 VALUES = st.one_of(
@@ -126,15 +111,6 @@ def _write(meta: dict, file: Path, stdlib: bool) -> None:
     file.write_text(json.dumps(meta, allow_nan=True))  # NaN, Infinity as literals
 
 
-def _budget() -> tuple[int, float]:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter()
-
-
-def _within(start: tuple[int, float]) -> None:
-    rss, t0 = start
-    assert time.perf_counter() - t0 < MAX_SECONDS
-    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss < MAX_RSS_GROWTH_KIB
-
 
 def _names_it(message: str, sh: Path) -> bool:
     """One line naming ``shards.json``, or a file of the folder as ``shards.json`` records it
@@ -146,14 +122,14 @@ def _names_it(message: str, sh: Path) -> bool:
 def _read_or_refuse(sh: Path, fmt: str) -> GraphStore | None:
     """The store, or None after a one-line BimacsError naming shards.json; any other exception
     fails the test."""
-    start = _budget()
+    start = budget_start()
     try:
         return read_store(sh, fmt)  # type: ignore[arg-type]
     except BimacsError as e:
         assert _names_it(str(e), sh), str(e)
         return None
     finally:
-        _within(start)
+        within_budget(start, MAX_SECONDS, MAX_RSS_GROWTH_KIB)
 
 
 @SETTINGS
@@ -186,9 +162,9 @@ def test_mutated_shards_json_reads_or_is_one_error_naming_it(shards, mutation):
         (sh / "shards.json").unlink()  # a file of its own, not the fixture's
         _write(_mutated(meta, paths, mutation), sh / "shards.json", stdlib=mutation[4])
         stores = [_read_or_refuse(sh, fmt) for fmt in ("hdf5", "parquet")]
-        start = _budget()
+        start = budget_start()
         r = CliRunner().invoke(app, ["baselines", "--shards", str(sh)])
-        _within(start)
+        within_budget(start, MAX_SECONDS, MAX_RSS_GROWTH_KIB)
         assert "Traceback" not in r.output and "internal error" not in r.output, r.output
         assert r.exit_code in (0, 2), r.output
         if r.exit_code == 2:

@@ -20,28 +20,25 @@ from __future__ import annotations
 import json
 import math
 import re
-import resource
 import tempfile
-import time
 import tomllib
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
-from hypothesis import HealthCheck, example, given, settings
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from bimacs_pipeline.errors import BimacsError, UnknownNameError
 from taskgraph_models.sweep.config import MAX_RUNS, load_config
 from taskgraph_models.sweep.jobs import plan_sweep
 from tests._synth import synth_shards
-from tests.properties._examples import examples
+from tests.properties._shared import budget_start, derandomised, examples, within_budget
 from tests.sweep._sweeps import write_config
 
 MAX_EXAMPLES = examples(100)  # PROPERTY_EXAMPLES=N: a wider search, the same test
-SETTINGS = settings(max_examples=MAX_EXAMPLES, deadline=None, database=None, derandomize=True,
-                    suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+SETTINGS = derandomised(MAX_EXAMPLES)
 MAX_SECONDS = 20.0
 MAX_RSS_GROWTH_KIB = 500_000
 N_SUBJECTS = 2  # of the fixture's shards: every run is planned once per held-out subject
@@ -170,7 +167,7 @@ def _plan_or_refuse(path: Path) -> int | None:
     the config file; of the planner, naming the config file, the shards or checkpoint the config
     names, or (an unknown held-out subject) the config file and that subject. Any other exception
     fails the test."""
-    rss, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter()
+    start = budget_start()
     try:
         try:
             cfg = load_config(path)
@@ -189,8 +186,7 @@ def _plan_or_refuse(path: Path) -> int | None:
                                         or "bundle" in msg), msg  # fmt: skip
             return None
     finally:
-        assert time.perf_counter() - t0 < MAX_SECONDS
-        assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss < MAX_RSS_GROWTH_KIB
+        within_budget(start, MAX_SECONDS, MAX_RSS_GROWTH_KIB)
 
 
 @SETTINGS
